@@ -1,0 +1,77 @@
+"""The `mimir` command line: one console script, subcommands imported lazily so `--help` stays fast.
+
+Each subcommand lives in its owner's module as `add_arguments(parser)` and `run(args) -> int`; this file
+only maps names to modules. A `CliError` (or ValueError/FileNotFoundError) becomes a one-line message and
+exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, help). Nested commands ("world dataset") use a space.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("runtime.demo", "drive scenarios closed-loop with the shipped checkpoint and write runs/<stamp>/"),
+    "launch": ("runtime.launcher", "start the units in deploy/systemd/ under the built-in supervisor"),
+    "world dataset": ("world.dataset", "generate expert logs and a sharded training dataset"),
+    "train": ("training.train", "train guidance, planner or a baseline for a preset"),
+    "eval": ("training.evaluate", "score a planner on a protocol and split"),
+    "ablate": ("training.ablate", "the paper's ablation tables"),
+    "bench": ("runtime.bench", "per-module FPS, extrapolation, codec and transport latency; --json"),
+    "record": ("runtime.recorder", "record a live stack to MCAP"),
+    "replay": ("runtime.replay", "replay a recording through one node and compare its outputs"),
+    "mcap recover": ("runtime.recording", "salvage an unfinished MCAP file"),
+    "stats": ("runtime.stats", "live per-module FPS/latency table from the stats topics"),
+    "viz": ("runtime.viz", "BEV pictures from a recording"),
+    "service": ("runtime.services", "run one node process (world, slow_guidance, fast_planner, recorder)"),
+}
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit code 2."""
+
+
+def _build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, str | None]:
+    parser = argparse.ArgumentParser(prog="mimir", description="Mimir real-time driving runtime")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    groups: dict[str, argparse._SubParsersAction] = {}
+    chosen: str | None = None
+    words = [a for a in argv if not a.startswith("-")]
+    for name, (module, help_text) in COMMANDS.items():
+        parts = name.split()
+        if len(parts) == 1:
+            p = sub.add_parser(parts[0], help=help_text, description=help_text)
+        else:
+            if parts[0] not in groups:
+                g = sub.add_parser(parts[0], help=f"{parts[0]} commands")
+                groups[parts[0]] = g.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+            p = groups[parts[0]].add_parser(parts[1], help=help_text, description=help_text)
+        p.set_defaults(_command=name)
+        if words[: len(parts)] == parts:
+            chosen = name
+            importlib.import_module(module).add_arguments(p)
+    return parser, chosen
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, chosen = _build_parser(argv)
+    args = parser.parse_args(argv)
+    if chosen is None or not hasattr(args, "_command"):
+        parser.print_help()
+        return 2
+    module = importlib.import_module(COMMANDS[args._command][0])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("mimir: interrupted", file=sys.stderr)
+        return 130
+    except (CliError, ValueError, FileNotFoundError) as exc:
+        print(f"mimir {args._command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
