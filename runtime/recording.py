@@ -1,0 +1,632 @@
+"""MCAP recording, reading and crash recovery (DESIGN section 8), kept free of zenoh.
+
+The recorder node (runtime/recorder.py) feeds `McapRecorder`; everything here works on bytes and files so it
+is unit-tested, benchmarked and used offline (`mimir mcap recover`) without a running stack.
+
+Crash safety: the mcap Writer is given a stream that writes straight to the file descriptor (no Python-side
+buffer), so every finished chunk is in the kernel the moment the Writer emits it. A SIGKILL therefore loses
+at most the open chunk (bounded by `chunk_size` bytes and, optionally, `flush_interval_s` seconds);
+`recover` then rebuilds a valid, indexed file from everything up to the first broken record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
+from mcap.records import (
+    Attachment,
+    Channel,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+)
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+METADATA_NAME = "mimir"
+FILE_METADATA_NAME = "mimir.file"
+SCHEMA_ENCODING = "jsonschema"
+DEFAULT_FILE_NAME = "session.mcap"
+_U64_MAX = 2**64 - 1
+_U32_MAX = 2**32 - 1
+_SPLIT_RE = re.compile(r"_(\d{3,})\.mcap$")
+
+__all__ = [
+    "McapRecorder",
+    "iter_messages",
+    "summary",
+    "recover",
+    "resolve_files",
+    "bench_write",
+    "add_arguments",
+    "run",
+]
+
+
+class _DirectFile:
+    """A write-through file for the mcap Writer: each `write` is an `os.write`, so finished chunks are in the
+    kernel at once and survive a SIGKILL of this process (not a power cut unless `fsync_chunks`)."""
+
+    def __init__(self, path: Path) -> None:
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._pos = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+            self._pos += n
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        """Nothing is buffered here; kept because the mcap Writer calls it."""
+
+    def fsync(self) -> None:
+        os.fsync(self._fd)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def _stringify_metadata(metadata: dict[str, Any]) -> dict[str, str]:
+    """MCAP metadata is str -> str; non-string values (config dicts, numbers) are stored as JSON."""
+    if not isinstance(metadata, dict):
+        raise ValueError(f"metadata must be a dict of str -> str, got {type(metadata).__name__}")
+    out: dict[str, str] = {}
+    for key, value in metadata.items():
+        if not isinstance(key, str):
+            raise ValueError(f"metadata keys must be strings, got {key!r}")
+        out[key] = value if isinstance(value, str) else json.dumps(value, sort_keys=True, default=str)
+    return out
+
+
+def _check_u64(name: str, value: int) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= _U64_MAX:
+        raise ValueError(f"{name} must be an integer in [0, 2^64), got {value!r}")
+    return value
+
+
+class McapRecorder:
+    """Writes one recording session to MCAP: jsonschema schemas, msgpack (or json) channels, a "mimir"
+    metadata record, small zstd chunks flushed to the kernel as they finish, optional size/duration split.
+
+    With a split limit the files are `<stem>_000.mcap`, `<stem>_001.mcap`, ...; each one is self-contained
+    (header, every schema and channel known so far, the metadata). Channel ids are stable across the set.
+    Thread-safe: zenoh callbacks may call `write` from several threads.
+    """
+
+    def __init__(
+        self,
+        path_or_dir: str | os.PathLike[str],
+        metadata: dict[str, Any],
+        chunk_size: int = 128 * 1024,
+        split_bytes: int | None = None,
+        split_seconds: float | None = None,
+        flush_interval_s: float | None = None,
+        fsync_chunks: bool = False,
+        compression: str = "zstd",
+    ) -> None:
+        if not isinstance(chunk_size, int) or chunk_size <= 0:
+            raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+        if split_bytes is not None and (not isinstance(split_bytes, int) or split_bytes <= 0):
+            raise ValueError(f"split_bytes must be a positive integer or None, got {split_bytes!r}")
+        if split_seconds is not None and not split_seconds > 0:
+            raise ValueError(f"split_seconds must be > 0 or None, got {split_seconds!r}")
+        if flush_interval_s is not None and not flush_interval_s > 0:
+            raise ValueError(f"flush_interval_s must be > 0 or None, got {flush_interval_s!r}")
+        compressions = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        if compression not in compressions:
+            raise ValueError(f"compression must be one of {sorted(compressions)}, got {compression!r}")
+        target = Path(path_or_dir)
+        if target.is_dir() or str(path_or_dir).endswith(os.sep):
+            target.mkdir(parents=True, exist_ok=True)
+            target = target / DEFAULT_FILE_NAME
+        if target.suffix != ".mcap":
+            target = target.with_name(target.name + ".mcap")
+        if not target.parent.is_dir():
+            raise ValueError(f"directory {target.parent} does not exist")
+        self._base = target
+        self._metadata = _stringify_metadata(metadata)
+        self._chunk_size = chunk_size
+        self._split_bytes = split_bytes
+        self._split_ns = None if split_seconds is None else int(split_seconds * 1e9)
+        self._flush_interval_s = flush_interval_s
+        self._fsync = fsync_chunks
+        self._compression = compressions[compression]
+        self._lock = threading.Lock()
+        # topic -> (channel id, schema key, message encoding); schema key -> schema id. Kept in registration
+        # order so a split file re-registers them with the same ids.
+        self._channels: dict[str, tuple[int, tuple[str, bytes], str]] = {}
+        self._schemas: dict[tuple[str, bytes], int] = {}
+        self.files: list[Path] = []
+        self.messages_per_topic: Counter[str] = Counter()
+        self.payload_bytes = 0
+        self.chunks_flushed = 0
+        self.durable_messages = 0  # messages known to be in finished chunks, in the kernel
+        self._messages_in_file = 0
+        self._file_first_log_ns: int | None = None
+        self._last_chunk_mono = time.monotonic()
+        self._bytes_in_closed_files = 0
+        self._closed = False
+        self._stream: _DirectFile | None = None
+        self._writer: Writer | None = None
+        self._open_file()
+
+    # -- files -------------------------------------------------------------------------------------------
+    @property
+    def splitting(self) -> bool:
+        return self._split_bytes is not None or self._split_ns is not None
+
+    def _next_path(self) -> Path:
+        if not self.splitting:
+            return self._base
+        return self._base.with_name(f"{self._base.stem}_{len(self.files):03d}.mcap")
+
+    def _open_file(self) -> None:
+        path = self._next_path()
+        self._stream = _DirectFile(path)
+        self._writer = Writer(self._stream, chunk_size=self._chunk_size, compression=self._compression)
+        self._writer.start(profile="", library="mimir-runtime")
+        self._writer.add_metadata(METADATA_NAME, self._metadata)
+        self._writer.add_metadata(FILE_METADATA_NAME, {"index": str(len(self.files)), "name": path.name})
+        for name, data in self._schemas:
+            self._writer.register_schema(name=name, encoding=SCHEMA_ENCODING, data=data)
+        for topic, (_cid, key, encoding) in self._channels.items():
+            self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=self._schemas[key])
+        self.files.append(path)
+        self._messages_in_file = 0
+        self._file_first_log_ns = None
+
+    def _finish_file(self) -> None:
+        assert self._writer is not None and self._stream is not None
+        self._writer.finish()
+        if self._fsync:
+            self._stream.fsync()
+        self._bytes_in_closed_files += self._stream.tell()
+        self._stream.close()
+        self.durable_messages = sum(self.messages_per_topic.values())
+        self._writer = None
+        self._stream = None
+
+    def _maybe_split(self, log_time_ns: int) -> None:
+        if not self.splitting or self._messages_in_file == 0:
+            return
+        assert self._stream is not None
+        too_big = self._split_bytes is not None and self._stream.tell() >= self._split_bytes
+        too_long = (
+            self._split_ns is not None
+            and self._file_first_log_ns is not None
+            and log_time_ns - self._file_first_log_ns >= self._split_ns
+        )
+        if too_big or too_long:
+            self._finish_file()
+            self._open_file()
+
+    # -- channels and messages ---------------------------------------------------------------------------
+    def channel(
+        self, topic: str, schema_name: str, json_schema: dict[str, Any], message_encoding: str = "msgpack"
+    ) -> int:
+        """Register `topic` once (later calls with the same schema return the same id)."""
+        if not isinstance(topic, str) or not topic:
+            raise ValueError(f"topic must be a non-empty string, got {topic!r}")
+        if not isinstance(json_schema, dict):
+            raise ValueError(f"json_schema for {topic} must be a dict, got {type(json_schema).__name__}")
+        if message_encoding not in ("msgpack", "json"):
+            raise ValueError(f"message_encoding must be 'msgpack' or 'json', got {message_encoding!r}")
+        key = (schema_name, json.dumps(json_schema, sort_keys=True, separators=(",", ":")).encode())
+        with self._lock:
+            self._check_open()
+            known = self._channels.get(topic)
+            if known is not None:
+                if known[1][0] != schema_name or known[2] != message_encoding:
+                    raise ValueError(
+                        f"topic {topic} is already recorded as {known[1][0]}/{known[2]}, "
+                        f"not {schema_name}/{message_encoding}"
+                    )
+                return known[0]
+            assert self._writer is not None
+            if key not in self._schemas:
+                self._schemas[key] = self._writer.register_schema(
+                    name=schema_name, encoding=SCHEMA_ENCODING, data=key[1]
+                )
+            cid = self._writer.register_channel(
+                topic=topic, message_encoding=message_encoding, schema_id=self._schemas[key]
+            )
+            self._channels[topic] = (cid, key, message_encoding)
+            return cid
+
+    def write(
+        self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0
+    ) -> None:
+        """Append one message to `topic` (registered with `channel` first)."""
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            raise ValueError(f"payload for {topic} must be bytes, got {type(payload).__name__}")
+        _check_u64("log_time_ns", log_time_ns)
+        _check_u64("publish_time_ns", publish_time_ns)
+        if not isinstance(sequence, int) or not 0 <= sequence <= _U32_MAX:
+            raise ValueError(f"sequence must be an integer in [0, 2^32), got {sequence!r}")
+        with self._lock:
+            self._check_open()
+            known = self._channels.get(topic)
+            if known is None:
+                raise ValueError(f"no channel for topic {topic!r}; call channel() first")
+            self._maybe_split(log_time_ns)
+            assert self._writer is not None and self._stream is not None
+            before = self._stream.tell()
+            self._writer.add_message(
+                channel_id=known[0],
+                log_time=log_time_ns,
+                data=bytes(payload),
+                publish_time=publish_time_ns,
+                sequence=sequence,
+            )
+            self.messages_per_topic[topic] += 1
+            self.payload_bytes += len(payload)
+            self._messages_in_file += 1
+            if self._file_first_log_ns is None:
+                self._file_first_log_ns = log_time_ns
+            if self._stream.tell() != before:
+                self._chunk_done()
+            elif (
+                self._flush_interval_s is not None
+                and time.monotonic() - self._last_chunk_mono >= self._flush_interval_s
+            ):
+                self._writer.flush()
+                self._chunk_done()
+
+    def write_json(
+        self,
+        topic: str,
+        schema_name: str,
+        json_schema: dict[str, Any],
+        obj: Any,
+        log_time_ns: int | None = None,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Write a Foxglove visualisation message: json encoding, registered on first use."""
+        self.channel(topic, schema_name, json_schema, message_encoding="json")
+        try:
+            data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"message for {topic} is not JSON-serialisable: {exc}") from None
+        now = time.time_ns()
+        self.write(
+            topic,
+            data,
+            now if log_time_ns is None else log_time_ns,
+            (now if log_time_ns is None else log_time_ns) if publish_time_ns is None else publish_time_ns,
+        )
+
+    def flush(self) -> None:
+        """Close the open chunk now (bounds loss in time when messages are rare)."""
+        with self._lock:
+            self._check_open()
+            assert self._writer is not None
+            self._writer.flush()
+            self._chunk_done()
+
+    def _chunk_done(self) -> None:
+        self.chunks_flushed += 1
+        self.durable_messages = sum(self.messages_per_topic.values())
+        self._last_chunk_mono = time.monotonic()
+        if self._fsync and self._stream is not None:
+            self._stream.fsync()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"recorder for {self._base} is closed")
+
+    # -- lifecycle and counters --------------------------------------------------------------------------
+    def close(self) -> None:
+        """Finish the current file (summary, indexes, footer). Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._finish_file()
+            self._closed = True
+
+    def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def bytes_written(self) -> int:
+        """Bytes on disk across all files of the session (open file included, open chunk excluded)."""
+        open_bytes = self._stream.tell() if self._stream is not None else 0
+        return self._bytes_in_closed_files + open_bytes
+
+    def counters(self) -> dict[str, Any]:
+        """Counters for the recorder node's stats message."""
+        with self._lock:
+            return {
+                "messages": sum(self.messages_per_topic.values()),
+                "messages_per_topic": dict(self.messages_per_topic),
+                "durable_messages": self.durable_messages,
+                "payload_bytes": self.payload_bytes,
+                "bytes_written": self.bytes_written,
+                "chunks_flushed": self.chunks_flushed,
+                "files": [str(p) for p in self.files],
+            }
+
+
+# -- reading -----------------------------------------------------------------------------------------------
+def resolve_files(path: str | os.PathLike[str]) -> list[Path]:
+    """The files of a recording: a file itself, a split set (`x.mcap` -> `x_000.mcap`, ...) or a directory."""
+    p = Path(path)
+    if p.is_file():
+        return [p]
+    if p.is_dir():
+        files = sorted(p.glob("*.mcap"))
+        if not files:
+            raise FileNotFoundError(f"no .mcap files in {p}")
+        return _sort_split(files)
+    stem = p.name[: -len(".mcap")] if p.name.endswith(".mcap") else p.name
+    files = [f for f in p.parent.glob(f"{glob_escape(stem)}_*.mcap") if _SPLIT_RE.search(f.name)]
+    if not files:
+        raise FileNotFoundError(f"no recording at {p} (neither a file, a directory nor {stem}_000.mcap)")
+    return _sort_split(files)
+
+
+def glob_escape(text: str) -> str:
+    """Escape glob metacharacters in a file stem."""
+    return re.sub(r"([*?\[])", r"[\1]", text)
+
+
+def _sort_split(files: Iterable[Path]) -> list[Path]:
+    def key(f: Path) -> tuple[str, int, str]:
+        m = _SPLIT_RE.search(f.name)
+        return (f.name[: m.start()], int(m.group(1)), f.name) if m else (f.stem, -1, f.name)
+
+    return sorted(files, key=key)
+
+
+def _check_finished(path: Path) -> None:
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if head != MCAP_MAGIC:
+            raise ValueError(f"{path} is not an MCAP file (bad magic)")
+        f.seek(max(0, size - 8))
+        if size < 16 or f.read(8) != MCAP_MAGIC:
+            raise ValueError(
+                f"{path} is an unfinished MCAP file (no footer); salvage it with `mimir mcap recover IN OUT`"
+            )
+
+
+def iter_messages(
+    path: str | os.PathLike[str], topics: Iterable[str] | str | None = None, log_time_order: bool = False
+) -> Iterator[tuple[str, int, int, bytes]]:
+    """Yield (topic, log_time_ns, publish_time_ns, payload) from finished files, split sets in order.
+
+    Default order is write order (what the recorder received); `log_time_order` sorts within each file.
+    """
+    files = resolve_files(path)
+    for f in files:
+        _check_finished(f)
+    wanted = [topics] if isinstance(topics, str) else (None if topics is None else list(topics))
+    for f in files:
+        with open(f, "rb") as stream:
+            reader = make_reader(stream)
+            for _schema, channel, message in reader.iter_messages(topics=wanted, log_time_order=log_time_order):
+                yield channel.topic, message.log_time, message.publish_time, message.data
+
+
+def summary(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Topics (count, schema, encoding), message count, metadata, time range and files of a recording."""
+    files = resolve_files(path)
+    topics: dict[str, dict[str, Any]] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    start: int | None = None
+    end: int | None = None
+    chunks = 0
+    for f in files:
+        _check_finished(f)
+        with open(f, "rb") as stream:
+            reader = make_reader(stream)
+            summ = reader.get_summary()
+            if summ is None or summ.statistics is None:
+                raise ValueError(f"{f} has no summary statistics")
+            stats = summ.statistics
+            for cid, channel in summ.channels.items():
+                schema = summ.schemas.get(channel.schema_id)
+                entry = topics.setdefault(
+                    channel.topic,
+                    {
+                        "count": 0,
+                        "schema": schema.name if schema else "",
+                        "message_encoding": channel.message_encoding,
+                    },
+                )
+                entry["count"] += stats.channel_message_counts.get(cid, 0)
+            if stats.message_count:
+                start = stats.message_start_time if start is None else min(start, stats.message_start_time)
+                end = stats.message_end_time if end is None else max(end, stats.message_end_time)
+            chunks += stats.chunk_count
+            for record in reader.iter_metadata():
+                if record.name != FILE_METADATA_NAME:
+                    metadata.setdefault(record.name, dict(record.metadata))
+    return {
+        "files": [str(f) for f in files],
+        "message_count": sum(t["count"] for t in topics.values()),
+        "topics": topics,
+        "metadata": metadata,
+        "start_ns": start,
+        "end_ns": end,
+        "duration_s": 0.0 if start is None or end is None else (end - start) / 1e9,
+        "chunks": chunks,
+    }
+
+
+# -- recovery ----------------------------------------------------------------------------------------------
+def recover(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Salvage `in_path` (e.g. left by a killed recorder) into a valid, indexed `out_path`.
+
+    Reads records in file order (what `NonSeekingReader.iter_messages(log_time_order=False)` does, with
+    metadata and attachments kept too), stops at the first broken or truncated record, and rewrites
+    schemas, channels, metadata, attachments and messages. The report says how much came back and whether
+    the tail was lost.
+    """
+    src, dst = Path(in_path), Path(out_path)
+    if not src.is_file():
+        raise FileNotFoundError(f"no such file: {src}")
+    if dst.exists() and dst.resolve() == src.resolve():
+        raise ValueError("output must differ from input")
+    if not dst.parent.is_dir():
+        raise ValueError(f"directory {dst.parent} does not exist")
+    with open(src, "rb") as f:
+        if f.read(8) != MCAP_MAGIC:
+            raise ValueError(f"{src} is not an MCAP file (bad magic)")
+    part = dst.with_name(dst.name + ".part")
+    schema_map: dict[int, int] = {}
+    channel_map: dict[int, int] = {}
+    topic_of: dict[int, str] = {}
+    per_topic: Counter[str] = Counter()
+    counts = Counter()
+    error: str | None = None
+    saw_footer = False
+    valid_bytes = 0
+    with open(src, "rb") as stream, open(part, "wb") as out:
+        writer = Writer(out, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
+        started = False
+        in_summary = False
+        try:
+            for record in StreamReader(stream, validate_crcs=True).records:
+                valid_bytes = stream.tell()
+                if isinstance(record, Header):
+                    writer.start(profile=record.profile, library=record.library or "mimir-runtime")
+                    started = True
+                    continue
+                if not started:
+                    writer.start(profile="", library="mimir-runtime")
+                    started = True
+                if isinstance(record, Footer):
+                    saw_footer = True
+                    break
+                if isinstance(record, DataEnd):
+                    in_summary = True
+                if in_summary:
+                    continue  # summary repeats schemas/channels already copied
+                if isinstance(record, Schema) and record.id not in schema_map:
+                    schema_map[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                    counts["schemas"] += 1
+                elif isinstance(record, Channel) and record.id not in channel_map:
+                    if record.schema_id != 0 and record.schema_id not in schema_map:
+                        raise ValueError(f"channel {record.topic} refers to unknown schema {record.schema_id}")
+                    channel_map[record.id] = writer.register_channel(
+                        record.topic,
+                        record.message_encoding,
+                        schema_map.get(record.schema_id, 0),
+                        dict(record.metadata),
+                    )
+                    topic_of[record.id] = record.topic
+                    counts["channels"] += 1
+                elif isinstance(record, Message):
+                    if record.channel_id not in channel_map:
+                        raise ValueError(f"message on unknown channel {record.channel_id}")
+                    writer.add_message(
+                        channel_map[record.channel_id],
+                        record.log_time,
+                        record.data,
+                        record.publish_time,
+                        record.sequence,
+                    )
+                    per_topic[topic_of[record.channel_id]] += 1
+                elif isinstance(record, Metadata):
+                    writer.add_metadata(record.name, dict(record.metadata))
+                    counts["metadata"] += 1
+                elif isinstance(record, Attachment):
+                    writer.add_attachment(
+                        record.create_time, record.log_time, record.name, record.media_type, record.data
+                    )
+                    counts["attachments"] += 1
+        except Exception as exc:  # any broken record ends the salvage: EndOfFile, struct.error, CRC, zstd
+            error = f"{type(exc).__name__}: {exc}"
+        if not started:
+            writer.start(profile="", library="mimir-runtime")
+        writer.finish()
+    os.replace(part, dst)
+    total = sum(per_topic.values())
+    return {
+        "input": str(src),
+        "output": str(dst),
+        "messages": total,
+        "per_topic": dict(per_topic),
+        "schemas": counts["schemas"],
+        "channels": counts["channels"],
+        "metadata": counts["metadata"],
+        "attachments": counts["attachments"],
+        "truncated": not saw_footer,
+        "error": error,
+        "input_bytes": src.stat().st_size,
+        "valid_bytes": valid_bytes,
+    }
+
+
+# -- benchmark ---------------------------------------------------------------------------------------------
+def bench_write(
+    directory: str | os.PathLike[str], n_messages: int = 2000, payload_size: int = 64, chunk_size: int = 128 * 1024
+) -> dict[str, float]:
+    """Write cost per message (µs) and file size for `n_messages` random payloads of `payload_size` bytes."""
+    if n_messages <= 0 or payload_size < 0:
+        raise ValueError("n_messages must be > 0 and payload_size >= 0")
+    payloads = [os.urandom(payload_size) for _ in range(min(n_messages, 64))]
+    path = Path(directory) / f"bench_{payload_size}.mcap"
+    t0 = time.perf_counter()
+    with McapRecorder(path, {"bench": "write"}, chunk_size=chunk_size) as rec:
+        rec.channel("bench", "mimir.Bench/1", {"type": "object"})
+        for i in range(n_messages):
+            rec.write("bench", payloads[i % len(payloads)], i, i, i & _U32_MAX)
+    elapsed = time.perf_counter() - t0
+    size = path.stat().st_size
+    path.unlink()
+    return {
+        "messages": float(n_messages),
+        "payload_bytes": float(payload_size),
+        "us_per_message": elapsed / n_messages * 1e6,
+        "mb_per_s": n_messages * payload_size / elapsed / 1e6,
+        "file_bytes": float(size),
+    }
+
+
+# -- command line: `mimir mcap recover IN OUT` ---------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("input", help="unfinished or damaged .mcap file")
+    parser.add_argument("output", help="where to write the salvaged, indexed .mcap file")
+    parser.add_argument("--json", metavar="PATH", help="also write the recovery report as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    report = recover(args.input, args.output)
+    tail = "tail truncated" if report["truncated"] else "file was complete"
+    topics = ", ".join(f"{t}={n}" for t, n in sorted(report["per_topic"].items())) or "none"
+    print(
+        f"recovered {report['messages']} messages ({topics}) into {report['output']}; {tail}"
+        f"; {report['valid_bytes']}/{report['input_bytes']} bytes readable"
+    )
+    if report["error"]:
+        print(f"stopped at: {report['error']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
