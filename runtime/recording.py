@@ -255,9 +255,7 @@ class McapRecorder:
             self._channels[topic] = (cid, key, message_encoding)
             return cid
 
-    def write(
-        self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0
-    ) -> None:
+    def write(self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0) -> None:
         """Append one message to `topic` (registered with `channel` first)."""
         if not isinstance(payload, (bytes, bytearray, memoryview)):
             raise ValueError(f"payload for {topic} must be bytes, got {type(payload).__name__}")
