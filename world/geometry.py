@@ -1,0 +1,209 @@
+"""Road geometry from a highway-env road network, converted once into the NAVSIM frame (x, -y).
+
+highway-env knows lanes only as analytic curves; the sensors and the scorer need polylines and a drivable
+polygon. The drivable area is the union of lane strips *closed* morphologically (buffer out, buffer in) so
+that the notches at lane seams (roundabout entries, ramp joins) are filled and an expert that follows the
+lanes is never "off-road" there. Building is cached per road layout because highway lanes are 10 km long.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from highway_env.road.lane import AbstractLane, LineType
+from highway_env.road.road import LaneIndex, RoadNetwork
+
+from world.types import Lane, RoadGeometry
+
+SAMPLE_STEP_M = 1.0  # centreline spacing (contract: <= 1 m)
+SEAM_CLOSING_M = 2.0  # radius of the morphological closing that fills junction seams
+SUCCESSOR_TOL_M = 1.0  # a lane continues into another if its end is this close to the other's start
+_DEFAULT_SPEED_LIMIT = 30.0
+
+_GEOMETRY_CACHE: dict[str, RoadGeometry] = {}
+
+
+def lane_id_str(index: LaneIndex) -> str:
+    """highway-env lane index (from, to, i) -> "from:to:i"."""
+    return f"{index[0]}:{index[1]}:{index[2]}"
+
+
+def to_navsim(xy: np.ndarray) -> np.ndarray:
+    """highway-env (x, y-down) points -> NAVSIM (x, y-left)."""
+    out = np.array(xy, dtype=np.float64, copy=True)
+    out[..., 1] *= -1.0
+    return out
+
+
+def _stations(length: float, step: float = SAMPLE_STEP_M) -> np.ndarray:
+    n = max(2, int(np.ceil(length / step)) + 1)
+    return np.linspace(0.0, float(length), n)
+
+
+def sample_lane(lane: AbstractLane, lateral: float = 0.0, step: float = SAMPLE_STEP_M) -> np.ndarray:
+    """Points along a lane at a lateral offset (sim frame), at most `step` metres apart."""
+    return np.array([lane.position(float(s), lateral) for s in _stations(lane.length, step)], dtype=np.float64)
+
+
+def lane_successors(net: RoadNetwork) -> dict[LaneIndex, list[LaneIndex]]:
+    """For every lane, the lanes of the next roads whose start meets its end (within SUCCESSOR_TOL_M).
+
+    If none meets it (a lane that ends, e.g. a merge ramp's acceleration lane) the list is empty.
+    """
+    result: dict[LaneIndex, list[LaneIndex]] = {}
+    for _from, tos in net.graph.items():
+        for _to, lanes in tos.items():
+            for i, lane in enumerate(lanes):
+                end = lane.position(lane.length, 0.0)
+                succ: list[LaneIndex] = []
+                for nxt, nlanes in net.graph.get(_to, {}).items():
+                    for j, nlane in enumerate(nlanes):
+                        if np.linalg.norm(nlane.position(0.0, 0.0) - end) <= SUCCESSOR_TOL_M:
+                            succ.append((_to, nxt, j))
+                result[(_from, _to, i)] = succ
+    return result
+
+
+def _layout_key(net: RoadNetwork) -> str:
+    """A hash of every lane's analytic definition, so equal layouts share one cached geometry."""
+    h = hashlib.sha1()
+    for _from, tos in net.graph.items():
+        for _to, lanes in tos.items():
+            for i, lane in enumerate(lanes):
+                start = lane.position(0.0, 0.0)
+                mid = lane.position(lane.length / 2, 0.0)
+                h.update(f"{_from}|{_to}|{i}|{type(lane).__name__}|{lane.length:.4f}|".encode())
+                h.update(np.round(np.concatenate([start, mid]), 4).tobytes())
+    return h.hexdigest()
+
+
+def road_geometry(road_or_net: object, use_cache: bool = True) -> RoadGeometry:
+    """RoadGeometry (NAVSIM frame) of a highway-env Road or RoadNetwork; cached per layout."""
+    net = getattr(road_or_net, "network", road_or_net)
+    if not isinstance(net, RoadNetwork):
+        raise ValueError(f"road_geometry needs a highway-env Road or RoadNetwork, got {type(road_or_net).__name__}")
+    key = _layout_key(net)
+    if use_cache and key in _GEOMETRY_CACHE:
+        return _GEOMETRY_CACHE[key]
+    geom = _build_geometry(net)
+    if use_cache:
+        _GEOMETRY_CACHE[key] = geom
+    return geom
+
+
+def _build_geometry(net: RoadNetwork) -> RoadGeometry:
+    successors = lane_successors(net)
+    lanes: list[Lane] = []
+    strips = []
+    edge_candidates: list[tuple[np.ndarray, int]] = []
+    for _from, tos in net.graph.items():
+        for _to, hlanes in tos.items():
+            for i, lane in enumerate(hlanes):
+                index = (_from, _to, i)
+                width = float(lane.width_at(0.0))
+                centre = sample_lane(lane)
+                left = sample_lane(lane, -width / 2)  # sim lateral -w/2 (line_types[0] side)
+                right = sample_lane(lane, +width / 2)
+                ring = np.vstack([left, right[::-1]])
+                strips.append(shapely.Polygon(to_navsim(ring)).buffer(0))
+                for edge, line_type in ((left, lane.line_types[0]), (right, lane.line_types[1])):
+                    if line_type != LineType.NONE:
+                        edge_candidates.append((to_navsim(edge), int(line_type)))
+                speed = lane.speed_limit if lane.speed_limit is not None else _DEFAULT_SPEED_LIMIT
+                lanes.append(
+                    Lane(
+                        lane_id=lane_id_str(index),
+                        centerline=to_navsim(centre),
+                        width_m=width,
+                        successors=[lane_id_str(s) for s in successors[index]],
+                        speed_limit_mps=float(speed),
+                    )
+                )
+    union = shapely.union_all(strips)
+    drivable = union.buffer(SEAM_CLOSING_M, join_style="mitre").buffer(-SEAM_CLOSING_M, join_style="mitre")
+    drivable = shapely.union(drivable, union)  # closing never removes lane area; keep exact strips
+    drivable = shapely.make_valid(drivable)
+    boundaries = _road_edges(drivable) + _separators(edge_candidates, drivable)
+    return RoadGeometry(lanes=lanes, drivable=drivable, boundaries=boundaries)
+
+
+def _road_edges(drivable: shapely.Geometry) -> list[np.ndarray]:
+    """Exterior and hole rings of the drivable area: the true road edges."""
+    polys = getattr(drivable, "geoms", [drivable])
+    edges: list[np.ndarray] = []
+    for poly in polys:
+        if not isinstance(poly, shapely.Polygon) or poly.is_empty:
+            continue
+        for ring in [poly.exterior, *poly.interiors]:
+            edges.append(np.asarray(ring.coords, dtype=np.float64))
+    return edges
+
+
+def _separators(candidates: list[tuple[np.ndarray, int]], drivable: shapely.Geometry) -> list[np.ndarray]:
+    """Painted lane lines that lie inside the road (not on its edge), each once."""
+    outline = drivable.boundary
+    shapely.prepare(outline)
+    seen: set[tuple[float, float, float, float]] = set()
+    out: list[np.ndarray] = []
+    for line, _kind in candidates:
+        probes = line[[len(line) // 4, len(line) // 2, (3 * len(line)) // 4]]
+        dist = shapely.distance(outline, shapely.points(probes))
+        if np.sum(dist > 0.3) < 2:
+            continue  # lies on the road edge, already drawn
+        a, b = np.round(line[0], 1), np.round(line[-1], 1)
+        key = tuple(np.concatenate([a, b]).tolist()) if tuple(a) <= tuple(b) else tuple(np.concatenate([b, a]).tolist())
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append(line)
+    return out
+
+
+@dataclass
+class RoutePath:
+    """The ego's route as a dense polyline in the *sim* frame, with arc length, heading and curvature.
+
+    Used by the expert (speed for curves, progress) and, converted, as EpisodeLog.route_centerline.
+    """
+
+    lanes: list[LaneIndex]
+    xy: np.ndarray  # (M, 2) sim frame
+    s: np.ndarray  # (M,) arc length from the route start
+    heading: np.ndarray  # (M,) sim frame, unwrapped
+    curvature: np.ndarray  # (M,) 1/m, smoothed, sim sign
+
+    def project(self, xy: np.ndarray, hint: int = 0, window: int = 400) -> int:
+        """Index of the nearest route point, searched forward from `hint` (routes may loop or fold)."""
+        lo = max(0, hint - 20)
+        hi = min(len(self.xy), hint + window)
+        d = np.sum((self.xy[lo:hi] - np.asarray(xy)[None, :2]) ** 2, axis=1)
+        return lo + int(np.argmin(d))
+
+
+def route_path(net: RoadNetwork, lanes: list[LaneIndex]) -> RoutePath:
+    """Concatenate the route lanes' centrelines into one RoutePath (duplicate seam points removed)."""
+    if not lanes:
+        raise ValueError("route_path needs at least one lane")
+    pts: list[np.ndarray] = []
+    heads: list[np.ndarray] = []
+    for index in lanes:
+        lane = net.get_lane(index)
+        st = _stations(lane.length)
+        p = np.array([lane.position(float(s), 0.0) for s in st])
+        h = np.array([lane.heading_at(float(s)) for s in st])
+        if pts:
+            p, h = p[1:], h[1:]
+        pts.append(p)
+        heads.append(h)
+    xy = np.vstack(pts)
+    heading = np.unwrap(np.concatenate(heads))
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    ds = np.maximum(np.gradient(s), 1e-3)
+    kappa = np.gradient(heading) / ds
+    kernel = np.ones(7) / 7.0
+    kappa = np.convolve(np.pad(kappa, 3, mode="edge"), kernel, mode="valid")
+    return RoutePath(lanes=list(lanes), xy=xy, s=s, heading=heading, curvature=kappa)
