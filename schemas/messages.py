@@ -66,6 +66,14 @@ class SensorFrame(Message):
     scenario: str = Field(default="", max_length=128)
     episode: int = Field(default=0, ge=0)
 
+    def to_sample(self) -> dict[str, np.ndarray]:
+        """The network input of this frame (the keys of world.types.sample_fields that exist at run time)."""
+        status = np.zeros(8, dtype=np.float32)
+        status[self.command] = 1.0
+        status[4:6] = self.ego_velocity
+        status[6:8] = self.ego_acceleration
+        return {"camera": self.camera, "lidar_bev": self.lidar_bev, "ego_status": status}
+
 
 class Guidance(Message):
     SCHEMA: ClassVar[str] = "mimir.Guidance/1"

@@ -1,0 +1,225 @@
+"""The node base: one zenoh session per process, typed publishers/subscribers, liveliness, stats, shutdown.
+
+Model work never runs inside zenoh callbacks: each subscription is a zenoh RingChannel (latest-only by default)
+drained by a worker thread that decodes, validates, counts rejects by reason and then calls the handler.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from runtime.stats import NodeStats
+from runtime.transport import LocalNetwork, open_session
+from schemas.arrays import MessageError
+from schemas.codec import decode, encode
+from schemas.messages import Message
+from schemas.service_table import (
+    DEFAULT_NAMESPACE,
+    SERVICE_TABLE,
+    alive_key,
+    key,
+    stats_key,
+    validate_namespace,
+)
+
+M = TypeVar("M", bound=Message)
+log = logging.getLogger("mimir.node")
+
+
+class TypedPublisher(Generic[M]):
+    """Publishes one message type on one key; encode time goes to the `codec` module stats."""
+
+    def __init__(self, node: Node, key_expr: str, message: type[M]) -> None:
+        self._node = node
+        self._message = message
+        self.key_expr = key_expr
+        self._pub = node.session.declare_publisher(
+            key_expr, congestion_control=zenoh.CongestionControl.DROP, express=True
+        )
+
+    def put(self, msg: M) -> None:
+        if not isinstance(msg, self._message):
+            raise TypeError(f"{self.key_expr} carries {self._message.__name__}, not {type(msg).__name__}")
+        if not msg.source:
+            msg.source = self._node.name
+        t0 = time.perf_counter()
+        payload = encode(msg)
+        self._node.stats.record("codec", (time.perf_counter() - t0) * 1e3)
+        self._pub.put(payload)
+
+
+class Node:
+    """A process's presence on the bus. Use as a context manager or call close()."""
+
+    def __init__(
+        self,
+        name: str,
+        namespace: str = DEFAULT_NAMESPACE,
+        network: LocalNetwork | None = None,
+        *,
+        listen: bool = True,
+        stats_period_s: float = 1.0,
+    ) -> None:
+        self.name = name
+        self.namespace = validate_namespace(namespace)
+        self.network = network or LocalNetwork.from_env()
+        self.session = open_session(self.network, name if listen else None)
+        self.stats = NodeStats(name)
+        self.shutdown = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._closed = False
+        self._last_log: dict[str, float] = {}
+        self._token = self.session.liveliness().declare_token(alive_key(self.namespace, name)) if listen else None
+        self._stats_pub = None
+        if listen and stats_period_s > 0:
+            self._stats_pub = TypedPublisher(self, stats_key(self.namespace, name), type(self.stats.snapshot()))
+            self._spawn(self._stats_loop, stats_period_s, name="stats")
+
+    # --- publish / subscribe -------------------------------------------------------------------------------
+    def publisher(self, topic: str) -> TypedPublisher[Any]:
+        return TypedPublisher(self, key(self.namespace, topic), SERVICE_TABLE[topic].message)
+
+    def subscribe(
+        self,
+        topic: str,
+        handler: Callable[[Any], None],
+        *,
+        depth: int = 1,
+        key_expr: str | None = None,
+        message: type[Message] | None = None,
+    ) -> None:
+        """Deliver decoded messages of `topic` to `handler` on a worker thread; keep only the newest `depth`."""
+        ke = key_expr or key(self.namespace, topic)
+        msg_type = message or SERVICE_TABLE[topic].message
+        sub = self.session.declare_subscriber(ke, zenoh.handlers.RingChannel(depth))
+        self._spawn(self._drain, sub, msg_type, handler, name=f"sub:{topic}")
+
+    def subscribe_raw(self, key_expr: str, handler: Callable[[zenoh.Sample], None], *, depth: int = 256) -> None:
+        """Raw samples (the recorder): no decoding, the handler gets the zenoh Sample."""
+        sub = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(depth))
+
+        def loop() -> None:
+            while not self.shutdown.is_set():
+                try:
+                    sample = sub.recv()
+                except zenoh.ZError:
+                    return
+                self._call(handler, sample)
+
+        self._spawn(loop, name=f"raw:{key_expr}")
+
+    def watch_peers(self, handler: Callable[[str, bool], None]) -> None:
+        """handler(node_name, alive) on every liveliness PUT/DELETE under mimir/<ns>/alive/*."""
+        prefix = alive_key(self.namespace, "")
+
+        def on_token(sample: zenoh.Sample) -> None:
+            node = str(sample.key_expr)[len(prefix) :]
+            self._call(handler, node, sample.kind == zenoh.SampleKind.PUT)
+
+        ring = zenoh.handlers.RingChannel(64)
+        sub = self.session.liveliness().declare_subscriber(prefix + "*", ring, history=True)
+
+        def loop() -> None:
+            while not self.shutdown.is_set():
+                try:
+                    sample = sub.recv()
+                except zenoh.ZError:
+                    return
+                on_token(sample)
+
+        self._spawn(loop, name="liveliness")
+
+    def alive_peers(self, timeout_s: float = 1.0) -> set[str]:
+        prefix = alive_key(self.namespace, "")
+        replies = self.session.liveliness().get(prefix + "*", timeout=timeout_s)
+        return {str(r.ok.key_expr)[len(prefix) :] for r in replies if r.ok is not None}
+
+    # --- lifecycle ---------------------------------------------------------------------------------------------
+    def install_signal_handlers(self) -> None:
+        """SIGTERM/SIGINT set `shutdown`; the main loop returns and close() runs (no hang in zenoh finalizers)."""
+
+        def on_signal(signum: int, frame: Any) -> None:
+            self.shutdown.set()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        return self.shutdown.wait(timeout_s)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.shutdown.set()
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+            self.session.close()
+        except zenoh.ZError as exc:  # already closed by the runtime at exit
+            log.debug("close: %s", exc)
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout=2.0)
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- internals ---------------------------------------------------------------------------------------------
+    def _spawn(self, target: Callable[..., None], *args: Any, name: str) -> None:
+        t = threading.Thread(target=target, args=args, name=f"{self.name}:{name}", daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _drain(self, sub: Any, msg_type: type[Message], handler: Callable[[Any], None]) -> None:
+        while not self.shutdown.is_set():
+            try:
+                sample = sub.recv()
+            except zenoh.ZError:
+                return
+            t0 = time.perf_counter()
+            try:
+                msg = decode(sample.payload.to_bytes(), msg_type)
+            except MessageError as exc:
+                self.reject(exc.reason, str(sample.key_expr), exc.detail)
+                continue
+            now_ns = time.monotonic_ns()
+            self.stats.record("codec", (time.perf_counter() - t0) * 1e3)
+            if msg.mono_ns <= now_ns:
+                self.stats.record("transport", (now_ns - msg.mono_ns) / 1e6)
+            self._call(handler, msg)
+
+    def reject(self, reason: str, where: str, detail: str = "") -> None:
+        """Count a dropped message by reason; log it at most once per reason per second."""
+        self.stats.reject(reason)
+        now = time.monotonic()
+        if now - self._last_log.get(reason, 0.0) >= 1.0:
+            self._last_log[reason] = now
+            log.warning("%s: dropped message on %s: %s %s", self.name, where, reason, detail)
+
+    def _call(self, handler: Callable[..., None], *args: Any) -> None:
+        try:
+            handler(*args)
+        except Exception:  # a handler bug must not kill the worker thread silently
+            self.stats.reject("handler_error")
+            log.exception("%s: handler failed", self.name)
+
+    def _stats_loop(self, period_s: float) -> None:
+        while not self.shutdown.wait(period_s):
+            try:
+                assert self._stats_pub is not None
+                self._stats_pub.put(self.stats.snapshot())
+            except zenoh.ZError:
+                return
+            except Exception:
+                log.exception("%s: stats publish failed", self.name)

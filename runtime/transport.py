@@ -1,0 +1,87 @@
+"""Local-only zenoh sessions (DESIGN section 9): never zenoh's defaults, which scout on multicast and listen on
+every interface.
+
+Topology: a loopback peer mesh. Each stack node listens on its own port `base_port + NODE_INDEX[node]` on
+127.0.0.1 (or on a unix socket in a directory) and connects to every other node's endpoint; zenoh retries
+connects to endpoints not up yet, so start order does not matter and a restarted node rejoins by itself.
+Tools (`mimir stats`, tests, benchmarks) connect without listening.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+
+import zenoh
+
+NODE_INDEX = {"world": 0, "slow_guidance": 1, "fast_planner": 2, "recorder": 3}
+DEFAULT_BASE_PORT = 7447
+BASE_PORT_ENV = "MIMIR_ZENOH_BASE_PORT"
+UNIX_DIR_ENV = "MIMIR_ZENOH_UNIX_DIR"
+
+
+@dataclass(frozen=True)
+class LocalNetwork:
+    """Where the stack's nodes listen: loopback TCP ports from `base_port`, or unix sockets in `unix_dir`."""
+
+    base_port: int = DEFAULT_BASE_PORT
+    unix_dir: str | None = None
+    shared_memory: bool = True
+    lease_ms: int = 2000  # a hung (SIGSTOPped) peer's liveliness token expires after about this long
+
+    @classmethod
+    def from_env(cls) -> LocalNetwork:
+        port = os.environ.get(BASE_PORT_ENV)
+        if port is not None and not (port.isdigit() and 1024 <= int(port) <= 65000):
+            raise ValueError(f"{BASE_PORT_ENV}={port!r} must be a port number in 1024..65000")
+        return cls(base_port=int(port) if port else DEFAULT_BASE_PORT, unix_dir=os.environ.get(UNIX_DIR_ENV))
+
+    def endpoint(self, node: str) -> str:
+        if node not in NODE_INDEX:
+            raise ValueError(f"unknown node {node!r}; nodes are {sorted(NODE_INDEX)}")
+        if self.unix_dir:
+            return f"unixsock-stream/{os.path.join(os.path.abspath(self.unix_dir), node + '.sock')}"
+        return f"tcp/127.0.0.1:{self.base_port + NODE_INDEX[node]}"
+
+    def config(self, node: str | None) -> zenoh.Config:
+        """Config for `node` (listens on its endpoint) or for a tool (node None: connect only)."""
+        listen = [self.endpoint(node)] if node is not None else []
+        connect = [self.endpoint(n) for n in NODE_INDEX if n != node]
+        return local_config(listen, connect, shared_memory=self.shared_memory, lease_ms=self.lease_ms)
+
+
+def local_config(
+    listen: list[str], connect: list[str], *, shared_memory: bool = True, lease_ms: int = 2000
+) -> zenoh.Config:
+    """A peer config with scouting off and explicit loopback/unix endpoints; refuses any other address."""
+    for ep in [*listen, *connect]:
+        check_local_endpoint(ep)
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps("peer"))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(False))
+    cfg.insert_json5("scouting/gossip/enabled", json.dumps(False))
+    cfg.insert_json5("listen/endpoints", json.dumps(listen))  # [] explicitly: the default is tcp/[::]:0
+    cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    cfg.insert_json5("adminspace/enabled", json.dumps(False))
+    cfg.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
+    cfg.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+    return cfg
+
+
+def check_local_endpoint(endpoint: str) -> None:
+    if endpoint.startswith("unixsock-stream/"):
+        return
+    if endpoint.startswith("tcp/127.") or endpoint.startswith("tcp/localhost:"):
+        return
+    raise ValueError(f"endpoint {endpoint!r} is not loopback or a unix socket (DESIGN section 9)")
+
+
+def open_session(network: LocalNetwork, node: str | None) -> zenoh.Session:
+    if network.unix_dir:
+        os.makedirs(network.unix_dir, exist_ok=True)
+        if node is not None:  # a socket file left by a killed predecessor blocks the listen
+            path = network.endpoint(node).split("/", 1)[1]
+            if os.path.exists(path):
+                os.unlink(path)
+    return zenoh.open(network.config(node))

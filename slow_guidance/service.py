@@ -1,0 +1,132 @@
+"""The slow guidance process: sensor frames in, `Guidance` (goal mu, Laplace scale b, DAC scores) out.
+
+lockstep: computes every frame with n % k == 0. realtime: the subscription keeps only the newest frame (ring of
+1), so whenever the model is free it takes the latest frame that is due (k > 0) or simply the latest (k = 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from typing import Any, Protocol
+
+import numpy as np
+
+from runtime.node import Node
+from runtime.service_base import (
+    add_common_arguments,
+    load_factory,
+    network_from_args,
+    serve,
+    set_torch_threads,
+    setup_process,
+)
+from schemas.messages import Guidance, SensorFrame
+
+log = logging.getLogger("mimir.slow_guidance")
+STUCK_AFTER_S = 10.0  # one inference longer than this stops the watchdog pings
+
+
+class GuidanceModel(Protocol):
+    vocab_id: str
+
+    def infer(self, sample: dict[str, np.ndarray]) -> dict[str, Any]:
+        """-> raw_goal (2,), mu (2,), b (2,), dac_scores (K,), optional mu_next/b_next, timings {module: ms}."""
+        ...
+
+
+class GuidanceService:
+    def __init__(self, node: Node, model: GuidanceModel, every_k: int = 2) -> None:
+        if every_k < 0:
+            raise ValueError(f"every_k must be >= 0, got {every_k}")
+        self.node = node
+        self.model = model
+        self.every_k = every_k
+        self._pub = node.publisher("guidance")
+        self._busy_since: float | None = None
+        self._lock = threading.Lock()
+        self._last_frame = -1
+        self._last_episode: int | None = None
+        node.subscribe("sensors/frame", self.on_frame, depth=1)
+
+    def healthy(self) -> bool:
+        busy = self._busy_since
+        return busy is None or time.monotonic() - busy < STUCK_AFTER_S
+
+    def due(self, frame_id: int) -> bool:
+        return self.every_k == 0 or frame_id % self.every_k == 0
+
+    def on_frame(self, frame: SensorFrame) -> None:
+        stats = self.node.stats
+        stats.frames_in += 1
+        new_episode = self._last_episode is not None and frame.episode != self._last_episode
+        if not new_episode and frame.frame_id <= self._last_frame:
+            self.node.reject("stale_frame", "sensors/frame", f"frame {frame.frame_id} after {self._last_frame}")
+            return
+        if not new_episode and self._last_frame >= 0 and frame.frame_id > self._last_frame + 1:
+            stats.frames_dropped += frame.frame_id - self._last_frame - 1
+        self._last_frame = frame.frame_id
+        self._last_episode = frame.episode
+        if not self.due(frame.frame_id):
+            stats.count("frames_not_due")
+            return
+        with self._lock:
+            self._busy_since = time.monotonic()
+            try:
+                self._compute(frame)
+            finally:
+                self._busy_since = None
+
+    def _compute(self, frame: SensorFrame) -> None:
+        t0 = time.perf_counter()
+        out = self.model.infer(frame.to_sample())
+        latency_ms = (time.perf_counter() - t0) * 1e3
+        self.node.stats.record_many(out.get("timings", {}))
+        self.node.stats.record("total", latency_ms)
+
+        def vec(name: str) -> np.ndarray | None:
+            v = out.get(name)
+            return None if v is None else np.asarray(v, dtype=np.float32).reshape(2)
+
+        msg = Guidance(
+            stamp_ns=frame.stamp_ns,
+            frame_id=frame.frame_id,
+            valid=frame.valid,
+            ego_pose=np.asarray(frame.ego_pose, dtype=np.float64),
+            mu=vec("mu"),
+            b=vec("b"),
+            raw_goal=vec("raw_goal"),
+            vocab_id=self.model.vocab_id,
+            dac_scores=np.asarray(out["dac_scores"], dtype=np.float16),
+            mu_next=vec("mu_next"),
+            b_next=vec("b_next"),
+            latency_ms=latency_ms,
+        )
+        self._pub.put(msg)
+        self.node.stats.frame_processed()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_arguments(parser)
+    parser.add_argument("--checkpoint", default=None, help="guidance checkpoint (default: the shipped one)")
+    parser.add_argument("--model-factory", default=None, help="module:function returning a GuidanceModel")
+
+
+def build_model(args: argparse.Namespace) -> GuidanceModel:
+    if args.model_factory:
+        return load_factory(args.model_factory)()
+    from slow_guidance.model import load_guidance_model
+
+    return load_guidance_model(args.checkpoint)
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_process(args, "slow_guidance")
+    set_torch_threads(args.threads)
+    model = build_model(args)
+    node = Node("slow_guidance", args.namespace, network_from_args(args))
+    service = GuidanceService(node, model, every_k=args.every_k)
+    serve(node, f"guidance every {args.every_k or 'free-running'} frame(s), vocab {model.vocab_id}", service.healthy)
+    return 0

@@ -1,0 +1,96 @@
+"""A synthetic sensor-frame publisher playing the world's role in runtime tests (run as a process).
+
+The ego drives along +x at a constant speed. lockstep: publish frame n, wait (bounded) for plan n. realtime:
+publish on a wall-clock rate and never wait. Writes every received plan to --out as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+
+import numpy as np
+
+from runtime.node import Node
+from runtime.transport import LocalNetwork
+from schemas.messages import Plan, SensorFrame
+
+SPEED_MPS = 10.0
+
+
+def make_frame(n: int, dt_s: float, episode: int = 0) -> SensorFrame:
+    t = n * dt_s
+    return SensorFrame(
+        stamp_ns=int(round(t * 1e9)),
+        frame_id=n,
+        source="world",
+        ego_pose=np.array([SPEED_MPS * t, 0.0, 0.0]),
+        ego_velocity=np.array([SPEED_MPS, 0.0], dtype=np.float32),
+        ego_acceleration=np.zeros(2, dtype=np.float32),
+        command=1,
+        camera=np.zeros((8, 32, 3), dtype=np.uint8),
+        lidar_bev=np.zeros((1, 8, 8), dtype=np.uint8),
+        scenario="corridor",
+        episode=episode,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--frames", type=int, default=20)
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--rate", type=float, default=10.0, help="realtime frames per second")
+    p.add_argument("--base-port", type=int, required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--wait-peers", type=float, default=30.0)
+    args = p.parse_args(argv)
+
+    node = Node("world", network=LocalNetwork(base_port=args.base_port), stats_period_s=0)
+    plans: dict[int, dict[str, object]] = {}
+    got = threading.Condition()
+
+    def on_plan(msg: Plan) -> None:
+        with got:
+            plans[msg.frame_id] = {
+                "frame": msg.frame_id,
+                "mode": msg.guidance_mode,
+                "guidance_frame": msg.guidance_frame,
+                "age_frames": msg.guidance_age_frames,
+                "mu": [float(v) for v in msg.mu],
+                "e2e_ms": msg.e2e_latency_ms,
+            }
+            got.notify_all()
+
+    node.subscribe("plan", on_plan, depth=256)
+    deadline = time.monotonic() + args.wait_peers
+    while {"slow_guidance", "fast_planner"} - node.alive_peers(0.5):
+        if time.monotonic() > deadline:
+            print("frame_source: peers did not come up", file=sys.stderr)
+            node.close()
+            return 3
+        time.sleep(0.2)
+    time.sleep(0.5)  # let subscriptions propagate both ways
+    pub = node.publisher("sensors/frame")
+    period = 1.0 / args.rate
+    t_start = time.monotonic()
+    for n in range(args.frames):
+        if args.mode == "lockstep":
+            pub.put(make_frame(n, 0.5))
+            with got:
+                got.wait_for(lambda n=n: n in plans, timeout=10.0)
+        else:
+            pub.put(make_frame(n, period))
+            time.sleep(max(0.0, t_start + (n + 1) * period - time.monotonic()))
+    with got:
+        got.wait_for(lambda: args.frames - 1 in plans, timeout=5.0)
+    with open(args.out, "w") as f:
+        json.dump([plans[k] for k in sorted(plans)], f)
+    node.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

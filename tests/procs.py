@@ -1,0 +1,128 @@
+"""Process helpers for tests that start real OS processes: start in own session, stop by PID, inspect sockets."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_base_port(span: int = 4) -> int:
+    """A base port whose `span` consecutive loopback ports are free right now."""
+    for _ in range(200):
+        base = random.randint(20000, 60000)
+        ok = True
+        for p in range(base, base + span):
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                try:
+                    s.bind(("127.0.0.1", p))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise RuntimeError("no free port range")
+
+
+def start(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **(env or {})}
+    log = open(log_path, "w")  # noqa: SIM115 - closed when the process is reaped
+    return subprocess.Popen(
+        [sys.executable, *args], cwd=REPO, env=full_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+
+
+def mimir(*args: str) -> list[str]:
+    return ["-m", "runtime.cli", *args]
+
+
+def stop(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> None:
+    """SIGTERM every process group, then SIGKILL what is left; reap all."""
+    for p in procs:
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=5.0)
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is not alive
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _socket_inodes(pid: int) -> set[str]:
+    inodes = set()
+    fd_dir = f"/proc/{pid}/fd"
+    try:
+        for fd in os.listdir(fd_dir):
+            try:
+                target = os.readlink(os.path.join(fd_dir, fd))
+            except OSError:
+                continue
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    except OSError:
+        pass
+    return inodes
+
+
+def _hex_addr(addr: str) -> str:
+    ip_hex, port_hex = addr.split(":")
+    port = int(port_hex, 16)
+    if len(ip_hex) == 8:
+        ip = socket.inet_ntop(socket.AF_INET, bytes.fromhex(ip_hex)[::-1])
+    else:
+        raw = bytes.fromhex(ip_hex)
+        ip = socket.inet_ntop(socket.AF_INET6, b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4)))
+    return f"{ip}:{port}"
+
+
+def inet_sockets(pid: int) -> list[tuple[str, str, str, str]]:
+    """(proto, local, remote, state) of every TCP/UDP socket the process holds, from /proc/net."""
+    inodes = _socket_inodes(pid)
+    found = []
+    for proto in ("tcp", "tcp6", "udp", "udp6"):
+        try:
+            lines = Path(f"/proc/{pid}/net/{proto}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            parts = line.split()
+            if len(parts) > 9 and parts[9] in inodes:
+                found.append((proto, _hex_addr(parts[1]), _hex_addr(parts[2]), parts[3]))
+    return found
+
+
+def non_loopback(sockets: list[tuple[str, str, str, str]]) -> list[tuple[str, str, str, str]]:
+    """Sockets bound to or talking to anything but loopback, and any UDP socket at all (multicast scouting)."""
+    bad = []
+    for proto, local, remote, state in sockets:
+        lip = local.rsplit(":", 1)[0]
+        rip = remote.rsplit(":", 1)[0]
+        loop = lip.startswith("127.") or lip == "::1" or lip.startswith("::ffff:127.")
+        rloop = rip.startswith("127.") or rip in ("::1", "0.0.0.0", "::") or rip.startswith("::ffff:127.")
+        if proto.startswith("udp") or not loop or not rloop:
+            bad.append((proto, local, remote, state))
+    return bad
