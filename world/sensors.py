@@ -125,9 +125,7 @@ def _check_agents(agents: np.ndarray) -> np.ndarray:
 def _ego_from_world_matrix(pose: np.ndarray) -> np.ndarray:
     """3x3 affine: world (x, y, 1) -> ego (x, y, 1)."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
-    return np.array(
-        [[c, s, -(c * pose[0] + s * pose[1])], [-s, c, s * pose[0] - c * pose[1]], [0.0, 0.0, 1.0]]
-    )
+    return np.array([[c, s, -(c * pose[0] + s * pose[1])], [-s, c, s * pose[0] - c * pose[1]], [0.0, 0.0, 1.0]])
 
 
 def to_ego_frame(xy_world: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
@@ -236,9 +234,7 @@ def _geometry_rings(geom: shapely.Geometry, min_hole_area_m2: float = 1.0) -> li
         if poly.is_empty or poly.geom_type != "Polygon":
             continue
         rings.append(np.asarray(poly.exterior.coords))
-        rings.extend(
-            np.asarray(r.coords) for r in poly.interiors if shapely.Polygon(r).area >= min_hole_area_m2
-        )
+        rings.extend(np.asarray(r.coords) for r in poly.interiors if shapely.Polygon(r).area >= min_hole_area_m2)
     return rings
 
 
@@ -356,8 +352,12 @@ class SensorRenderer:
         m = shift @ self.world.raster_from_world() @ world_from_ego @ np.linalg.inv(self._bev_m)
         src = self.world.ground[r0:r1, c0:c1]
         warped = cv2.warpAffine(
-            src, m[:2], (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+            src,
+            m[:2],
+            (w, h),
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
         )
         return _GROUND_TO_BEV[warped]
 
@@ -411,8 +411,12 @@ class SensorRenderer:
             shift = np.array([[1.0, 0, -c0], [0, 1.0, -r0], [0, 0, 1.0]])
             m = shift @ self.world.raster_from_world() @ world_from_ego @ cam.ground_from_image
             ground = cv2.warpPerspective(
-                self.world.ground[r0:r1, c0:c1], m, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                borderMode=cv2.BORDER_CONSTANT, borderValue=GROUND_OFFROAD,
+                self.world.ground[r0:r1, c0:c1],
+                m,
+                (w, h),
+                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=GROUND_OFFROAD,
             )
             img = _GROUND_RGB[ground]
         img[: cam.far_row] = HAZE_RGB
@@ -580,9 +584,7 @@ def benchmark_sensors(
     return out
 
 
-def synthetic_lane_geometry(
-    centerline: np.ndarray, n_lanes: int = 3, lane_width_m: float = 4.0
-) -> RoadGeometry:
+def synthetic_lane_geometry(centerline: np.ndarray, n_lanes: int = 3, lane_width_m: float = 4.0) -> RoadGeometry:
     """A road of `n_lanes` parallel lanes to the right of a reference centreline (for tests and benchmarks).
 
     The first lane follows `centerline`; lane i is offset i * lane_width_m to the right of it.
@@ -626,8 +628,15 @@ def _bench_main() -> None:
     for i in range(20):
         ax = poses[:, 0] + rng.uniform(-40, 100)
         agents[:, i] = np.stack(
-            [ax, 200 * np.sin(ax / 400.0) - 4.0 * rng.integers(0, 3), poses[:, 2], np.full(t, 25.0),
-             np.full(t, 5.0), np.full(t, 2.0)], axis=1,
+            [
+                ax,
+                200 * np.sin(ax / 400.0) - 4.0 * rng.integers(0, 3),
+                poses[:, 2],
+                np.full(t, 25.0),
+                np.full(t, 5.0),
+                np.full(t, 2.0),
+            ],
+            axis=1,
         )
     for name in ("tiny", "paper"):
         res = benchmark_sensors(geometry, poses, agents, get_preset(name).sensors)
