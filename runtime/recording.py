@@ -127,6 +127,7 @@ class McapRecorder:
         flush_interval_s: float | None = None,
         fsync_chunks: bool = False,
         compression: str = "zstd",
+        overwrite: bool = False,
     ) -> None:
         if not isinstance(chunk_size, int) or chunk_size <= 0:
             raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
@@ -155,6 +156,7 @@ class McapRecorder:
         self._flush_interval_s = flush_interval_s
         self._fsync = fsync_chunks
         self._compression = compressions[compression]
+        self._overwrite = overwrite
         self._lock = threading.Lock()
         # topic -> (channel id, schema key, message encoding); schema key -> schema id. Kept in registration
         # order so a split file re-registers them with the same ids.
@@ -186,6 +188,8 @@ class McapRecorder:
 
     def _open_file(self) -> None:
         path = self._next_path()
+        if path.exists() and not self._overwrite:
+            raise ValueError(f"{path} already exists; choose another path or pass overwrite=True")
         self._stream = _DirectFile(path)
         self._writer = Writer(self._stream, chunk_size=self._chunk_size, compression=self._compression)
         self._writer.start(profile="", library="mimir-runtime")
@@ -222,7 +226,11 @@ class McapRecorder:
         )
         if too_big or too_long:
             self._finish_file()
-            self._open_file()
+            try:
+                self._open_file()
+            except Exception:
+                self._closed = True  # the previous file is finished and valid; nothing is half-open
+                raise
 
     # -- channels and messages ---------------------------------------------------------------------------
     def channel(
@@ -594,7 +602,7 @@ def bench_write(
     payloads = [os.urandom(payload_size) for _ in range(min(n_messages, 64))]
     path = Path(directory) / f"bench_{payload_size}.mcap"
     t0 = time.perf_counter()
-    with McapRecorder(path, {"bench": "write"}, chunk_size=chunk_size) as rec:
+    with McapRecorder(path, {"bench": "write"}, chunk_size=chunk_size, overwrite=True) as rec:
         rec.channel("bench", "mimir.Bench/1", {"type": "object"})
         for i in range(n_messages):
             rec.write("bench", payloads[i % len(payloads)], i, i, i & _U32_MAX)
@@ -622,7 +630,7 @@ def _crash_child(path: str, n_messages: int, chunk_size: int, payload_size: int,
     """Child process of `bench_crash_recovery` and the crash tests: writes `crash_payload(i)` round-robin on
     CRASH_TOPICS and prints `durable D written W` whenever a chunk reached the kernel. With `pause` it stops
     after `n_messages` (open chunk still in memory) and waits to be SIGKILLed; it never closes the file."""
-    rec = McapRecorder(path, {"purpose": "crash-test"}, chunk_size=chunk_size)
+    rec = McapRecorder(path, {"purpose": "crash-test"}, chunk_size=chunk_size, overwrite=True)
     for topic in CRASH_TOPICS:
         rec.channel(topic, "mimir.Test/1", {"type": "object"})
     last = -1

@@ -165,3 +165,20 @@ def test_bench_write_returns_numbers(tmp_path: Path) -> None:
     assert (
         result["messages"] == 200 and result["us_per_message"] > 0 and result["file_bytes"] > 64 * 64
     )  # 64 distinct random payloads
+
+
+def test_refuses_to_overwrite_unless_asked(tmp_path: Path) -> None:
+    _record(tmp_path / "s.mcap", _messages(3))
+    with pytest.raises(ValueError, match="already exists"):
+        McapRecorder(tmp_path / "s.mcap", {})
+    McapRecorder(tmp_path / "s.mcap", {}, overwrite=True).close()
+    assert summary(tmp_path / "s.mcap")["message_count"] == 0
+
+
+def test_flush_interval_closes_chunks_in_time(tmp_path: Path) -> None:
+    with McapRecorder(tmp_path / "s.mcap", {}, flush_interval_s=1e-9) as rec:
+        rec.channel("t", "S", SCHEMA)
+        for i in range(5):
+            rec.write("t", b"small", i, i)
+            assert rec.durable_messages == i + 1  # each rare message reaches the kernel at once
+    assert summary(tmp_path / "s.mcap")["chunks"] == 5
