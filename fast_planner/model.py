@@ -1,0 +1,275 @@
+"""The fast planner: perception -> guidance injection -> truncated diffusion decoder (DiffusionDrive).
+
+20 trajectory anchors are noised to a small timestep and denoised in 2 DDIM steps by a cascade decoder
+(BEV point-sampling attention, guidance injection, agent and ego cross-attention, FFN, timestep FiLM,
+per-anchor classification and trajectory regression). Guidance (mu, b) enters twice, as in the released
+code: an embedding of (mu, b) added to every anchor query, and the BEV feature sampled at mu, scaled by the
+confidence sigmoid(MLP(Emb(b))), added residually in every layer. mu=None plans goal-free (mode "none"),
+which guidance dropout during training keeps in distribution.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from fast_planner.config import PlannerConfig
+from perception.blocks import MLP, sine_embed, timestep_embed
+from perception.checkpoint import read_checkpoint
+from perception.encoder import PerceptionEncoder, PerceptionOutput, check_input_shapes, prepare_inputs
+from perception.sampling import sample_bev
+
+PLANNER_KIND = "planner"
+B_EMBED_SCALE_M = 10.0  # b is metres of spread; embed it on a 10 m scale
+
+
+class DDIMSchedule(nn.Module):
+    """diffusers' DDIM with scaled_linear betas and prediction_type='sample', deterministic (eta = 0)."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        betas = torch.linspace(cfg.beta_start**0.5, cfg.beta_end**0.5, cfg.num_train_timesteps,
+                               dtype=torch.float64) ** 2
+        self.register_buffer("alphas_cumprod", torch.cumprod(1.0 - betas, 0).float(), persistent=False)
+
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        ab = self.alphas_cumprod[t].view(-1, *([1] * (x0.dim() - 1)))
+        return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+
+    def step(self, x0_hat: torch.Tensor, x_t: torch.Tensor, t: int, t_prev: int) -> torch.Tensor:
+        ab_t = self.alphas_cumprod[t]
+        ab_prev = self.alphas_cumprod[t_prev] if t_prev >= 0 else torch.ones_like(ab_t)
+        eps = (x_t - ab_t.sqrt() * x0_hat) / (1 - ab_t).sqrt()
+        return ab_prev.sqrt() * x0_hat + (1 - ab_prev).sqrt() * eps
+
+
+class GuidanceInjection(nn.Module):
+    """F_guidance = Phi(F_bev, mu) * sigmoid(MLP(Emb(b))); F_traj += Dropout(MLP(F_guidance))."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        w = cfg.perception.width
+        self.cfg = cfg
+        self.value = nn.Linear(cfg.perception.bev_channels, w)
+        self.confidence = MLP([2 * (w // 2), w, w])
+        self.out = MLP([w, w, w])
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def guidance_feature(self, bev: torch.Tensor, mu: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        pc = self.cfg.perception
+        sampled = F.relu(self.value(sample_bev(bev, mu[:, None], pc.bev_x_range, pc.bev_y_range)))[:, 0]
+        if self.cfg.guidance == "deterministic":  # GoalFlow-like M1: the goal is taken as certain
+            return sampled
+        w = self.cfg.perception.width
+        conf = torch.sigmoid(self.confidence(sine_embed(b, w // 2, scale_m=B_EMBED_SCALE_M)))
+        return sampled * conf
+
+    def forward(self, q: torch.Tensor, g_feat: torch.Tensor, has_goal: torch.Tensor) -> torch.Tensor:
+        return q + self.drop(self.out(g_feat))[:, None] * has_goal.view(-1, 1, 1)
+
+
+class DecoderLayer(nn.Module):
+    """One cascade layer; returns refined query, class logits (B,A) and trajectories (B,A,T,3)."""
+
+    def __init__(self, cfg: PlannerConfig) -> None:
+        super().__init__()
+        w, pc = cfg.perception.width, cfg.perception
+        self.cfg = cfg
+        self.bev_value = nn.Linear(pc.bev_channels, w)
+        self.point_weights = nn.Linear(w, cfg.horizon)
+        nn.init.zeros_(self.point_weights.weight)
+        nn.init.zeros_(self.point_weights.bias)
+        self.bev_out = nn.Linear(w, w)
+        self.norm0 = nn.LayerNorm(w)
+        self.inject = GuidanceInjection(cfg) if cfg.guidance != "none" else None
+        self.agent_attn = nn.MultiheadAttention(w, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.norm1 = nn.LayerNorm(w)
+        self.ego_attn = nn.MultiheadAttention(w, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.norm2 = nn.LayerNorm(w)
+        self.ffn = MLP([w, 2 * w, w])
+        self.norm3 = nn.LayerNorm(w)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(w, 2 * w))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.cls_head = nn.Sequential(nn.Linear(w, w), nn.ReLU(inplace=True), nn.LayerNorm(w), nn.Linear(w, 1))
+        nn.init.constant_(self.cls_head[-1].bias, -4.595)  # prior 0.01, as DiffusionDrive
+        self.reg_head = MLP([w, w, w, cfg.horizon * 3])
+
+    def forward(self, q: torch.Tensor, xy: torch.Tensor, per: PerceptionOutput, t_emb: torch.Tensor,
+                g_feat: torch.Tensor | None, has_goal: torch.Tensor | None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        b, a, t, _ = xy.shape
+        pc = self.cfg.perception
+        feats = F.relu(self.bev_value(sample_bev(per.bev, xy.reshape(b, a * t, 2), pc.bev_x_range,
+                                                 pc.bev_y_range))).view(b, a, t, -1)
+        wts = torch.softmax(self.point_weights(q), dim=-1)[..., None]
+        q = self.norm0(q + self.drop(self.bev_out((feats * wts).sum(2))))
+        if self.inject is not None and g_feat is not None:
+            q = self.inject(q, g_feat, has_goal)
+        q = self.norm1(q + self.drop(self.agent_attn(q, per.agent_queries, per.agent_queries, need_weights=False)[0]))
+        q = self.norm2(q + self.drop(self.ego_attn(q, per.ego_query, per.ego_query, need_weights=False)[0]))
+        q = self.norm3(q + self.ffn(q))
+        scale, shift = self.film(t_emb)[:, None].chunk(2, dim=-1)
+        q = q * (1 + scale) + shift
+        logits = self.cls_head(q).squeeze(-1)
+        reg = self.reg_head(q).view(b, a, t, 3)
+        traj = torch.cat((xy + reg[..., :2], torch.pi * torch.tanh(reg[..., 2:])), dim=-1)
+        return q, logits, traj
+
+
+class PlannerNet(nn.Module):
+    """Perception + anchor queries (+ (mu, b) embedding) + truncated-diffusion cascade decoder."""
+
+    def __init__(self, cfg: PlannerConfig, anchors: np.ndarray, vocab_id: str | None = None) -> None:
+        super().__init__()
+        anchors = np.asarray(anchors, dtype=np.float32)
+        if anchors.shape[:2] != (cfg.n_anchors, cfg.horizon) or anchors.shape[2] < 2:
+            raise ValueError(f"anchors must be ({cfg.n_anchors}, {cfg.horizon}, 2|3), got {anchors.shape}")
+        self.cfg = cfg
+        self.vocab_id = vocab_id
+        self.register_buffer("anchors", torch.from_numpy(anchors[..., :2].copy()))
+        lo = torch.tensor([cfg.traj_x_range[0], cfg.traj_y_range[0]])
+        hi = torch.tensor([cfg.traj_x_range[1], cfg.traj_y_range[1]])
+        self.register_buffer("norm_lo", lo, persistent=False)
+        self.register_buffer("norm_hi", hi, persistent=False)
+        self.schedule = DDIMSchedule(cfg)
+        self.perception = PerceptionEncoder(cfg.perception)
+        w = cfg.perception.width
+        self.point_dim = max(8, w // 8) // 2 * 2  # sine dims per coordinate of each anchor point
+        self.anchor_encoder = nn.Sequential(nn.Linear(cfg.horizon * 2 * self.point_dim, w), nn.ReLU(inplace=True),
+                                            nn.LayerNorm(w), nn.Linear(w, w))
+        self.time_mlp = nn.Sequential(nn.Linear(w, 4 * w), nn.Mish(), nn.Linear(4 * w, w))
+        self.goal_encoder = (MLP([2 * w, w, w], layer_norm=True)
+                             if cfg.guidance != "none" else None)
+        self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.decoder_layers))
+
+    # -- normalisation of xy for the diffusion process
+    def normalize(self, xy: torch.Tensor) -> torch.Tensor:
+        return 2 * (xy - self.norm_lo) / (self.norm_hi - self.norm_lo) - 1
+
+    def denormalize(self, z: torch.Tensor) -> torch.Tensor:
+        return (z + 1) / 2 * (self.norm_hi - self.norm_lo) + self.norm_lo
+
+    def encode(self, inputs: dict[str, torch.Tensor], with_aux: bool = True) -> PerceptionOutput:
+        return self.perception(inputs["camera"], inputs["lidar"], inputs["ego_status"], with_aux=with_aux)
+
+    def guidance_terms(self, per: PerceptionOutput, mu: torch.Tensor | None, b: torch.Tensor | None,
+                       has_goal: torch.Tensor | None
+                       ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+        """(anchor-query goal embedding, F_guidance, has_goal) or Nones for goal-free planning."""
+        if self.goal_encoder is None or mu is None:
+            return None, None, None
+        bsz = mu.shape[0]
+        if has_goal is None:
+            has_goal = torch.ones(bsz, device=mu.device)
+        has_goal = has_goal.float()
+        if b is None or self.cfg.guidance == "deterministic":
+            b = torch.zeros_like(mu)
+        w = self.cfg.perception.width
+        emb = torch.cat((sine_embed(mu, w // 2), sine_embed(b, w // 2, scale_m=B_EMBED_SCALE_M)), dim=-1)
+        goal_q = self.goal_encoder(emb) * has_goal[:, None]
+        g_feat = self.layers[0].inject.guidance_feature(per.bev, mu, b)
+        return goal_q, g_feat, has_goal
+
+    def decode(self, per: PerceptionOutput, noisy_xy: torch.Tensor, t: torch.Tensor,
+               guidance: tuple) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """noisy_xy (B,A,T,2) metres, t (B,) -> per layer (logits (B,A), trajectories (B,A,T,3))."""
+        b, a = noisy_xy.shape[:2]
+        goal_q, g_feat, has_goal = guidance
+        q = self.anchor_encoder(sine_embed(noisy_xy, self.point_dim).reshape(b, a, -1))
+        if goal_q is not None:
+            q = q + goal_q[:, None]
+        t_emb = self.time_mlp(timestep_embed(t, self.cfg.perception.width))
+        xy = noisy_xy
+        outs = []
+        for layer in self.layers:
+            q, logits, traj = layer(q, xy, per, t_emb, g_feat, has_goal)
+            outs.append((logits, traj))
+            xy = traj[..., :2].detach()
+        return outs
+
+    def forward_train(self, inputs: dict[str, torch.Tensor], mu: torch.Tensor | None, b: torch.Tensor | None,
+                      has_goal: torch.Tensor | None, generator: torch.Generator | None = None) -> dict:
+        """Noise the anchors to t ~ U[0, train_t_max) and decode; returns layer outputs and perception."""
+        per = self.encode(inputs)
+        bsz = inputs["ego_status"].shape[0]
+        dev = self.anchors.device
+        t = torch.randint(0, self.cfg.train_t_max, (bsz,), generator=generator, device="cpu").to(dev)
+        x0 = self.normalize(self.anchors)[None].expand(bsz, -1, -1, -1)
+        noise = torch.randn(x0.shape, generator=generator, device="cpu").to(dev)
+        noisy = self.denormalize(self.schedule.add_noise(x0, noise, t).clamp(-1, 1))
+        return {"layers": self.decode(per, noisy, t, self.guidance_terms(per, mu, b, has_goal)), "perception": per}
+
+    def sample(self, per: PerceptionOutput, mu: torch.Tensor | None, b: torch.Tensor | None,
+               has_goal: torch.Tensor | None = None, generator: torch.Generator | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Truncated DDIM: anchors noised to trunc_t, infer_steps steps down to t = 0. -> (logits, trajectories)."""
+        guidance = self.guidance_terms(per, mu, b, has_goal)
+        return self._sample_with(per, guidance, generator)
+
+    @torch.inference_mode()
+    def infer(self, sample: dict[str, np.ndarray], mu: np.ndarray | None = None,
+              b: np.ndarray | None = None, seed: int = 0) -> dict:
+        """Single-sample inference for the service; mu None = goal-free planning (mode none)."""
+        was_training = self.training
+        self.eval()
+        dev = self.anchors.device
+        inputs = prepare_inputs(sample, dev)
+        check_input_shapes(inputs, self.cfg.perception)
+        mu_t = b_t = None
+        if mu is not None:
+            mu_t = torch.as_tensor(np.asarray(mu, dtype=np.float32).reshape(1, 2), device=dev)
+            if not torch.isfinite(mu_t).all():
+                raise ValueError("mu must be finite")
+            if b is not None:
+                b_t = torch.as_tensor(np.asarray(b, dtype=np.float32).reshape(1, 2), device=dev)
+                if not (torch.isfinite(b_t).all() and (b_t > 0).all()):
+                    raise ValueError("b must be finite and > 0")
+        gen = torch.Generator().manual_seed(seed)
+        t0 = time.perf_counter()
+        per = self.encode(inputs, with_aux=False)
+        t1 = time.perf_counter()
+        guidance = self.guidance_terms(per, mu_t, b_t, None)
+        t2 = time.perf_counter()
+        logits, traj = self._sample_with(per, guidance, gen)
+        t3 = time.perf_counter()
+        self.train(was_training)
+        scores = torch.sigmoid(logits[0])
+        best = int(scores.argmax())
+        cands = traj[0].float().cpu().numpy()
+        return {"poses": cands[best].copy(), "candidate_scores": scores.cpu().numpy(), "candidates": cands,
+                "best_index": best, "timings": {"perception": (t1 - t0) * 1e3, "injection": (t2 - t1) * 1e3,
+                                                "diffusion": (t3 - t2) * 1e3}}
+
+    def _sample_with(self, per: PerceptionOutput, guidance: tuple, generator: torch.Generator
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        bsz = per.bev.shape[0]
+        dev = self.anchors.device
+        steps = torch.linspace(self.cfg.trunc_t, 0, self.cfg.infer_steps).round().long().tolist()
+        x0 = self.normalize(self.anchors)[None].expand(bsz, -1, -1, -1)
+        noise = torch.randn(x0.shape, generator=generator, device="cpu").to(dev)
+        x_t = self.schedule.add_noise(x0, noise, torch.full((bsz,), steps[0], device=dev)).clamp(-1, 1)
+        logits = traj = None
+        for i, t in enumerate(steps):
+            logits, traj = self.decode(per, self.denormalize(x_t), torch.full((bsz,), t, device=dev), guidance)[-1]
+            if i + 1 < len(steps):
+                x0_hat = self.normalize(traj[..., :2]).clamp(-1, 1)
+                x_t = self.schedule.step(x0_hat, x_t, t, steps[i + 1])
+        return logits, traj
+
+
+def load_planner(path: str | Path, preset: str | None = None, vocab_id: str | None = None,
+                 device: str | torch.device = "cpu") -> PlannerNet:
+    """Load a planner checkpoint written by `mimir train planner`; ValueError / FileNotFoundError on mismatch."""
+    ckpt = read_checkpoint(path, PLANNER_KIND, preset=preset, vocab_id=vocab_id)
+    cfg = PlannerConfig.from_dict(ckpt["config"])
+    net = PlannerNet(cfg, ckpt["anchors"], ckpt["vocab_id"])
+    try:
+        net.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as exc:
+        raise ValueError(f"{path}: weights do not match the stored config ({str(exc).splitlines()[0]})") from None
+    return net.to(device).eval()

@@ -1,0 +1,136 @@
+"""Small shared building blocks: sine embeddings, MLPs, residual conv stacks, the fusion transformer.
+
+Both networks (guidance and planner) are built from these, so a change here changes both on purpose.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def sine_embed(values: torch.Tensor, dim: int, scale_m: float = 100.0, temperature: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal embedding of each coordinate: (..., n) -> (..., n * dim).
+
+    Unlike the reference code (2*pi * raw metres, which aliases at tens of metres) the values are divided by
+    `scale_m` first, so a highway goal 110 m ahead stays in the low-frequency, well-conditioned range.
+    """
+    if dim % 2:
+        raise ValueError(f"sine embedding dim must be even, got {dim}")
+    half = dim // 2
+    freqs = temperature ** (torch.arange(half, device=values.device, dtype=torch.float32) * 2.0 / dim)
+    x = values.float()[..., None] * (2.0 * math.pi / scale_m) / freqs  # (..., n, half)
+    emb = torch.stack((x.sin(), x.cos()), dim=-1).flatten(-2)  # (..., n, dim)
+    return emb.flatten(-2)
+
+
+def timestep_embed(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Standard diffusion timestep embedding (SinusoidalPosEmb): (B,) -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / max(half - 1, 1))
+    x = t.float()[:, None] * freqs[None]
+    return torch.cat((x.sin(), x.cos()), dim=-1)
+
+
+class MLP(nn.Module):
+    """Linear-ReLU stack; the last layer is plain linear."""
+
+    def __init__(self, dims: list[int], layer_norm: bool = False) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for i in range(len(dims) - 1):
+            layers.append(nn.Linear(dims[i], dims[i + 1]))
+            if i < len(dims) - 2:
+                if layer_norm:
+                    layers.append(nn.LayerNorm(dims[i + 1]))
+                layers.append(nn.ReLU(inplace=True))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block (two 3x3 convs, BatchNorm, identity or 1x1 shortcut)."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.short: nn.Module = nn.Identity()
+        if stride != 1 or cin != cout:
+            self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        y = self.bn2(self.conv2(y))
+        return F.relu(y + self.short(x), inplace=True)
+
+
+class ResidualBranch(nn.Module):
+    """A ResNet-style branch exposed stage by stage, so fusion can run between stages.
+
+    blocks=(3, 4, 6, 3) with channels (64, 128, 256, 512) and stem_stride=4 is ResNet-34.
+    """
+
+    def __init__(self, in_ch: int, channels: tuple[int, ...], blocks: tuple[int, ...], stem_stride: int) -> None:
+        super().__init__()
+        if len(channels) != len(blocks):
+            raise ValueError("channels and blocks must have the same length")
+        if stem_stride == 4:
+            self.stem = nn.Sequential(
+                nn.Conv2d(in_ch, channels[0], 7, 2, 3, bias=False), nn.BatchNorm2d(channels[0]),
+                nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1),
+            )
+        elif stem_stride in (1, 2):
+            self.stem = nn.Sequential(
+                nn.Conv2d(in_ch, channels[0], 3, stem_stride, 1, bias=False), nn.BatchNorm2d(channels[0]),
+                nn.ReLU(inplace=True),
+            )
+        else:
+            raise ValueError(f"stem_stride must be 1, 2 or 4, got {stem_stride}")
+        stages = []
+        cin = channels[0]
+        for i, (c, n) in enumerate(zip(channels, blocks, strict=True)):
+            stride = 1 if i == 0 else 2
+            layers = [BasicBlock(cin, c, stride)] + [BasicBlock(c, c) for _ in range(n - 1)]
+            stages.append(nn.Sequential(*layers))
+            cin = c
+        self.stages = nn.ModuleList(stages)
+
+
+class FusionTransformer(nn.Module):
+    """TransFuser's per-stage 'GPT': pooled camera and LiDAR tokens attend to each other, results added back."""
+
+    def __init__(self, channels: int, cam_anchor_hw: tuple[int, int], lidar_anchor_hw: tuple[int, int],
+                 n_layers: int, n_heads: int, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.cam_hw = cam_anchor_hw
+        self.lidar_hw = lidar_anchor_hw
+        n_tokens = cam_anchor_hw[0] * cam_anchor_hw[1] + lidar_anchor_hw[0] * lidar_anchor_hw[1]
+        self.pos = nn.Parameter(torch.zeros(1, n_tokens, channels))
+        nn.init.normal_(self.pos, std=0.02)
+        heads = n_heads if channels % n_heads == 0 else 1
+        layer = nn.TransformerEncoderLayer(channels, heads, 4 * channels, dropout, activation="relu",
+                                           batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(channels)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, cam: torch.Tensor, lidar: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        b, c = cam.shape[:2]
+        cam_tok = F.adaptive_avg_pool2d(cam, self.cam_hw).flatten(2)
+        lid_tok = F.adaptive_avg_pool2d(lidar, self.lidar_hw).flatten(2)
+        tokens = torch.cat((cam_tok, lid_tok), dim=2).transpose(1, 2)
+        tokens = self.norm(self.encoder(self.drop(tokens + self.pos)))
+        n_cam = cam_tok.shape[2]
+        cam_out = tokens[:, :n_cam].transpose(1, 2).reshape(b, c, *self.cam_hw)
+        lid_out = tokens[:, n_cam:].transpose(1, 2).reshape(b, c, *self.lidar_hw)
+        cam = cam + F.interpolate(cam_out, size=cam.shape[2:], mode="bilinear", align_corners=False)
+        lidar = lidar + F.interpolate(lid_out, size=lidar.shape[2:], mode="bilinear", align_corners=False)
+        return cam, lidar

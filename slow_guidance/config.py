@@ -1,0 +1,60 @@
+"""Guidance network configuration: perception + goal scorer + uncertainty module + Gamma1/Gamma4 heads."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from perception.encoder import PerceptionConfig
+from schemas.presets import Preset
+
+DISTRIBUTIONS = ("laplace", "gaussian")
+
+
+@dataclass
+class GuidanceConfig:
+    perception: PerceptionConfig
+    vocab_size: int
+    scorer_dim: int
+    scorer_heads: int
+    unc_layers: int
+    unc_heads: int
+    distribution: str = "laplace"  # "gaussian" is ablation M2
+    min_scale: float = 1e-3  # b = ELU(x) + 1 + min_scale
+    select_dis_weight: float = 1.0  # goal selection: w1 log softmax(dis) + w2 log sigmoid(dac)
+    select_dac_weight: float = 1.0
+    pred_goal_prob: float = 0.5  # training: share of samples refining the scorer's own (detached) goal
+    dropout: float = 0.1
+    # loss weights
+    w_dis: float = 1.0
+    w_dac: float = 1.0
+    w_unc: float = 1.0
+    w_next: float = 0.5
+    w_bev: float = 1.0
+    w_agent_cls: float = 1.0
+    w_agent_box: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.distribution not in DISTRIBUTIONS:
+            raise ValueError(f"distribution must be one of {DISTRIBUTIONS}, got {self.distribution!r}")
+        if self.vocab_size < 2:
+            raise ValueError(f"vocab_size must be >= 2, got {self.vocab_size}")
+
+    @classmethod
+    def from_preset(cls, preset: Preset, **overrides: object) -> GuidanceConfig:
+        per = PerceptionConfig.from_preset(preset)
+        tiny = preset.backbone == "tiny"
+        cfg = dict(perception=per, vocab_size=preset.vocab_size, scorer_dim=32 if tiny else preset.width,
+                   scorer_heads=4 if tiny else 8, unc_layers=1 if tiny else 2, unc_heads=4 if tiny else 8)
+        cfg.update(overrides)
+        return cls(**cfg)  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["perception"] = self.perception.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GuidanceConfig:
+        d = dict(d)
+        d["perception"] = PerceptionConfig.from_dict(d["perception"])
+        return cls(**d)
