@@ -167,25 +167,40 @@ def agents_in_ego_frame(agents: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
     return out
 
 
+def nearest_agent_rows(agents: np.ndarray, ego_pose: np.ndarray, spec: SensorSpec) -> np.ndarray:
+    """Indices into `agents` of the (at most MAX_AGENTS) present agents whose centre lies inside the BEV range,
+    nearest to the ego first; ties in distance keep the input order, so the result is deterministic."""
+    pose = _check_pose(ego_pose)
+    arr = np.asarray(agents, dtype=np.float64)
+    if arr.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    _check_agents(arr)
+    cols = [AGENT_FIELDS.index(n) for n in ("x", "y", "heading", "length", "width")]
+    rows = np.flatnonzero(np.all(np.isfinite(arr[:, cols]), axis=1))
+    xy = to_ego_frame(arr[rows][:, cols[:2]], pose)
+    inside = (
+        (xy[:, 0] >= spec.bev_x_range[0])
+        & (xy[:, 0] < spec.bev_x_range[1])
+        & (xy[:, 1] >= spec.bev_y_range[0])
+        & (xy[:, 1] < spec.bev_y_range[1])
+    )
+    rows, xy = rows[inside], xy[inside]
+    order = np.argsort(np.hypot(xy[:, 0], xy[:, 1]), kind="stable")[:MAX_AGENTS]
+    return rows[order]
+
+
 def agent_boxes(agents: np.ndarray, ego_pose: np.ndarray, spec: SensorSpec) -> tuple[np.ndarray, np.ndarray]:
     """Agent-head target: (MAX_AGENTS, 5) float32 ego-frame boxes, nearest first, centres inside the BEV range.
 
     Columns (x, y, heading, length, width); unused rows are zero and False in the (MAX_AGENTS,) mask.
-    Ties in distance keep the input order, so the result is deterministic.
+    Row k is agent `nearest_agent_rows(...)[k]`.
     """
-    boxes = agents_in_ego_frame(agents, ego_pose)
-    inside = (
-        (boxes[:, 0] >= spec.bev_x_range[0])
-        & (boxes[:, 0] < spec.bev_x_range[1])
-        & (boxes[:, 1] >= spec.bev_y_range[0])
-        & (boxes[:, 1] < spec.bev_y_range[1])
-    )
-    boxes = boxes[inside]
-    order = np.argsort(np.hypot(boxes[:, 0], boxes[:, 1]), kind="stable")[:MAX_AGENTS]
+    rows = nearest_agent_rows(agents, ego_pose, spec)
     out = np.zeros((MAX_AGENTS, 5), dtype=np.float32)
     mask = np.zeros((MAX_AGENTS,), dtype=bool)
-    out[: order.size] = boxes[order]
-    mask[: order.size] = True
+    if rows.size:
+        out[: rows.size] = agents_in_ego_frame(np.asarray(agents, dtype=np.float64)[rows], ego_pose)
+        mask[: rows.size] = True
     return out, mask
 
 
