@@ -671,7 +671,8 @@ class Supervisor:
               timeout: float | None = None) -> bool:
         """Queue start jobs (dependency order is honoured); with wait, block until every job settled.
 
-        Returns True when every requested unit is active at the end.
+        A unit counts as settled once it is active (READY=1 for Type=notify) or has given up (failed /
+        inactive after its restarts); returns True when every requested unit is active at the end.
         """
         targets = self._select(names)
         with self._lock:
@@ -690,7 +691,8 @@ class Supervisor:
             finite = [self._runs[n].unit.timeout_start_s for n in targets
                       if math.isfinite(self._runs[n].unit.timeout_start_s)]
             timeout = sum(finite) + 10.0
-        self.wait_for(lambda: all(self._runs[n].job is None and self._runs[n].sub != "start" for n in targets),
+        settled = ("active", "failed", "inactive")  # through restarts: ready once, or given up on
+        self.wait_for(lambda: all(self._runs[n].job is None and self._runs[n].active in settled for n in targets),
                       timeout)
         with self._lock:
             return all(self._runs[n].active == "active" for n in targets)
@@ -932,8 +934,9 @@ class Supervisor:
             if self._closing or run.job == "stop":
                 run.active, run.sub = ("failed" if run.result != "success" else "inactive"), "dead"
             else:
-                run.restarts += 1
-                self._record(run, "restart", f"restart #{run.restarts} after {run.result}")
+                if not self._start_limit_hit(run, now):
+                    run.restarts += 1
+                    self._record(run, "restart", f"restart #{run.restarts} after {run.result}")
                 self._spawn(run, now)
         if run.job == "start":
             self._try_start(run, now)
@@ -946,8 +949,8 @@ class Supervisor:
                 run.job = None
             return
         deps = self._ordering_deps(run.unit)
-        if any(self._runs[d].job == "start" or self._runs[d].sub in ("start", "auto-restart") for d in deps):
-            return  # an earlier unit's start job is still running
+        if any(self._runs[d].job == "start" or self._runs[d].active in ("activating", "deactivating") for d in deps):
+            return  # an earlier unit is still starting (or restarting): its outcome decides ours
         for dep in run.unit.requires + run.unit.binds_to:
             dep_run = self._runs.get(dep)
             if dep_run is not None and dep in deps and dep_run.active != "active":
@@ -990,17 +993,24 @@ class Supervisor:
         run.active = "deactivating"
         run.sub = "stop-sigterm"
 
+    @staticmethod
+    def _start_limit_hit(run: _Run, now: float) -> bool:
+        """StartLimitBurst= starts already happened within StartLimitIntervalSec= (0 disables)."""
+        unit = run.unit
+        if unit.start_limit_interval_s <= 0 or unit.start_limit_burst <= 0:
+            return False
+        while run.starts and now - run.starts[0] > unit.start_limit_interval_s:
+            run.starts.popleft()
+        return len(run.starts) >= unit.start_limit_burst
+
     def _spawn(self, run: _Run, now: float) -> None:
         unit = run.unit
-        if unit.start_limit_interval_s > 0 and unit.start_limit_burst > 0:
-            while run.starts and now - run.starts[0] > unit.start_limit_interval_s:
-                run.starts.popleft()
-            if len(run.starts) >= unit.start_limit_burst:
-                run.active, run.sub, run.result = "failed", "dead", "start-limit-hit"
-                self._record(run, "start-limit", f"{len(run.starts)} starts within "
-                                                 f"{unit.start_limit_interval_s:g}s; not restarting")
-                self._propagate_failure(run)
-                return
+        if self._start_limit_hit(run, now):
+            run.active, run.sub, run.result = "failed", "dead", "start-limit-hit"
+            self._record(run, "start-limit", f"{len(run.starts)} starts within "
+                                             f"{unit.start_limit_interval_s:g}s; not restarting")
+            self._propagate_failure(run)
+            return
         run.starts.append(now)
         # Drop notifications that a previous instance left in the socket.
         with contextlib.suppress(BlockingIOError, OSError):
