@@ -1,0 +1,302 @@
+"""What the scorer needs about one sample of a log: the NAVSIM metric cache, rebuilt from our EpisodeLog.
+
+NAVSIM precomputes a metric cache per scene (ego state, interpolated future boxes, drivable map, PDM-Closed
+centreline and trajectory, human future and past). `scene_from_log` builds the same from a 10 Hz log, so the
+scorer never touches highway-env. The road map (lane strips, on-route roadblocks, junction fillers) is built
+once per RoadGeometry and shared by every scene of the episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, MultiPoint, Polygon
+from shapely.geometry.base import BaseGeometry
+
+from scoring.tracker import AX, AY, HEADING, STATE_DIM, VX, EgoParams, X, Y, absolute_to_relative, box_corners
+from world.types import EpisodeLog, Lane, RoadGeometry
+
+FUTURE_FRAMES = 51  # 5 s of agents at 10 Hz: NAVSIM v1 keeps one extra second for TTC
+HISTORY_STEPS = 15  # HC history: 1.5 s of logged ego states
+EXPERT_STRIDE = 5  # 0.5 s at 10 Hz
+FILLER_REACH_M = 4.0  # how much of each lane end goes into a junction filler hull
+CENTERLINE_MIN_LENGTH_M = 300.0
+
+
+@dataclass
+class ScoringMap:
+    """Lane strips, which of them are on the route, drivable area with junction fillers, junction areas."""
+
+    lanes: list[Lane]
+    lane_polygons: list[Polygon]
+    on_route: np.ndarray  # (L,) bool: lane belongs to a roadblock (from:to) of the route
+    drivable: BaseGeometry
+    junctions: BaseGeometry  # where lanes branch or merge: NAVSIM's INTERSECTION polygons
+    lane_index: dict[str, int]
+    route_blocks: list[str]
+
+    def lanes_containing(self, xy: np.ndarray) -> np.ndarray:
+        """(P, 2) points -> (L, P) bool, strict interior as NAVSIM's `shapely.vectorized.contains`."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        out = np.zeros((len(self.lane_polygons), xy.shape[0]), dtype=bool)
+        for i, poly in enumerate(self.lane_polygons):
+            out[i] = shapely.contains_xy(poly, xy[:, 0], xy[:, 1])
+        return out
+
+
+def _block(lane_id: str) -> str:
+    """Roadblock key of a highway-env lane id "from:to:i" (all parallel lanes of one edge)."""
+    parts = lane_id.split(":")
+    return ":".join(parts[:2]) if len(parts) >= 3 else lane_id
+
+
+def _strip(lane: Lane) -> Polygon:
+    line = LineString(lane.centerline)
+    return line.buffer(lane.width_m / 2.0, cap_style="flat", join_style="round")
+
+
+def _end_piece(lane: Lane, at_end: bool) -> np.ndarray:
+    """Corner points of the first/last FILLER_REACH_M of a lane strip (for junction filler hulls)."""
+    c = lane.centerline
+    seg = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    keep = s >= s[-1] - FILLER_REACH_M if at_end else s <= FILLER_REACH_M
+    pts = c[keep] if keep.sum() >= 2 else (c[-2:] if at_end else c[:2])
+    d = np.diff(pts, axis=0)
+    d = np.concatenate([d, d[-1:]], axis=0)
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    hw = lane.width_m / 2.0
+    return np.concatenate([pts + hw * n, pts - hw * n], axis=0)
+
+
+def build_map(geometry: RoadGeometry, route_lanes: list[str]) -> ScoringMap:
+    """Lane strips plus junction fillers (convex hulls over each lane end and its successors' starts).
+
+    The union of lane strips is narrower than the road at seams (highway-env's roundabout entries), which
+    would fail the expert on DAC; the fillers close those gaps, as NAVSIM's roadblock/intersection polygons do.
+    """
+    lanes = list(geometry.lanes)
+    if not lanes:
+        raise ValueError("road geometry has no lanes")
+    index = {ln.lane_id: i for i, ln in enumerate(lanes)}
+    polys = [_strip(ln) for ln in lanes]
+    preds: dict[str, list[str]] = {}
+    for ln in lanes:
+        for succ in ln.successors:
+            preds.setdefault(succ, []).append(ln.lane_id)
+    fillers, junctions = [], []
+    for ln in lanes:
+        for succ in ln.successors:
+            if succ not in index:
+                continue
+            hull = MultiPoint(
+                np.concatenate([_end_piece(ln, True), _end_piece(lanes[index[succ]], False)])
+            ).convex_hull
+            fillers.append(hull)
+            if len(ln.successors) > 1 or len(preds.get(succ, [])) > 1:
+                junctions.append(hull)
+    drivable = shapely.unary_union([geometry.drivable, *polys, *fillers]).buffer(0.01)
+    shapely.prepare(drivable)
+    junction_area = shapely.unary_union(junctions) if junctions else Polygon()
+    shapely.prepare(junction_area)
+    for p in polys:
+        shapely.prepare(p)
+    route_blocks = []
+    for lid in route_lanes:
+        b = _block(lid)
+        if b not in route_blocks:
+            route_blocks.append(b)
+    on_route = np.array([_block(ln.lane_id) in route_blocks for ln in lanes], dtype=bool)
+    if not on_route.any():
+        raise ValueError("none of the route lanes is in the road geometry")
+    return ScoringMap(lanes, polys, on_route, drivable, junction_area, index, route_blocks)
+
+
+_MAP_CACHE: dict[tuple[int, tuple[str, ...]], tuple[RoadGeometry, ScoringMap]] = {}
+
+
+def map_for(geometry: RoadGeometry, route_lanes: list[str]) -> ScoringMap:
+    """`build_map`, cached per (geometry object, route): every scene of an episode shares one map."""
+    key = (id(geometry), tuple(route_lanes))
+    hit = _MAP_CACHE.get(key)
+    if hit is not None and hit[0] is geometry:
+        return hit[1]
+    if len(_MAP_CACHE) > 32:
+        _MAP_CACHE.clear()
+    smap = build_map(geometry, route_lanes)
+    _MAP_CACHE[key] = (geometry, smap)
+    return smap
+
+
+def _lane_heading_at(lane: Lane, xy: np.ndarray) -> tuple[float, float]:
+    """(distance to centreline, heading of the nearest centreline segment) at a point."""
+    c = lane.centerline
+    a, b = c[:-1], c[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+    proj = a + t[:, None] * ab
+    d = np.linalg.norm(proj - xy, axis=1)
+    k = int(np.argmin(d))
+    return float(d[k]), float(np.arctan2(ab[k, 1], ab[k, 0]))
+
+
+def route_centerline(smap: ScoringMap, pose: np.ndarray) -> tuple[np.ndarray, float]:
+    """PDM-Closed's centreline (ref. 5): start on the best on-route lane, follow on-route successors.
+
+    Returns the (K, 2) polyline and the starting lane's speed limit.
+    """
+    xy = np.asarray(pose[:2], np.float64)[None]
+    inside = smap.lanes_containing(xy)[:, 0]
+    best, best_key = -1, (np.inf, np.inf)
+    for i, ln in enumerate(smap.lanes):
+        if not smap.on_route[i]:
+            continue
+        dist, heading = _lane_heading_at(ln, xy)
+        herr = abs(float((heading - pose[2] + np.pi) % (2 * np.pi) - np.pi))
+        # lanes containing the point first (smallest heading error), then the nearest one
+        key = (0.0, herr) if inside[i] else (1.0, dist + 5.0 * herr)
+        if key < best_key:
+            best, best_key = i, key
+    if best < 0:
+        raise ValueError("no on-route lane to build the centreline from")
+    chain = [best]
+    length = float(LineString(smap.lanes[best].centerline).length)
+    while length < CENTERLINE_MIN_LENGTH_M:
+        succs = [smap.lane_index[s] for s in smap.lanes[chain[-1]].successors if s in smap.lane_index]
+        succs = [s for s in succs if s not in chain]
+        if not succs:
+            break
+        on = [s for s in succs if smap.on_route[s]]
+        pick = (on or succs)[0]
+        if len(on) > 1:  # prefer the roadblock the route names next
+            order = {b: k for k, b in enumerate(smap.route_blocks)}
+            pick = min(on, key=lambda s: order.get(_block(smap.lanes[s].lane_id), 1 << 30))
+        chain.append(pick)
+        length += float(LineString(smap.lanes[pick].centerline).length)
+    pts = [smap.lanes[chain[0]].centerline]
+    for i in chain[1:]:
+        c = smap.lanes[i].centerline
+        if np.linalg.norm(c[0] - pts[-1][-1]) < 1e-6:
+            c = c[1:]
+        pts.append(c)
+    line = np.concatenate(pts, axis=0)
+    return line, float(smap.lanes[best].speed_limit_mps)
+
+
+def log_state(ego_row: np.ndarray) -> np.ndarray:
+    """One log row (EGO_FIELDS) -> an 11-state as NAVSIM builds it: steering and yaw rates zeroed."""
+    s = np.zeros(STATE_DIM)
+    s[X], s[Y], s[HEADING] = ego_row[0], ego_row[1], ego_row[2]
+    s[VX] = ego_row[3]
+    s[AX] = ego_row[4]
+    s[AY] = ego_row[3] * ego_row[5]  # logged lateral acceleration: v * yaw_rate
+    return s
+
+
+@dataclass
+class ScoringScene:
+    """One scored sample: the metric cache of NAVSIM for our world (everything in the world frame)."""
+
+    initial_state: np.ndarray  # (11,)
+    ego: EgoParams
+    agents: np.ndarray  # (FUTURE_FRAMES, N, 6) AGENT_FIELDS, NaN where absent, t = 0 .. 5 s
+    agent_ids: np.ndarray  # (N,)
+    agent_stopped: np.ndarray  # (N,) bool, from each agent's first appearance
+    map: ScoringMap
+    centerline: np.ndarray  # (K, 2)
+    speed_limit_mps: float
+    history: np.ndarray | None = None  # (14, 11) logged ego states t = -1.5 .. -0.2 s, for HC
+    prev_state: np.ndarray | None = None  # (11,) logged ego state 0.5 s earlier, to simulate the previous plan
+    expert_poses: np.ndarray | None = None  # (8, 3) logged future in the ego frame (human filter, calibration)
+    synthetic: bool = False  # stage-2 scenes: no human filter
+    meta: dict[str, object] = field(default_factory=dict)
+    cache: dict[str, object] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        self.centerline_line = LineString(self.centerline)
+        shapely.prepare(self.centerline_line)
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.initial_state[:3]
+
+    def to_ego(self, world_poses: np.ndarray) -> np.ndarray:
+        """World poses -> this scene's ego frame."""
+        return absolute_to_relative(self.pose, np.asarray(world_poses, np.float64))
+
+
+def _agents_window(log: EpisodeLog, step: int) -> np.ndarray:
+    n = log.agents.shape[1]
+    out = np.full((FUTURE_FRAMES, n, log.agents.shape[2]), np.nan)
+    stop = min(step + FUTURE_FRAMES, log.n_steps)
+    out[: stop - step] = log.agents[step:stop]
+    return out
+
+
+def remove_overlapping(agents: np.ndarray, ego_state: np.ndarray, ego: EgoParams) -> np.ndarray:
+    """Non-reactive policy: an agent overlapping the ego at t = 0 is removed from every frame."""
+    from scoring.metrics import boxes_overlap
+
+    if agents.shape[1] == 0:
+        return agents
+    ego_c = box_corners(ego_state[None, None], ego)  # (1, 1, 4, 2)
+    ag_c = agent_corners(agents[:1])  # (1, N, 4, 2)
+    hit = boxes_overlap(ego_c[:, :, None], ag_c[None])[0, 0]  # (N,)
+    agents = agents.copy()
+    agents[:, hit] = np.nan
+    return agents
+
+
+def agent_corners(agents: np.ndarray) -> np.ndarray:
+    """(..., 6) agent rows -> (..., 4, 2) box corners FL, RL, RR, FR (NaN rows stay NaN)."""
+    c, s = np.cos(agents[..., 2]), np.sin(agents[..., 2])
+    hl, hw = agents[..., 4] / 2, agents[..., 5] / 2
+    lx = np.stack([hl, -hl, -hl, hl], axis=-1)
+    ly = np.stack([hw, hw, -hw, -hw], axis=-1)
+    xs = agents[..., 0, None] + c[..., None] * lx - s[..., None] * ly
+    ys = agents[..., 1, None] + s[..., None] * lx + c[..., None] * ly
+    return np.stack([xs, ys], axis=-1)
+
+
+def first_appearance_stopped(agents: np.ndarray) -> np.ndarray:
+    """NAVSIM quirk 4: whether an object is 'stopped' is decided at its first appearance in the window."""
+    present = ~np.isnan(agents[..., 0])
+    first = np.argmax(present, axis=0)
+    speed = agents[first, np.arange(agents.shape[1]), 3]
+    return np.where(present.any(axis=0), np.abs(np.nan_to_num(speed, nan=0.0)) <= 0.05, False)
+
+
+def scene_from_log(log: EpisodeLog, step: int) -> ScoringScene:
+    """The scoring scene of `log` at 10 Hz step `step` (the ego frame of that step is the plan's frame)."""
+    if not 0 <= step < log.n_steps:
+        raise ValueError(f"step {step} outside the log's 0..{log.n_steps - 1}")
+    ego = EgoParams(length_m=float(log.ego_length_m), width_m=float(log.ego_width_m))
+    state0 = log_state(log.ego[step])
+    smap = map_for(log.geometry, list(log.route_lanes))
+    centerline, limit = route_centerline(smap, state0[:3])
+    agents = remove_overlapping(_agents_window(log, step), state0, ego)
+    history = None
+    if step >= HISTORY_STEPS:
+        history = np.stack([log_state(r) for r in log.ego[step - HISTORY_STEPS : step - 1]])
+    prev = log_state(log.ego[step - EXPERT_STRIDE]) if step >= EXPERT_STRIDE else None
+    expert = None
+    last = step + 8 * EXPERT_STRIDE
+    if last < log.n_steps:
+        fut = log.ego[step + EXPERT_STRIDE : last + 1 : EXPERT_STRIDE, :3]
+        expert = absolute_to_relative(state0[:3], fut)
+    return ScoringScene(
+        initial_state=state0,
+        ego=ego,
+        agents=agents,
+        agent_ids=np.asarray(log.agent_ids),
+        agent_stopped=first_appearance_stopped(agents),
+        map=smap,
+        centerline=centerline,
+        speed_limit_mps=limit,
+        history=history,
+        prev_state=prev,
+        expert_poses=expert,
+        meta={"scenario": log.scenario, "seed": log.seed, "split": log.split, "step": step},
+    )
