@@ -1,0 +1,191 @@
+"""The recorder node: everything under mimir/<ns>/** into MCAP (DESIGN section 8), plus Foxglove viz channels.
+
+One MCAP channel per key expression, schema encoding `jsonschema` (from the pydantic model), message encoding
+`msgpack`, log_time = receive time, publish_time = the message's `mono_ns`. Samples are queued by the zenoh
+callback and written by one writer thread, so a slow disk never blocks zenoh's receive path; the queue is
+bounded and overflow is counted, never silent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import queue
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import zenoh
+
+from runtime import foxglove
+from runtime.node import Node
+from runtime.recording import McapRecorder
+from runtime.service_base import add_common_arguments, network_from_args, serve, setup_process
+from schemas.arrays import MessageError
+from schemas.codec import decode
+from schemas.messages import Plan, Truth
+from schemas.service_table import all_key, json_schema, topic_of_key
+
+log = logging.getLogger("mimir.recorder")
+QUEUE_LIMIT = 20000
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class Recorder:
+    """Writes every sample of the namespace; `lanes_of(scenario, seed)` (optional) adds lanes to the viz."""
+
+    def __init__(
+        self,
+        node: Node,
+        out: str | Path,
+        metadata: dict[str, Any] | None = None,
+        *,
+        chunk_size: int = 64 * 1024,
+        split_bytes: int | None = None,
+        split_seconds: float | None = None,
+        viz: bool = True,
+    ) -> None:
+        self.node = node
+        out = Path(out)
+        if out.suffix != ".mcap":  # a directory: <dir>/session.mcap
+            out.mkdir(parents=True, exist_ok=True)
+        meta = {"commit": git_commit(), "namespace": node.namespace, **(metadata or {})}
+        self.mcap = McapRecorder(
+            out, meta, chunk_size=chunk_size, split_bytes=split_bytes, split_seconds=split_seconds,
+            flush_interval_s=1.0,
+        )
+        self.viz = viz
+        self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=QUEUE_LIMIT)
+        self._truth: dict[tuple[int, int], Truth] = {}
+        self._viz_prefix = f"mimir/{node.namespace}/"
+        self.written = 0
+        self._writer = threading.Thread(target=self._write_loop, name="recorder:writer", daemon=True)
+        self._writer.start()
+        self._sub = node.session.declare_subscriber(all_key(node.namespace), self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.node.stats.frames_in += 1
+        try:
+            self._queue.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        except queue.Full:
+            self.node.stats.frames_dropped += 1
+            self.node.reject("queue_full", str(sample.key_expr))
+
+    def _write_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            key_expr, payload, log_ns = item
+            try:
+                self._write(key_expr, payload, log_ns)
+            except Exception:  # one bad message must not stop the recording
+                self.node.stats.reject("write_error")
+                log.exception("recorder: cannot write a message on %s", key_expr)
+
+    def _write(self, key_expr: str, payload: bytes, log_ns: int) -> None:
+        topic = topic_of_key(self.node.namespace, key_expr)
+        publish_ns = log_ns
+        if topic is None:
+            self.mcap.channel(key_expr, "mimir.Unknown", {"type": "object"})
+        else:
+            self.mcap.channel(key_expr, topic.message.SCHEMA, json_schema(topic.message))
+            try:
+                envelope = msgpack.unpackb(payload, raw=False)
+                publish_ns = int(envelope["mono_ns"])
+            except Exception:
+                self.node.reject("unparsable_envelope", key_expr)
+        self.mcap.write(key_expr, payload, log_time_ns=log_ns, publish_time_ns=max(0, publish_ns))
+        self.written += 1
+        self.node.stats.frame_processed()
+        if self.viz and topic is not None:
+            self._viz(topic.name, payload)
+
+    def _viz(self, topic: str, payload: bytes) -> None:
+        try:
+            if topic == "truth":
+                t = decode(payload, Truth)
+                self._truth[(t.episode, t.frame_id)] = t
+                if len(self._truth) > 64:
+                    self._truth.pop(next(iter(self._truth)))
+            elif topic == "plan":
+                p = decode(payload, Plan)
+                truth = next((t for (e, f), t in reversed(self._truth.items()) if f == p.frame_id), None)
+                if truth is None:
+                    return
+                goal = p.guidance_mode != "none"
+                for viz_topic, schema_name, schema, msg in foxglove.frame_messages(
+                    self._viz_prefix,
+                    stamp_ns=p.stamp_ns,
+                    ego_pose=np.asarray(truth.ego_state[:3]),
+                    agents=np.asarray(truth.agents),
+                    goal_mu=np.asarray(p.mu) if goal else None,
+                    goal_b=np.asarray(p.b) if goal else None,
+                    candidates=None if p.candidates is None else np.asarray(p.candidates),
+                    candidate_scores=np.asarray(p.candidate_scores) if p.candidates is not None else None,
+                    plan=np.asarray(p.poses),
+                    guidance_mode=p.guidance_mode,
+                ):
+                    self.mcap.write_json(viz_topic, schema_name, schema, msg, log_time_ns=time.time_ns(),
+                                         publish_time_ns=time.monotonic_ns())
+        except (MessageError, ValueError) as exc:
+            self.node.reject("viz_error", topic, str(exc))
+
+    def close(self) -> dict[str, Any]:
+        with contextlib.suppress(zenoh.ZError):
+            self._sub.undeclare()
+        self._queue.put(None)
+        self._writer.join(timeout=30)
+        self.mcap.close()
+        return self.mcap.counters()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_arguments(parser)
+    parser.add_argument("--out", required=True, help="MCAP file or directory (directory -> session.mcap)")
+    parser.add_argument("--metadata", default=None, help="JSON object stored in the 'mimir' metadata record")
+    parser.add_argument("--split-mb", type=float, default=None, help="start a new file after this many MB")
+    parser.add_argument("--split-s", type=float, default=None, help="start a new file after this many seconds")
+    parser.add_argument("--chunk-kb", type=int, default=64, help="MCAP chunk size (a kill loses <= one chunk)")
+    parser.add_argument("--no-viz", action="store_true", help="skip the Foxglove visualisation channels")
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_process(args, "recorder")
+    try:
+        metadata = json.loads(args.metadata) if args.metadata else {}
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--metadata is not JSON: {exc}") from None
+    if not isinstance(metadata, dict):
+        raise ValueError("--metadata must be a JSON object")
+    node = Node("recorder", args.namespace, network_from_args(args))
+    recorder = Recorder(
+        node,
+        args.out,
+        metadata,
+        chunk_size=args.chunk_kb * 1024,
+        split_bytes=int(args.split_mb * 1e6) if args.split_mb else None,
+        split_seconds=args.split_s,
+        viz=not args.no_viz,
+    )
+    try:
+        serve(node, f"recording mimir/{args.namespace}/** to {args.out}")
+    finally:
+        recorder.close()
+    return 0

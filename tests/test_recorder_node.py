@@ -1,0 +1,51 @@
+"""The recorder node: a live stack recorded to MCAP, every topic, no frame gaps, metadata, clean finish."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import msgpack
+
+from runtime.recording import iter_messages, summary
+from tests.procs import alive, free_base_port, mimir, start, stop
+
+
+def test_recorder_captures_a_live_stack(tmp_path: Path) -> None:
+    port = free_base_port()
+    common = ["--base-port", str(port), "--log-level", "WARNING"]
+    out = tmp_path / "rec"
+    procs = [
+        start(mimir("service", "recorder", *common, "--out", str(out), "--metadata", '{"run": "test"}'),
+              tmp_path / "rec.log"),
+        start(mimir("service", "slow_guidance", *common, "--model-factory", "tests.standins:make_guidance"),
+              tmp_path / "g.log"),
+        start(mimir("service", "fast_planner", *common, "--model-factory", "tests.standins:make_planner"),
+              tmp_path / "p.log"),
+    ]
+    try:
+        time.sleep(1.0)
+        src = start(["-m", "tests.frame_source", "--base-port", str(port), "--frames", "16",
+                     "--out", str(tmp_path / "plans.json")], tmp_path / "src.log")
+        procs.append(src)
+        assert src.wait(timeout=90) == 0, (tmp_path / "src.log").read_text()
+        time.sleep(1.5)  # stats are 1 Hz
+    finally:
+        stop(procs, timeout_s=15)
+    assert all(not alive(p.pid) for p in procs)
+    info = summary(out / "session.mcap")
+    topics = set(info["topics"])
+    for t in ("sensors/frame", "guidance", "plan", "stats/slow_guidance", "stats/fast_planner"):
+        assert f"mimir/default/{t}" in topics, topics
+    assert info["metadata"]["mimir"]["run"] == "test"
+    assert "mimir/default/viz/scene" not in topics  # no truth in this stack, so no viz
+    frames = {"mimir/default/sensors/frame": [], "mimir/default/plan": []}
+    for topic, log_ns, pub_ns, payload in iter_messages(out / "session.mcap"):
+        if topic in frames:
+            frames[topic].append(msgpack.unpackb(payload)["frame_id"])
+            assert pub_ns > 0 and log_ns > 0
+    for topic, ids in frames.items():
+        assert ids == list(range(16)), (topic, ids)
+    plans = json.loads((tmp_path / "plans.json").read_text())
+    assert len(plans) == 16
