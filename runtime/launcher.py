@@ -691,11 +691,15 @@ class Supervisor:
             finite = [self._runs[n].unit.timeout_start_s for n in targets
                       if math.isfinite(self._runs[n].unit.timeout_start_s)]
             timeout = sum(finite) + 10.0
-        settled = ("active", "failed", "inactive")  # through restarts: ready once, or given up on
-        self.wait_for(lambda: all(self._runs[n].job is None and self._runs[n].active in settled for n in targets),
-                      timeout)
+        self.wait_for(lambda: self.is_settled(targets), timeout)
         with self._lock:
             return all(self._runs[n].active == "active" for n in targets)
+
+    def is_settled(self, names: Iterable[str] | None = None) -> bool:
+        """No start/stop job pending and every unit active, failed or inactive (not mid-(re)start)."""
+        with self._lock:
+            return all(self._runs[n].job is None and self._runs[n].active in ("active", "failed", "inactive")
+                       for n in self._select(names))
 
     def stop(self, names: Iterable[str] | None = None, *, timeout: float | None = None) -> bool:
         """Stop units (and, first, whatever Requires=/BindsTo=/PartOf= them); reverse dependency order.
@@ -1250,7 +1254,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"mimir launch: profile {profile.name} ({', '.join(supervisor.order)}); run dir {run_dir}",
                   flush=True)
             supervisor.start(wait=False)
-            started = time.monotonic()
+            _print_table(supervisor, 0.0)
+            launched = time.monotonic()
+            while not stop_requested.is_set() and not supervisor.wait_for(supervisor.is_settled, 0.2):
+                pass
+            started = time.monotonic()  # --duration counts from the moment every unit is up (or gave up)
+            print(f"mimir launch: start jobs settled after {started - launched:.1f}s", flush=True)
             next_table = started
             while not stop_requested.is_set():
                 now = time.monotonic()

@@ -242,3 +242,34 @@ def test_mimir_launch_cli_runs_a_profile(toys: Toys, tmp_path: Path, capsys: pyt
 def test_mimir_launch_bad_input(extra: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["launch", *extra]) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_shipped_units_run_the_real_stack(tmp_path: Path) -> None:
+    """The deploy/ units themselves under the supervisor: vehicle profile with stand-in models drives frames."""
+    import subprocess
+
+    from runtime.launcher import DEFAULT_UNITS_DIR, resolve_profile, units_for_profile
+    from tests.procs import free_base_port
+
+    port = free_base_port()
+    profile = tmp_path / "vehicle-test.toml"
+    profile.write_text(
+        'units = ["mimir-recorder.service", "mimir-slow-guidance.service", "mimir-fast-planner.service"]\n'
+        f'[env]\nMIMIR_ZENOH_BASE_PORT = "{port}"\n'
+        '[unit."mimir-slow-guidance.service"]\nargs = ["--model-factory", "tests.standins:make_guidance"]\n'
+        '[unit."mimir-fast-planner.service"]\nargs = ["--model-factory", "tests.standins:make_planner"]\n'
+    )
+    units = units_for_profile(resolve_profile(str(profile)), DEFAULT_UNITS_DIR)
+    with Supervisor(units, tmp_path / "run") as sup:
+        assert sup.start(timeout=150), "\n".join(sup.status_lines())
+        src = subprocess.run(
+            [sys.executable, "-m", "tests.frame_source", "--base-port", str(port), "--frames", "8",
+             "--out", str(tmp_path / "plans.json")],
+            capture_output=True, text=True, timeout=90,
+        )
+        assert src.returncode == 0, src.stderr[-2000:]
+        assert all(s.restarts == 0 and s.active_state == "active" for s in sup.status()), sup.status_lines()
+        assert sup.stop(timeout=60)
+        assert {s.result for s in sup.status()} == {"success"}, sup.status_lines()
+    assert list((tmp_path / "run" / "state" / "mimir" / "recordings").glob("*.mcap"))
