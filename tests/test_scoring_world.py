@@ -9,6 +9,7 @@ from world.types import AGENT_FIELDS, EGO_FIELDS, EpisodeLog, Lane, RoadGeometry
 
 LANE_W = 4.0
 DT = 0.1
+GAP_AT_S = 2.0  # the lead is `lead_gap` ahead at this time (step 20, where the tests score)
 
 
 def straight_road(n_lanes: int = 3, length: float = 1200.0) -> RoadGeometry:
@@ -52,7 +53,7 @@ def straight_log(speed: float = 20.0, n_steps: int = 120, lead_gap: float | None
     agents = np.full((n_steps, n_agents, len(AGENT_FIELDS)), np.nan)
     if lead_gap is not None:
         ls = speed if lead_speed is None else lead_speed
-        agents[:, 0, 0] = lead_gap + ls * t
+        agents[:, 0, 0] = speed * GAP_AT_S + lead_gap + ls * (t - GAP_AT_S)
         agents[:, 0, 1] = -LANE_W * lane
         agents[:, 0, 2] = 0.0
         agents[:, 0, 3] = ls
