@@ -607,17 +607,25 @@ def synthetic_lane_geometry(centerline: np.ndarray, n_lanes: int = 3, lane_width
     ref = np.asarray(centerline, dtype=np.float64)
     if ref.ndim != 2 or ref.shape[0] < 2 or ref.shape[1] != 2:
         raise ValueError(f"centerline must be (N>=2, 2), got {ref.shape}")
-    line = shapely.LineString(ref)
+    line = shapely.LineString(ref).simplify(1e-3)  # collinear noise makes offset_curve split the line
+
+    def offset(dist: float) -> shapely.LineString:
+        off = line.offset_curve(dist) if dist else line
+        if off.geom_type != "LineString":
+            off = shapely.line_merge(off)
+        if off.geom_type != "LineString":
+            off = max(off.geoms, key=lambda g: g.length)
+        return off
+
     lanes, strips = [], []
     for i in range(n_lanes):
-        off = line.offset_curve(-i * lane_width_m) if i else line
+        off = offset(-i * lane_width_m)
         pts = np.asarray(off.coords)
         lanes.append(Lane(lane_id=f"a:b:{i}", centerline=_resample(pts, 1.0), width_m=lane_width_m))
         strips.append(off.buffer(lane_width_m / 2.0 + 0.01, cap_style="flat"))  # overlap: no seams
     drivable = shapely.union_all(strips)
     boundaries = [
-        _resample(np.asarray(line.offset_curve(lane_width_m / 2.0 - k * lane_width_m).coords), 1.0)
-        for k in range(n_lanes + 1)
+        _resample(np.asarray(offset(lane_width_m / 2.0 - k * lane_width_m).coords), 1.0) for k in range(n_lanes + 1)
     ]
     return RoadGeometry(lanes=lanes, drivable=drivable, boundaries=boundaries)
 
