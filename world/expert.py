@@ -33,14 +33,15 @@ class ExpertVehicle(IDMVehicle):
     TIME_WANTED = 1.5
     DISTANCE_WANTED = 8.0
     # lateral -- softer than the defaults (KP_LATERAL 1/0.6, KP_HEADING 5)
-    KP_LATERAL = 1 / 2.0
-    KP_HEADING = 2.0
-    TAU_PURSUIT = 0.35
-    STEER_RATE_MAX = 0.5  # rad/s at the wheel
+    KP_LATERAL = 1 / 1.2
+    KP_HEADING = 2.5
+    TAU_PURSUIT = 0.3
+    YAW_ACC_MAX = 1.0  # rad/s^2: sets the (speed-dependent) steering rate limit
     # curve speed profile
     A_LAT_MAX = 2.0
     DECEL_CURVE = 1.2
     MIN_CURVE_SPEED = 3.0
+    ROUTE_END_MARGIN_M = 6.0
     # lane changes
     LANE_CHANGE_DELAY = 2.0
     POLITENESS = 0.3
@@ -88,13 +89,49 @@ class ExpertVehicle(IDMVehicle):
         reach = np.sqrt(v_allowed**2 + 2 * self.DECEL_CURVE * dist)
         return float(max(self.MIN_CURVE_SPEED, min(self.cruise_speed, reach.min())))
 
+    def route_end_acceleration(self) -> float:
+        """IDM braking toward a standing point ROUTE_END_MARGIN_M before the route's end (arrive and stop).
+
+        Without it highway-env's follow_road picks any next road at the end of the route -- at the
+        intersection that is the opposite lane, a U-turn across the kerb.
+        """
+        if self.path is None:
+            return self.ACC_MAX
+        remaining = float(self.path.s[-1] - self.path.s[self.path_index]) - self.ROUTE_END_MARGIN_M
+        if remaining > 120.0:
+            return self.ACC_MAX
+        if remaining <= 0.5:
+            return -self.BRAKE_MAX if self.speed > 0 else 0.0
+        gap = self.DISTANCE_WANTED * 0.3 + self.speed * self.TIME_WANTED + self.speed**2 / (
+            2 * np.sqrt(self.COMFORT_ACC_MAX * -self.COMFORT_ACC_MIN))
+        return float(-self.COMFORT_ACC_MAX * (gap / remaining) ** 2 + self.COMFORT_ACC_MAX)
+
+    def steering_control(self, target_lane_index: LaneIndex) -> float:
+        """highway-env's cascaded lateral/heading controller plus a curvature feed-forward term.
+
+        The feed-forward (yaw rate = v * lane curvature) lets the heading gain stay soft (comfort) without
+        the car drifting to the outside of roundabouts and turns.
+        """
+        lane = self.road.network.get_lane(target_lane_index)
+        s, r = lane.local_coordinates(self.position)
+        s_ahead = s + self.speed * self.TAU_PURSUIT
+        heading_lane = lane.heading_at(s_ahead)
+        kappa = float(utils.wrap_to_pi(lane.heading_at(s_ahead + 1.0) - lane.heading_at(s_ahead - 1.0))) / 2.0
+        speed = utils.not_zero(self.speed)
+        heading_cmd = np.arcsin(np.clip(-self.KP_LATERAL * r / speed, -1, 1))
+        heading_ref = heading_lane + np.clip(heading_cmd, -np.pi / 4, np.pi / 4)
+        heading_rate = self.speed * kappa + self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        slip = np.arcsin(np.clip(self.LENGTH / 2 / speed * heading_rate, -1, 1))
+        return float(np.clip(np.arctan(2 * np.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+
     def _smooth(self, acc: float, steer: float) -> tuple[float, float]:
         acc = float(np.clip(acc, -self.BRAKE_MAX, self.ACC_MAX))
         # jerk limit, but never delay braking that is harder than comfortable (a safety override)
         jerk_cap = self.JERK_MAX * DT if acc > self.COMFORT_ACC_MIN else 3 * self.JERK_MAX * DT
         acc = float(np.clip(acc, self._prev_acc - jerk_cap, self._prev_acc + self.JERK_MAX * DT))
-        steer = float(np.clip(steer, self._prev_steer - self.STEER_RATE_MAX * DT,
-                              self._prev_steer + self.STEER_RATE_MAX * DT))
+        # yaw acc ~ v / (L/2) * d(beta)/dt and beta ~ steer / 2, so the wheel rate limit falls with speed
+        rate = float(np.clip(self.YAW_ACC_MAX * self.LENGTH / max(self.speed, 1.0), 0.2, 1.5))
+        steer = float(np.clip(steer, self._prev_steer - rate * DT, self._prev_steer + rate * DT))
         return acc, steer
 
     def act(self, action: dict | str | None = None) -> None:
@@ -117,6 +154,7 @@ class ExpertVehicle(IDMVehicle):
         if self.lane_index != self.target_lane_index:
             front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
             acc = min(acc, self.acceleration(ego_vehicle=self, front_vehicle=front, rear_vehicle=rear))
+        acc = min(acc, self.route_end_acceleration())
         if self.speed <= 0.05 and acc < 0:
             acc = 0.0  # standing: never roll backwards
         acc, steer = self._smooth(acc, steer)

@@ -20,7 +20,9 @@ from world.types import Lane, RoadGeometry
 
 SAMPLE_STEP_M = 1.0  # centreline spacing (contract: <= 1 m)
 SEAM_CLOSING_M = 2.0  # radius of the morphological closing that fills junction seams
+DEAD_END_EXTENSION_M = 10.0  # open road ends (map edge) are prolonged so a car there is still on the road
 SUCCESSOR_TOL_M = 1.0  # a lane continues into another if its end is this close to the other's start
+JUNCTION_REACH_M = 10.0  # how far along the lanes meeting at a split/join node the junction filler reaches
 _DEFAULT_SPEED_LIMIT = 30.0
 
 _GEOMETRY_CACHE: dict[str, RoadGeometry] = {}
@@ -107,6 +109,11 @@ def _build_geometry(net: RoadNetwork) -> RoadGeometry:
                 centre = sample_lane(lane)
                 left = sample_lane(lane, -width / 2)  # sim lateral -w/2 (line_types[0] side)
                 right = sample_lane(lane, +width / 2)
+                has_pred = any(index in succ for succ in successors.values())
+                if not has_pred:  # the road starts at the map edge: it continues "off-map"
+                    left, right = _extend(left, lane, 0.0, -1), _extend(right, lane, 0.0, -1)
+                if not successors[index]:
+                    left, right = _extend(left, lane, lane.length, +1), _extend(right, lane, lane.length, +1)
                 ring = np.vstack([left, right[::-1]])
                 strips.append(shapely.Polygon(to_navsim(ring)).buffer(0))
                 for edge, line_type in ((left, lane.line_types[0]), (right, lane.line_types[1])):
@@ -122,12 +129,52 @@ def _build_geometry(net: RoadNetwork) -> RoadGeometry:
                         speed_limit_mps=float(speed),
                     )
                 )
-    union = shapely.union_all(strips)
+    union = shapely.union_all(strips + _junction_fillers(net))
     drivable = union.buffer(SEAM_CLOSING_M, join_style="mitre").buffer(-SEAM_CLOSING_M, join_style="mitre")
     drivable = shapely.union(drivable, union)  # closing never removes lane area; keep exact strips
     drivable = shapely.make_valid(drivable)
     boundaries = _road_edges(drivable) + _separators(edge_candidates, drivable)
     return RoadGeometry(lanes=lanes, drivable=drivable, boundaries=boundaries)
+
+
+def _strip(lane: AbstractLane, s0: float, s1: float) -> shapely.Polygon:
+    """The lane's strip between stations s0 and s1 (NAVSIM frame)."""
+    st = np.linspace(s0, s1, max(2, int(np.ceil((s1 - s0) / SAMPLE_STEP_M)) + 1))
+    w = float(lane.width_at(0.0))
+    left = np.array([lane.position(float(s), -w / 2) for s in st])
+    right = np.array([lane.position(float(s), w / 2) for s in st])
+    return shapely.Polygon(to_navsim(np.vstack([left, right[::-1]]))).buffer(0)
+
+
+def _junction_fillers(net: RoadNetwork) -> list[shapely.Geometry]:
+    """Convex hulls over the lane ends at every node where roads split or join (the junction box).
+
+    The union of lane strips leaves wedge-shaped holes where lanes diverge or converge (intersection box,
+    roundabout entries/exits, ramp gores); the hull of the first / last JUNCTION_REACH_M of the lanes that
+    meet at a node covers them without reaching far into islands.
+    """
+    incoming: dict[str, list[AbstractLane]] = {}
+    for _from, tos in net.graph.items():
+        for _to, lanes in tos.items():
+            incoming.setdefault(_to, []).extend(lanes)
+    n_in_roads = {node: sum(1 for f in net.graph if node in net.graph[f]) for node in incoming}
+    fillers = []
+    for tos in net.graph.values():
+        if len(tos) >= 2:
+            parts = [_strip(ln, 0.0, min(ln.length, JUNCTION_REACH_M)) for lanes in tos.values() for ln in lanes]
+            fillers.append(shapely.union_all(parts).convex_hull)
+    for node, lanes in incoming.items():
+        if n_in_roads[node] >= 2:
+            parts = [_strip(ln, max(0.0, ln.length - JUNCTION_REACH_M), ln.length) for ln in lanes]
+            fillers.append(shapely.union_all(parts).convex_hull)
+    return fillers
+
+
+def _extend(edge: np.ndarray, lane: AbstractLane, s: float, direction: int) -> np.ndarray:
+    """Prolong a lane edge straight past an open road end by DEAD_END_EXTENSION_M (sim frame)."""
+    h = lane.heading_at(s)
+    d = direction * DEAD_END_EXTENSION_M * np.array([np.cos(h), np.sin(h)])
+    return np.vstack([edge[0] + d, edge]) if direction < 0 else np.vstack([edge, edge[-1] + d])
 
 
 def _road_edges(drivable: shapely.Geometry) -> list[np.ndarray]:
@@ -183,6 +230,20 @@ class RoutePath:
         return lo + int(np.argmin(d))
 
 
+def _densify(xy: np.ndarray, heading: np.ndarray, step: float = SAMPLE_STEP_M) -> tuple[np.ndarray, np.ndarray]:
+    """Insert points on segments longer than `step` (lane seams are not always exactly continuous)."""
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    n_sub = np.maximum(1, np.ceil(seg / step - 1e-9).astype(int))
+    if np.all(n_sub == 1):
+        return xy, heading
+    out_xy, out_h = [xy[:1]], [heading[:1]]
+    for i, n in enumerate(n_sub):
+        f = (np.arange(1, n + 1) / n)[:, None]
+        out_xy.append(xy[i] + f * (xy[i + 1] - xy[i]))
+        out_h.append(heading[i] + f[:, 0] * (heading[i + 1] - heading[i]))
+    return np.vstack(out_xy), np.concatenate(out_h)
+
+
 def route_path(net: RoadNetwork, lanes: list[LaneIndex]) -> RoutePath:
     """Concatenate the route lanes' centrelines into one RoutePath (duplicate seam points removed)."""
     if not lanes:
@@ -198,8 +259,7 @@ def route_path(net: RoadNetwork, lanes: list[LaneIndex]) -> RoutePath:
             p, h = p[1:], h[1:]
         pts.append(p)
         heads.append(h)
-    xy = np.vstack(pts)
-    heading = np.unwrap(np.concatenate(heads))
+    xy, heading = _densify(np.vstack(pts), np.unwrap(np.concatenate(heads)))
     seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     ds = np.maximum(np.gradient(s), 1e-3)

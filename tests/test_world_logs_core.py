@@ -1,0 +1,48 @@
+"""Episode logs: shapes, save/load round trip, dropped episodes counted, comfort stats."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from world import logs
+from world.logs import expert_comfort_stats, load_log, rollout_episode, save_log
+from world.types import AGENT_FIELDS, EGO_FIELDS
+
+
+def test_rollout_shapes_and_roundtrip(tmp_path) -> None:
+    log = rollout_episode("highway", 5, "train", duration_s=3.0)
+    assert log is not None and logs.last_drop_reason is None
+    assert log.ego.shape == (31, len(EGO_FIELDS)) and log.commands.shape == (31,)
+    assert log.agents.shape == (31, len(log.agent_ids), len(AGENT_FIELDS))
+    assert len(set(log.agent_ids.tolist())) == len(log.agent_ids)
+    assert np.all(log.ego[:, 3] >= 0)
+    assert log.geometry.in_drivable(log.ego[:, :2]).all()
+    path = save_log(log, tmp_path / "ep")
+    back = load_log(path)
+    assert np.array_equal(back.ego, log.ego) and np.array_equal(back.commands, log.commands)
+    assert np.array_equal(back.agents, log.agents, equal_nan=True)
+    assert back.route_lanes == log.route_lanes and back.meta == log.meta
+    assert back.geometry.drivable.equals(log.geometry.drivable)
+    stats = expert_comfort_stats([log, back])
+    assert stats["episodes"] == 2 and stats["p99_abs_lat_acc"] >= 0 and stats["min_speed"] >= 0
+
+
+def test_dropped_episode_is_counted_with_reason() -> None:
+    before = sum(logs.DROP_COUNTS.values())
+    results = [rollout_episode("intersection", s, "train", duration_s=8.0) for s in range(6)]
+    dropped = [r for r in results if r is None]
+    assert dropped, "expected at least one crashed intersection episode in seeds 0..5"
+    assert sum(logs.DROP_COUNTS.values()) == before + len(dropped)
+    assert set(logs.DROP_COUNTS) <= {"crashed", "off_road"}
+
+
+def test_bad_inputs(tmp_path) -> None:
+    with pytest.raises(ValueError, match="split"):
+        rollout_episode("highway", 0, "training")
+    with pytest.raises(ValueError, match="duration"):
+        rollout_episode("highway", 0, "train", duration_s=0.0)
+    with pytest.raises(FileNotFoundError):
+        load_log(tmp_path / "missing")
+    with pytest.raises(ValueError):
+        expert_comfort_stats([])
