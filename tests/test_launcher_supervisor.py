@@ -273,3 +273,13 @@ def test_shipped_units_run_the_real_stack(tmp_path: Path) -> None:
         assert sup.stop(timeout=60)
         assert {s.result for s in sup.status()} == {"success"}, sup.status_lines()
     assert list((tmp_path / "run" / "state" / "mimir" / "recordings").glob("*.mcap"))
+
+
+def test_binds_to_stops_with_the_bound_unit(toys: Toys) -> None:
+    base = toys.unit("base.service", "--exit-code 4 --exit-after 0.3", service="Restart=no")
+    bound = toys.unit("bound.service", unit="After=base.service\nBindsTo=base.service")
+    sup = toys.supervisor(base, bound)
+    assert sup.start(timeout=20)
+    assert sup.wait_state(base, "failed", 10)
+    assert sup.wait_state(bound, "inactive", 10)
+    assert "bound-stop" in _kinds(sup, bound)

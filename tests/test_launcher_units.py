@@ -259,3 +259,29 @@ def test_default_watchdog_health_is_the_main_loop_beat() -> None:
 
 def test_module_exports_cli_hooks() -> None:
     assert callable(launcher.add_arguments) and callable(launcher.run)
+
+
+def test_template_specifiers_and_env_substitution(tmp_path: Path) -> None:
+    (tmp_path / "worker@.service").write_text(
+        "[Service]\nExecStart=/bin/echo %i %n ${FOO}-x $BAR $$HOME 100%%\nEnvironment=FOO=f \"BAR=a b\"\n"
+        "WorkingDirectory=-/does/not/exist\n"
+    )
+    unit = launcher.load_unit(tmp_path, "worker@7.service")
+    sup = Supervisor([unit], tmp_path / "run")
+    try:
+        argv, env, cwd = sup._command(sup._runs["worker@7.service"])
+    finally:
+        sup.close()
+    assert argv == ["/bin/echo", "7", "worker@7.service", "f-x", "a", "b", "$HOME", "100%"]
+    assert "WATCHDOG_USEC" not in env and cwd == str(launcher.REPO_ROOT)
+    with pytest.raises(FileNotFoundError):
+        launcher.load_unit(tmp_path, "other@1.service")
+
+
+def test_relative_exec_start_fails_the_unit_not_the_supervisor(tmp_path: Path) -> None:
+    unit = parse_unit("[Service]\nType=notify\nExecStart=python3 x.py\n", "rel.service")
+    with Supervisor([unit], tmp_path / "run") as sup:
+        assert not sup.start(timeout=10)
+        status = sup.status()[0]
+        assert status.active_state == "failed" and status.result == "resources"
+        assert "absolute path" in sup.events(kind="exec-failed")[0].detail
