@@ -111,6 +111,8 @@ class GoalCache:
 
     b is inherited on stale frames (b_next instead when carried and `use_b_next`, the Gamma4 variant),
     then inflated additively by `b_inflation_per_s * dt` metres (0 by default: an ablation).
+
+    One cache belongs to one planner thread: queries reuse preallocated buffers of size K.
     """
 
     def __init__(
@@ -218,6 +220,8 @@ class GoalCache:
 
     def query(self, frame_id: int, stamp_s: float, ego_pose: np.ndarray) -> GoalQuery:
         """The goal for frame `frame_id` at time `stamp_s` with world pose `ego_pose`, in that ego frame."""
+        if isinstance(frame_id, bool) or not isinstance(frame_id, (int, np.integer)):
+            raise ValueError(f"frame_id must be an int; got {type(frame_id).__name__}")
         if np.shape(ego_pose) != (3,):
             raise ValueError(f"ego_pose must have shape (3,); got {np.shape(ego_pose)}")
         px, py, ph = float(ego_pose[0]), float(ego_pose[1]), float(ego_pose[2])
@@ -226,7 +230,7 @@ class GoalCache:
         g = self._guidance
         if g is None:
             return self._none("no_guidance")
-        age = frame_id - g.frame_id
+        age = int(frame_id) - g.frame_id
         dt = float(stamp_s) - g.stamp_s
         if age < 0:
             return self._none("frame_before_guidance", age, dt)

@@ -354,6 +354,8 @@ def test_query_bad_pose_raises() -> None:
         cache.query(0, 0.0, np.zeros(2))
     with pytest.raises(ValueError, match="non-finite"):
         cache.query(0, 0.0, np.array([0.0, math.nan, 0.0]))
+    with pytest.raises(ValueError, match="frame_id"):
+        cache.query(1.5, 0.0, np.zeros(3))  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(
