@@ -40,6 +40,7 @@ import re
 import secrets
 import selectors
 import shlex
+import shutil
 import signal
 import socket
 import struct
@@ -597,6 +598,7 @@ class _Run:
     watchdog_pings: int = 0
 
 
+_SETPRIV = shutil.which("setpriv")  # util-linux; optional
 _LIVE_SUPERVISORS: weakref.WeakSet[Supervisor] = weakref.WeakSet()
 
 
@@ -1021,7 +1023,8 @@ class Supervisor:
             while run.sock.recv(4096):
                 pass
         try:
-            argv, env, cwd = self._command(run)
+            service_argv, env, cwd = self._command(run)
+            argv = self._wrap(unit, service_argv)
         except (ValueError, FileNotFoundError) as exc:
             run.active, run.sub, run.result = "failed", "dead", "resources"
             self._record(run, "exec-failed", str(exc))
@@ -1045,7 +1048,7 @@ class Supervisor:
         run.watchdog_deadline = math.inf
         run.restart_at = math.inf
         run.result = "success"
-        self._record(run, "start", shlex.join(argv))
+        self._record(run, "start", shlex.join(service_argv))
         if unit.type == "notify":
             run.active, run.sub = "activating", "start"
             run.start_deadline = now + unit.timeout_start_s
@@ -1188,15 +1191,6 @@ class Supervisor:
             words = [sys.executable, "-m", "runtime.cli"] + words[1:]
         elif not os.path.isabs(words[0]):
             raise ValueError(f"{unit.name}: ExecStart= needs an absolute path, got {words[0]!r}")
-        if unit.watchdog_s > 0 or unit.limit_core is not None:
-            # WATCHDOG_PID must be the service's own pid, known only after fork: a shell sets it, then
-            # execs the service in place (same pid, same process group).
-            prelude = "export WATCHDOG_PID=$$; " if unit.watchdog_s > 0 else ""
-            if unit.limit_core is not None:
-                limit = "0" if unit.limit_core in ("0", "0:0") else "unlimited"
-                prelude += f"ulimit -c {limit}; "
-            words = ["/bin/sh", "-c", prelude + 'exec "$@"', "sh"] + words
-
         cwd = str(self.default_cwd)
         if unit.working_directory:
             optional = unit.working_directory.startswith("-")
@@ -1208,6 +1202,23 @@ class Supervisor:
             elif not optional:
                 raise FileNotFoundError(f"{unit.name}: WorkingDirectory {wanted} does not exist")
         return words, env, cwd
+
+    @staticmethod
+    def _wrap(unit: Unit, words: list[str]) -> list[str]:
+        """Exec wrappers for what Popen cannot set after fork; each execs in place (pid and group kept)."""
+        if unit.watchdog_s > 0 or unit.limit_core is not None:
+            # WATCHDOG_PID must be the service's own pid, known only after fork: a shell sets it, then
+            # execs the service in place (same pid, same process group).
+            prelude = "export WATCHDOG_PID=$$; " if unit.watchdog_s > 0 else ""
+            if unit.limit_core is not None:
+                limit = "0" if unit.limit_core in ("0", "0:0") else "unlimited"
+                prelude += f"ulimit -c {limit}; "
+            words = ["/bin/sh", "-c", prelude + 'exec "$@"', "sh"] + words
+        if _SETPRIV is not None:
+            # If the supervisor itself is SIGKILLed there is no stop(); the kernel then kills the unit's
+            # main process (PR_SET_PDEATHSIG survives exec). systemd needs no such thing: it is pid 1.
+            words = [_SETPRIV, "--pdeathsig", "KILL", "--"] + words
+        return words
 
 
 # --------------------------------------------------------------------------------------------------

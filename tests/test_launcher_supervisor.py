@@ -283,3 +283,41 @@ def test_binds_to_stops_with_the_bound_unit(toys: Toys) -> None:
     assert sup.wait_state(base, "failed", 10)
     assert sup.wait_state(bound, "inactive", 10)
     assert "bound-stop" in _kinds(sup, bound)
+
+
+@pytest.mark.skipif(__import__("shutil").which("setpriv") is None, reason="setpriv (util-linux) not installed")
+def test_units_die_with_a_killed_supervisor(toys: Toys, tmp_path: Path) -> None:
+    """SIGKILL of the launcher itself (no stop() possible) still takes the unit's main process down."""
+    import os
+    import subprocess
+    import time
+
+    toys.unit("orphan.service")
+    pid_file = tmp_path / "orphan.pid"
+    code = (
+        "import sys, time\nfrom pathlib import Path\nfrom runtime.launcher import Supervisor, load_units\n"
+        f"units = load_units(Path({str(toys.units_dir)!r}), ['orphan.service'])\n"
+        f"sup = Supervisor(units, Path({str(tmp_path)!r}) / 'r')\n"
+        "assert sup.start(timeout=20)\n"
+        f"Path({str(pid_file)!r}).write_text(str(sup.pids()['orphan.service']))\n"
+        "time.sleep(60)\n"
+    )
+    launcher_proc = subprocess.Popen([sys.executable, "-c", code], cwd=str(Path(__file__).resolve().parent.parent))
+    try:
+        deadline = time.monotonic() + 30
+        while not pid_file.exists() and time.monotonic() < deadline and launcher_proc.poll() is None:
+            time.sleep(0.05)
+        assert pid_file.exists()
+        time.sleep(0.05)
+        child = int(pid_file.read_text())
+        assert _alive(child)
+        os.kill(launcher_proc.pid, signal.SIGKILL)
+        launcher_proc.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(child)
+    finally:
+        if launcher_proc.poll() is None:
+            launcher_proc.kill()
+            launcher_proc.wait(timeout=10)
