@@ -54,7 +54,11 @@ class GuidanceSample:
 
 @dataclass(frozen=True, eq=False)
 class GoalQuery:
-    """The goal to inject at one frame; mu is in the ego frame of the queried frame (zeros when none)."""
+    """The goal to inject at one frame; mu is in the ego frame of the queried frame (zeros when none).
+
+    For `none`, age_frames/age_s still describe the cached guidance and may be negative (a frame before
+    the guidance, time going backwards; -1/0.0 with no guidance): clamp them before filling a `Plan`.
+    """
 
     mode: GoalMode
     mu: np.ndarray  # (2,)
