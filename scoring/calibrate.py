@@ -1,0 +1,133 @@
+"""Calibration table: PDMS / EPDMS of the expert, the PDM-Closed-like reference, CV and stop, per scenario.
+
+If the scorer and the world are right, the expert and the reference score highest and the baselines far
+lower. Run: `python -m scoring.calibrate --split test --episodes N` (wired as `mimir world calibrate`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from scoring.pdms import score_trajectory
+from scoring.reference import constant_velocity_plan, expert_plan, reference_plan, stop_plan
+from scoring.scene import ScoringScene, scene_from_log
+
+PLANNERS: dict[str, Callable[[ScoringScene], np.ndarray]] = {
+    "expert": expert_plan, "reference": reference_plan, "cv": constant_velocity_plan, "stop": stop_plan,
+}
+FIRST_STEP = 15  # 1.5 s of history for HC
+SAMPLE_EVERY = 20  # one scene every 2 s of log
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--split", default="test", help="seed split (default test)")
+    parser.add_argument("--episodes", type=int, default=4, help="episodes per scenario (default 4)")
+    parser.add_argument("--scenarios", default="", help="comma-separated scenarios (default all)")
+    parser.add_argument("--duration", type=float, default=12.0, help="episode length in seconds (default 12)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--json", dest="json_path", default="", help="write the raw table as JSON here")
+    parser.add_argument("--markdown", default="", help="write the markdown table here")
+
+
+def score_episode(job: tuple[str, int, str, float]) -> list[dict[str, object]]:
+    """Every planner on every sampled scene of one expert episode (empty if the episode is dropped)."""
+    from world.logs import rollout_episode
+
+    scenario, seed, split, duration = job
+    log = rollout_episode(scenario, seed, split, duration_s=duration)
+    if log is None:
+        return []
+    rows: list[dict[str, object]] = []
+    for step in range(FIRST_STEP, log.n_steps - 40, SAMPLE_EVERY):
+        scene = scene_from_log(log, step)
+        prev_scene = scene_from_log(log, step - 5)
+        for name, planner in PLANNERS.items():
+            res = score_trajectory(scene, planner(scene), previous_poses=planner(prev_scene))
+            rows.append({"scenario": scenario, "seed": seed, "step": step, "planner": name, **res.as_dict()})
+    return rows
+
+
+def summarise(rows: list[dict[str, object]]) -> dict[str, dict[str, dict[str, float]]]:
+    """scenario (and 'overall') -> planner -> mean of every metric (x100) and the scene count."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    keys = [k for k in rows[0] if k not in ("scenario", "seed", "step", "planner")] if rows else []
+    for scope in sorted({str(r["scenario"]) for r in rows}) + ["overall"]:
+        sel = [r for r in rows if scope == "overall" or r["scenario"] == scope]
+        out[scope] = {}
+        for planner in PLANNERS:
+            pr = [r for r in sel if r["planner"] == planner]
+            if not pr:
+                continue
+            stats = {k: float(np.nanmean([float(r[k]) for r in pr])) * (1 if k == "progress_m" else 100)
+                     for k in keys}
+            stats["scenes"] = float(len(pr))
+            out[scope][planner] = stats
+    return out
+
+
+def markdown(summary: dict[str, dict[str, dict[str, float]]]) -> str:
+    cols = ["pdms", "epdms", "nc", "dac", "ttc", "ep", "c", "ddc", "lk", "hc", "ec"]
+    lines = ["| scenario | planner | scenes | " + " | ".join(c.upper() for c in cols) + " |",
+             "|---|---|---|" + "---|" * len(cols)]
+    for scope, planners in summary.items():
+        for planner, st in planners.items():
+            vals = " | ".join(f"{st[c]:.1f}" for c in cols)
+            lines.append(f"| {scope} | {planner} | {int(st['scenes'])} | {vals} |")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from world.splits import SCENARIOS, seed_range
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.duration < 6.0:
+        raise ValueError(f"--duration must be >= 6 s (1.5 s history + 4 s future), got {args.duration}")
+    scenarios = [s for s in args.scenarios.split(",") if s] or list(SCENARIOS)
+    unknown = [s for s in scenarios if s not in SCENARIOS]
+    if unknown:
+        raise ValueError(f"unknown scenarios {unknown}; choose from {', '.join(SCENARIOS)}")
+    seeds = seed_range(args.split)
+    jobs = [(s, seeds[i], args.split, args.duration) for s in scenarios for i in range(args.episodes)]
+    rows: list[dict[str, object]] = []
+    t0 = time.perf_counter()
+    with get_context("spawn").Pool(args.workers) as pool:
+        for k, part in enumerate(pool.imap_unordered(score_episode, jobs), 1):
+            rows.extend(part)
+            print(f"\r{k}/{len(jobs)} episodes scored ({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr)
+    print(file=sys.stderr)
+    if not rows:
+        raise ValueError("every episode was dropped; nothing to score")
+    summary = summarise(rows)
+    table = markdown(summary)
+    print(table)
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+    if args.markdown:
+        Path(args.markdown).write_text(table + "\n")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m scoring.calibrate", description=__doc__)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
