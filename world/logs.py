@@ -143,3 +143,31 @@ def expert_comfort_stats(logs: list[EpisodeLog]) -> dict[str, float]:
     out["p99_lon_acc"] = float(np.percentile(cat["lon_acc"], 99))
     out["min_speed"] = float(cat["speed"].min())
     return out
+
+
+def benchmark_rollouts(scenarios: tuple[str, ...], seeds: range, split: str = "val", duration_s: float = 20.0,
+                       density: float = 1.0) -> dict[str, dict[str, float]]:
+    """Per scenario: 10 Hz steps/s of expert rollouts, drop rate by reason, and comfort stats of the kept logs."""
+    import time
+
+    out: dict[str, dict[str, float]] = {}
+    for name in scenarios:
+        kept: list[EpisodeLog] = []
+        reasons: Counter[str] = Counter()
+        steps, t0 = 0, time.perf_counter()
+        for seed in seeds:
+            log = rollout_episode(name, seed, split, duration_s, density)
+            if log is None:
+                reasons[last_drop_reason or "unknown"] += 1
+            else:
+                kept.append(log)
+                steps += log.n_steps
+        wall = time.perf_counter() - t0
+        row: dict[str, float] = {"episodes": float(len(seeds)), "kept": float(len(kept)),
+                                 "drop_rate": 1.0 - len(kept) / max(1, len(seeds)),
+                                 "kept_steps_per_s": steps / wall if wall > 0 else 0.0}
+        row.update({f"dropped_{k}": float(v) for k, v in reasons.items()})
+        if kept:
+            row.update(expert_comfort_stats(kept))
+        out[name] = row
+    return out
