@@ -1,0 +1,166 @@
+"""Networks, losses, BEV sampling convention, checkpoints (synthetic batches, tiny preset)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fast_planner.config import PlannerConfig
+from fast_planner.loss import planner_loss
+from fast_planner.model import PlannerNet, load_planner
+from perception.encoder import prepare_inputs
+from perception.sampling import ego_xy_to_grid, sample_bev
+from schemas.presets import get_preset
+from slow_guidance.config import GuidanceConfig
+from slow_guidance.loss import dac_targets, gaussian_nll, guidance_loss, laplace_nll
+from slow_guidance.model import GuidanceNet, load_guidance
+from training.checkpoint import save_checkpoint
+from training.data import make_fake_arrays
+from training.vocabulary import build_vocabulary
+
+torch.set_num_threads(1)
+PRESET = get_preset("tiny")
+K = 64
+
+
+@pytest.fixture(scope="module")
+def data() -> dict[str, np.ndarray]:
+    return make_fake_arrays(200, PRESET, seed=1)
+
+
+@pytest.fixture(scope="module")
+def vocab(data):
+    return build_vocabulary(data["trajectory"], K, 20, seed=0)
+
+
+def _batch(data, n=8):
+    return {k: torch.from_numpy(v[:n]) for k, v in data.items()}
+
+
+def test_bev_sampling_follows_raster_convention() -> None:
+    s = PRESET.sensors
+    h, w = 8, 4
+    res_x = (s.bev_x_range[1] - s.bev_x_range[0]) / h
+    res_y = (s.bev_y_range[1] - s.bev_y_range[0]) / w
+    feat = torch.arange(h * w, dtype=torch.float32).view(1, 1, h, w)
+    for r, c in [(0, 0), (0, 3), (7, 0), (3, 2)]:
+        x = s.bev_x_range[1] - (r + 0.5) * res_x
+        y = s.bev_y_range[1] - (c + 0.5) * res_y
+        got = sample_bev(feat, torch.tensor([[[x, y]]]), s.bev_x_range, s.bev_y_range)
+        assert got.item() == pytest.approx(r * w + c)
+    corners = ego_xy_to_grid(torch.tensor([[s.bev_x_range[1], s.bev_y_range[1]],
+                                           [s.bev_x_range[0], s.bev_y_range[0]]]), s.bev_x_range, s.bev_y_range)
+    assert torch.allclose(corners, torch.tensor([[-1.0, -1.0], [1.0, 1.0]]))
+    outside = sample_bev(feat + 1, torch.tensor([[[500.0, 0.0]]]), s.bev_x_range, s.bev_y_range)
+    assert outside.item() == 0.0
+
+
+def test_laplace_and_gaussian_nll_formulas() -> None:
+    v, mu, b = torch.tensor([[1.0, -2.0]]), torch.tensor([[0.5, 0.0]]), torch.tensor([[2.0, 0.5]])
+    expected = np.log(4.0) + 0.5 / 2.0 + np.log(1.0) + 2.0 / 0.5
+    assert laplace_nll(v, mu, b).item() == pytest.approx(expected, rel=1e-6)
+    g = 2 * 0.5 * np.log(2 * np.pi) + np.log(2.0) + np.log(0.5) + 0.25 / 8 + 4.0 / 0.5
+    assert gaussian_nll(v, mu, b).item() == pytest.approx(g, rel=1e-6)
+
+
+def test_dac_targets_footprint() -> None:
+    s = PRESET.sensors
+    sem = torch.zeros(1, *s.bev_hw, dtype=torch.uint8)
+    sem[0, :, 28:36] = 1  # columns around y = 0 are drivable (2 m cells: y in (-8, 8])
+    vocab = torch.tensor([[40.0, 0.0, 0.0], [40.0, 30.0, 0.0], [40.0, 0.0, np.pi / 2], [200.0, 0.0, 0.0]])
+    got = dac_targets(vocab, sem, s.bev_x_range, s.bev_y_range)[0].tolist()
+    assert got == [1.0, 0.0, 1.0, 0.0]
+
+
+def test_guidance_forward_infer_and_positive_scale(data, vocab) -> None:
+    net = GuidanceNet(GuidanceConfig.from_preset(PRESET, vocab_size=K), vocab.goals, vocab.vocab_id)
+    out = net(prepare_inputs(_batch(data)))
+    assert out["dis_logits"].shape == (8, K) and out["dac_logits"].shape == (8, K)
+    assert out["mu"].shape == (8, 2) and (out["b"] > 0).all() and (out["b_next"] > 0).all()
+    res = net.infer({k: v[0] for k, v in data.items()})
+    for key, shape in [("raw_goal", (2,)), ("mu", (2,)), ("b", (2,)), ("dac_scores", (K,)),
+                       ("goal_scores", (K,)), ("mu_next", (2,)), ("b_next", (2,))]:
+        assert res[key].shape == shape and res[key].dtype == np.float32, key
+    assert ((res["dac_scores"] >= 0) & (res["dac_scores"] <= 1)).all()
+    assert set(res["timings"]) == {"perception", "scorer", "uncertainty"}
+    with pytest.raises(ValueError, match="camera"):
+        net.infer({**{k: v[0] for k, v in data.items()}, "camera": np.zeros((32, 32, 3), np.uint8)})
+
+
+def test_guidance_loss_decreases_on_fixed_batch(data, vocab) -> None:
+    torch.manual_seed(0)
+    net = GuidanceNet(GuidanceConfig.from_preset(PRESET, vocab_size=K, dropout=0.0), vocab.goals, vocab.vocab_id)
+    batch = _batch(data, 16)
+    inputs = prepare_inputs(batch)
+    opt = torch.optim.Adam(net.parameters(), 2e-3)
+    losses = []
+    for _ in range(8):
+        out = net(inputs, raw_goal=batch["trajectory"][:, -1, :2] + 3.0)
+        loss, parts = guidance_loss(net.cfg, out, batch, torch.from_numpy(vocab.goals))
+        assert all(np.isfinite(v) for v in parts.values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.8 * losses[0]
+
+
+def test_planner_forward_infer_and_loss_decreases(data, vocab) -> None:
+    torch.manual_seed(0)
+    net = PlannerNet(PlannerConfig.from_preset(PRESET, dropout=0.0), vocab.anchors, vocab.vocab_id)
+    batch = _batch(data, 16)
+    inputs = prepare_inputs(batch)
+    gt_goal = batch["trajectory"][:, -1, :2]
+    opt = torch.optim.Adam(net.parameters(), 2e-3)
+    losses = []
+    for i in range(8):
+        out = net.forward_train(inputs, gt_goal, torch.ones(16, 2), torch.ones(16),
+                                generator=torch.Generator().manual_seed(i))
+        loss, parts = planner_loss(net.cfg, out, batch, net.anchors)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.8 * losses[0]
+    sample = {k: v[0] for k, v in data.items()}
+    res = net.infer(sample, mu=np.array([40.0, 0.0]), b=np.array([1.0, 1.0]))
+    assert res["poses"].shape == (8, 3) and res["candidates"].shape == (20, 8, 3)
+    assert res["candidate_scores"].shape == (20,)
+    assert set(res["timings"]) == {"perception", "injection", "diffusion"}
+    free = net.infer(sample, mu=None)
+    assert np.isfinite(free["poses"]).all()
+    with pytest.raises(ValueError, match="b must be"):
+        net.infer(sample, mu=np.array([1.0, 0.0]), b=np.array([0.0, 1.0]))
+
+
+def test_guidance_changes_plan_only_when_given(data, vocab) -> None:
+    net = PlannerNet(PlannerConfig.from_preset(PRESET), vocab.anchors, vocab.vocab_id).eval()
+    sample = {k: v[0] for k, v in data.items()}
+    a = net.infer(sample, mu=None)["candidates"]
+    b = net.infer(sample, mu=None)["candidates"]
+    c = net.infer(sample, mu=np.array([60.0, 10.0]), b=np.array([0.5, 0.5]))["candidates"]
+    np.testing.assert_array_equal(a, b)  # deterministic for a seed
+    assert not np.allclose(a, c)
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path, data, vocab) -> None:
+    cfg = GuidanceConfig.from_preset(PRESET, vocab_size=K)
+    net = GuidanceNet(cfg, vocab.goals, vocab.vocab_id).eval()
+    path = save_checkpoint(tmp_path / "g.pt", kind="guidance", preset="tiny", config=cfg.to_dict(), model=net,
+                           vocab_id=vocab.vocab_id, vocabulary=vocab.goals, anchors=vocab.anchors,
+                           manifest_hash="abc")
+    loaded = load_guidance(path, preset="tiny", vocab_id=vocab.vocab_id)
+    sample = {k: v[0] for k, v in data.items()}
+    np.testing.assert_allclose(loaded.infer(sample)["mu"], net.infer(sample)["mu"], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="preset"):
+        load_guidance(path, preset="paper")
+    with pytest.raises(ValueError, match="vocabulary"):
+        load_guidance(path, vocab_id="deadbeef")
+    with pytest.raises(ValueError, match="expected 'planner'"):
+        load_planner(path)
+    with pytest.raises(FileNotFoundError):
+        load_guidance(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot read"):
+        load_guidance(tmp_path / "junk.pt")
