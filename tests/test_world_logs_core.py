@@ -28,12 +28,25 @@ def test_rollout_shapes_and_roundtrip(tmp_path) -> None:
     assert stats["episodes"] == 2 and stats["p99_abs_lat_acc"] >= 0 and stats["min_speed"] >= 0
 
 
-def test_dropped_episode_is_counted_with_reason() -> None:
-    before = sum(logs.DROP_COUNTS.values())
-    results = [rollout_episode("intersection", s, "train", duration_s=8.0) for s in range(6)]
-    dropped = [r for r in results if r is None]
-    assert dropped, "expected at least one crashed intersection episode in seeds 0..5"
-    assert sum(logs.DROP_COUNTS.values()) == before + len(dropped)
+def test_dropped_episode_is_counted_with_reason(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the expert should not crash any more, so force a crash (and an off-road) after a few ticks
+    class CrashingSim(logs.WorldSim):
+        @property
+        def crashed(self) -> bool:
+            return self.steps >= 5 and self.seed % 2 == 0
+
+        def step(self, control: tuple[float, float] | None = None) -> None:
+            super().step(control)
+            if self.steps >= 7:
+                self.off_road = True
+
+    monkeypatch.setattr(logs, "WorldSim", CrashingSim)
+    before = dict(logs.DROP_COUNTS)
+    results = [rollout_episode("highway", s, "train", duration_s=2.0) for s in range(2)]
+    assert results == [None, None]
+    assert logs.DROP_COUNTS["crashed"] == before.get("crashed", 0) + 1
+    assert logs.DROP_COUNTS["off_road"] == before.get("off_road", 0) + 1
+    assert logs.last_drop_reason == "off_road"
     assert set(logs.DROP_COUNTS) <= {"crashed", "off_road"}
 
 

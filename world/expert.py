@@ -1,11 +1,15 @@
 """The expert ego driver: route-following IDM + MOBIL, tuned to be comfortable, never reversing.
 
 Why not highway-env's IDMVehicle as it is: its lateral gains give ~9 m/s^2 lateral acceleration in lane
-changes, it drives 10 m/s through 9 m-radius turns, it can reverse, and it never moves over for an exit.
-This subclass adds (1) a curvature speed profile along the route (lateral acceleration <= A_LAT_MAX, braking
-into curves at DECEL_CURVE), (2) softer lane-keeping gains and rate limits on steering and acceleration
-(jerk), (3) mandatory lane changes toward the lanes that continue along the route, and (4) speed >= 0.
-The same vehicle can be driven externally (`external_control`), in which case only (4) applies.
+changes, its heading controller ignores the bicycle model's slip (a steady inward offset on tight curves),
+it drives 10 m/s through 9 m-radius turns, it can reverse, it never yields at junctions and it never moves
+over for an exit. This subclass adds (1) a curvature speed profile along the route (lateral acceleration
+<= A_LAT_MAX, braking into curves at DECEL_CURVE), (2) a course controller with a curvature feed-forward and
+a lateral-acceleration budget for corrections and lane changes, (3) rate limits on steering and acceleration
+(jerk) and a smooth stop, (4) yielding at crossings (gap acceptance against the other vehicles' predicted
+routes, respecting lane priorities), (5) mandatory lane changes toward the lanes that continue along the
+route, and (6) speed >= 0. The same vehicle can be driven externally (`external_control`), in which case
+only (6) applies.
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ class ExpertVehicle(IDMVehicle):
     COMFORT_ACC_MAX = 1.5
     COMFORT_ACC_MIN = -3.0
     BRAKE_MAX = 4.0
-    JERK_MAX = 3.5
+    JERK_MAX = 3.0  # |jerk| cap on every change of acceleration ...
+    JERK_EMERGENCY = 6.0  # ... except a braking onset when IDM asks for more than BRAKE_EMERGENCY
+    BRAKE_EMERGENCY = 3.5
     TIME_WANTED = 1.5
     DISTANCE_WANTED = 8.0
     # lateral -- softer than the defaults (KP_LATERAL 1/0.6, KP_HEADING 5)
@@ -37,15 +43,26 @@ class ExpertVehicle(IDMVehicle):
     KP_HEADING = 2.5
     TAU_PURSUIT = 0.3
     YAW_ACC_MAX = 1.0  # rad/s^2: sets the (speed-dependent) steering rate limit
+    A_LAT_CORRECTION = 0.9  # m/s^2: lateral acceleration budget of lane changes, on top of curves
+    A_LAT_KEEP = 1.5  # m/s^2: the same for lane keeping (seams where lanes join at an angle need more)
     # curve speed profile
-    A_LAT_MAX = 2.0
+    A_LAT_MAX = 1.8
     DECEL_CURVE = 1.2
+    K_SPEED = 1.0  # 1/s: gain of the curve-speed tracking
     MIN_CURVE_SPEED = 3.0
     ROUTE_END_MARGIN_M = 6.0
+    # junctions: yield to anyone who reaches a crossing point of our route before we have cleared it
+    CONFLICT_RADIUS_M = 3.0
+    CONFLICT_HORIZON_S = 5.0
+    CONFLICT_LOOKAHEAD_M = 45.0
+    YIELD_GAP_S = 1.5
+    STOP_MARGIN_M = 3.0
     # lane changes
     LANE_CHANGE_DELAY = 2.0
+    MANDATORY_CHANGE_DELAY = 0.5
     POLITENESS = 0.3
     LANE_CHANGE_MIN_ACC_GAIN = 0.4
+    NO_CHANGE_CURVATURE = 0.01  # 1/m: no discretionary lane change where the route is this curved
 
     def __init__(self, road: Road, position: np.ndarray, heading: float = 0.0, speed: float = 0.0,
                  target_lane_index: LaneIndex | None = None, target_speed: float | None = None,
@@ -57,6 +74,7 @@ class ExpertVehicle(IDMVehicle):
         self.good_lanes: dict[tuple[str, str], set[int]] = {}
         self.cruise_speed = float(target_speed or speed or 20.0)
         self.external_control: tuple[float, float] | None = None  # (accel, sim steering) for one tick
+        self.yield_at_junctions = False  # the sim turns it on for scenarios with crossings
         self._prev_acc = 0.0
         self._prev_steer = 0.0
 
@@ -76,18 +94,44 @@ class ExpertVehicle(IDMVehicle):
         return ego
 
     # ---- longitudinal ---------------------------------------------------------------------------------
-    def curve_speed(self) -> float:
-        """Highest speed from which every curve ahead can be taken at A_LAT_MAX after braking at DECEL_CURVE."""
+    # ---- longitudinal ---------------------------------------------------------------------------------
+    def _profile_speed(self) -> tuple[float, bool]:
+        """(speed the curves ahead allow after braking at DECEL_CURVE, whether the binding curve lies ahead)."""
         if self.path is None:
-            return self.cruise_speed
+            return self.cruise_speed, False
         self.path_index = self.path.project(self.position, self.path_index)
         i0 = self.path_index
         i1 = min(len(self.path.s), i0 + 250)
         kappa = np.abs(self.path.curvature[i0:i1])
+        radius = getattr(self.lane, "radius", None)
+        if radius:  # on a circular lane other than the route's (inner lane): its own curvature here
+            kappa[:10] = np.maximum(kappa[:10], 1.0 / float(radius))
         v_allowed = np.sqrt(self.A_LAT_MAX / np.maximum(kappa, 1e-6))
         dist = np.maximum(self.path.s[i0:i1] - self.path.s[i0] - self.LENGTH / 2, 0.0)
         reach = np.sqrt(v_allowed**2 + 2 * self.DECEL_CURVE * dist)
-        return float(max(self.MIN_CURVE_SPEED, min(self.cruise_speed, reach.min())))
+        j = int(np.argmin(reach))
+        v = float(max(self.MIN_CURVE_SPEED, min(self.cruise_speed, reach[j])))
+        return v, bool(dist[j] > 0.5 and reach[j] < self.cruise_speed)
+
+    def curve_speed(self) -> float:
+        """Highest speed from which every curve ahead can be taken at A_LAT_MAX after braking at DECEL_CURVE."""
+        return self._profile_speed()[0]
+
+    def curve_acceleration(self) -> float:
+        """Track the curve speed profile: feed-forward braking at DECEL_CURVE on its slope, plus a P term."""
+        v_prof, braking = self._profile_speed()
+        if self.speed < v_prof - 2.0:
+            return self.ACC_MAX
+        ff = -self.DECEL_CURVE if braking else 0.0
+        return float(ff + self.K_SPEED * (v_prof - self.speed))
+
+    def stop_acceleration(self, distance: float) -> float:
+        """IDM braking toward a standing point `distance` metres ahead of the front bumper."""
+        if distance <= 0.5:
+            return -self.BRAKE_MAX if self.speed > 0.05 else 0.0
+        gap = self.DISTANCE_WANTED * 0.3 + self.speed * self.TIME_WANTED + self.speed**2 / (
+            2 * np.sqrt(self.COMFORT_ACC_MAX * -self.COMFORT_ACC_MIN))
+        return float(-self.COMFORT_ACC_MAX * (gap / distance) ** 2 + self.COMFORT_ACC_MAX)
 
     def route_end_acceleration(self) -> float:
         """IDM braking toward a standing point ROUTE_END_MARGIN_M before the route's end (arrive and stop).
@@ -100,35 +144,107 @@ class ExpertVehicle(IDMVehicle):
         remaining = float(self.path.s[-1] - self.path.s[self.path_index]) - self.ROUTE_END_MARGIN_M
         if remaining > 120.0:
             return self.ACC_MAX
-        if remaining <= 0.5:
-            return -self.BRAKE_MAX if self.speed > 0 else 0.0
-        gap = self.DISTANCE_WANTED * 0.3 + self.speed * self.TIME_WANTED + self.speed**2 / (
-            2 * np.sqrt(self.COMFORT_ACC_MAX * -self.COMFORT_ACC_MIN))
-        return float(-self.COMFORT_ACC_MAX * (gap / remaining) ** 2 + self.COMFORT_ACC_MAX)
+        return self.stop_acceleration(remaining)
+
+    def junction_acceleration(self) -> float:
+        """Yield at crossings: IDM-stop before the first conflict point of the route ahead, if we must give way.
+
+        A conflict is another vehicle whose constant-speed prediction along its own route passes within
+        CONFLICT_RADIUS_M of our route ahead. We give way when it gets there before we would have cleared the
+        point (plus YIELD_GAP_S), unless its lane has lower priority and it can still stop (RegulatedRoad
+        makes it yield), or we can no longer stop before the point (then we commit).
+        """
+        if self.path is None or not self.yield_at_junctions:
+            return self.ACC_MAX
+        i0 = self.path_index
+        i1 = int(np.searchsorted(self.path.s, self.path.s[i0] + self.CONFLICT_LOOKAHEAD_M))
+        ahead = self.path.xy[i0:i1]
+        if len(ahead) < 2:
+            return self.ACC_MAX
+        s_ahead = self.path.s[i0:i1] - self.path.s[i0]
+        times = np.arange(0.0, self.CONFLICT_HORIZON_S + 1e-9, 0.25)
+        my_priority = getattr(self.lane, "priority", 0)
+        forward = np.array([np.cos(self.heading), np.sin(self.heading)])
+        best = self.ACC_MAX
+        for other in self.road.vehicles:
+            if other is self or np.linalg.norm(other.position - self.position) > self.CONFLICT_LOOKAHEAD_M + 40:
+                continue
+            d_now = np.linalg.norm(ahead - other.position[None, :], axis=1)
+            k_now = int(np.argmin(d_now))
+            dh = abs(float(utils.wrap_to_pi(other.heading - self.path.heading[i0 + k_now])))
+            if d_now[k_now] < self.CONFLICT_RADIUS_M and dh < np.pi / 4:
+                continue  # already on our route, same direction: a leader, IDM handles it
+            rel = other.position - self.position
+            if np.linalg.norm(rel) < 3 * self.LENGTH and float(np.dot(rel, forward)) < 0:
+                continue  # behind us
+            pos = self._predict(other, times)
+            hit = np.linalg.norm(pos[:, None, :] - ahead[None, :, :], axis=2) < self.CONFLICT_RADIUS_M  # (T, M)
+            if not hit.any():
+                continue
+            t_idx = int(np.argmax(hit.any(axis=1)))
+            d_conflict = float(s_ahead[int(np.argmax(hit[t_idx]))]) - self.LENGTH / 2
+            t_other = float(times[t_idx])
+            clear = max(d_conflict + 2 * self.CONFLICT_RADIUS_M + self.LENGTH, 0.0)
+            a = 1.0  # we would clear it accelerating gently from the current speed
+            t_clear = (-self.speed + np.sqrt(self.speed**2 + 2 * a * clear)) / a
+            if t_other > t_clear + self.YIELD_GAP_S:
+                continue
+            stop_at = d_conflict - self.STOP_MARGIN_M
+            if self.speed**2 / (2 * self.BRAKE_MAX) > stop_at + 1.0:
+                continue  # too late to stop before it: commit
+            other_priority = getattr(getattr(other, "lane", None), "priority", 0)
+            if other_priority < my_priority and other.speed * t_other > other.speed**2 / (2 * 5.0) + 2.0:
+                continue  # it has to give way and still can
+            best = min(best, self.stop_acceleration(stop_at))
+        return best
+
+    @staticmethod
+    def _predict(other: Vehicle, times: np.ndarray) -> np.ndarray:
+        """(T, 2) constant-speed positions of `other` along its route (straight ahead if it has none)."""
+        if getattr(other, "route", None) and hasattr(other, "predict_trajectory_constant_speed"):
+            try:
+                pos, _ = other.predict_trajectory_constant_speed(times[1:])
+                return np.vstack([other.position[None, :], np.asarray(pos)])
+            except (IndexError, KeyError, ValueError):
+                pass  # a route whose lane ids do not match the network
+        direction = np.array([np.cos(other.heading), np.sin(other.heading)])
+        return other.position[None, :] + times[:, None] * float(other.speed) * direction[None, :]
 
     def steering_control(self, target_lane_index: LaneIndex) -> float:
-        """highway-env's cascaded lateral/heading controller plus a curvature feed-forward term.
+        """Lane-keeping controller on the target lane: slip-compensated heading loop plus curvature feed-forward.
 
-        The feed-forward (yaw rate = v * lane curvature) lets the heading gain stay soft (comfort) without
-        the car drifting to the outside of roundabouts and turns.
+        highway-env's controller aims the *body* heading at the lane heading 0.3 s ahead, but the bicycle
+        model moves along heading + slip; on a tight curve both bias the car inward (off-road in the u-turn).
+        Here the heading reference is the lane heading at the current station minus the steady slip the
+        curve needs (the feed-forward uses the curvature slightly ahead), and the feedback's lateral
+        acceleration is capped so that lane changes and corrections stay comfortable.
         """
         lane = self.road.network.get_lane(target_lane_index)
         s, r = lane.local_coordinates(self.position)
         s_ahead = s + self.speed * self.TAU_PURSUIT
-        heading_lane = lane.heading_at(s_ahead)
         kappa = float(utils.wrap_to_pi(lane.heading_at(s_ahead + 1.0) - lane.heading_at(s_ahead - 1.0))) / 2.0
-        speed = utils.not_zero(self.speed)
-        heading_cmd = np.arcsin(np.clip(-self.KP_LATERAL * r / speed, -1, 1))
-        heading_ref = heading_lane + np.clip(heading_cmd, -np.pi / 4, np.pi / 4)
-        heading_rate = self.speed * kappa + self.KP_HEADING * utils.wrap_to_pi(heading_ref - self.heading)
+        speed = max(float(self.speed), 1.0)
+        # body heading that makes the course follow the lane: minus the steady slip the curve needs
+        slip_ss = float(np.arcsin(np.clip(self.LENGTH / 2 * kappa, -1, 1)))
+        course_cmd = np.arcsin(np.clip(-self.KP_LATERAL * r / speed, -1, 1))
+        heading_ref = lane.heading_at(s) - slip_ss + float(np.clip(course_cmd, -np.pi / 6, np.pi / 6))
+        feedback = self.KP_HEADING * float(utils.wrap_to_pi(heading_ref - self.heading))
+        # budget: tight for a lane change (same road), looser for keeping, none at a badly joined lane seam
+        changing = target_lane_index[:2] == self.lane_index[:2] and target_lane_index != self.lane_index
+        error = abs(float(utils.wrap_to_pi(lane.heading_at(s) - self.heading)))
+        budget = self.A_LAT_CORRECTION if changing else (self.A_LAT_KEEP if error < 0.3 else 10.0)
+        cap = budget / speed
+        heading_rate = self.speed * kappa + float(np.clip(feedback, -cap, cap))
         slip = np.arcsin(np.clip(self.LENGTH / 2 / speed * heading_rate, -1, 1))
         return float(np.clip(np.arctan(2 * np.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
 
     def _smooth(self, acc: float, steer: float) -> tuple[float, float]:
         acc = float(np.clip(acc, -self.BRAKE_MAX, self.ACC_MAX))
-        # jerk limit, but never delay braking that is harder than comfortable (a safety override)
-        jerk_cap = self.JERK_MAX * DT if acc > self.COMFORT_ACC_MIN else 3 * self.JERK_MAX * DT
-        acc = float(np.clip(acc, self._prev_acc - jerk_cap, self._prev_acc + self.JERK_MAX * DT))
+        jerk_down = self.JERK_EMERGENCY if acc < -self.BRAKE_EMERGENCY else self.JERK_MAX
+        acc = float(np.clip(acc, self._prev_acc - jerk_down * DT, self._prev_acc + self.JERK_MAX * DT))
+        # stop smoothly: braking fades out as the speed goes to zero (|a| <= sqrt(2 J v)), no step at standstill
+        if acc < 0:
+            acc = max(acc, -float(np.sqrt(2 * self.JERK_MAX * max(float(self.speed), 0.0))))
         # yaw acc ~ v / (L/2) * d(beta)/dt and beta ~ steer / 2, so the wheel rate limit falls with speed
         rate = float(np.clip(self.YAW_ACC_MAX * self.LENGTH / max(self.speed, 1.0), 0.2, 1.5))
         steer = float(np.clip(steer, self._prev_steer - rate * DT, self._prev_steer + rate * DT))
@@ -146,7 +262,7 @@ class ExpertVehicle(IDMVehicle):
             return
         self.follow_road()
         self.change_lane_policy()
-        self.target_speed = self.curve_speed()
+        self.target_speed = self.cruise_speed
         steer = float(np.clip(self.steering_control(self.target_lane_index),
                               -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
         front, rear = self.road.neighbour_vehicles(self, self.lane_index)
@@ -154,7 +270,7 @@ class ExpertVehicle(IDMVehicle):
         if self.lane_index != self.target_lane_index:
             front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
             acc = min(acc, self.acceleration(ego_vehicle=self, front_vehicle=front, rear_vehicle=rear))
-        acc = min(acc, self.route_end_acceleration())
+        acc = min(acc, self.curve_acceleration(), self.route_end_acceleration(), self.junction_acceleration())
         if self.speed <= 0.05 and acc < 0:
             acc = 0.0  # standing: never roll backwards
         acc, steer = self._smooth(acc, steer)
@@ -174,20 +290,23 @@ class ExpertVehicle(IDMVehicle):
         if self.lane_index != self.target_lane_index:
             super().change_lane_policy()  # ongoing change: keep highway-env's abort logic
             return
-        if not utils.do_every(self.LANE_CHANGE_DELAY, self.timer):
+        road_key = self.lane_index[:2]
+        good = self.good_lanes.get(road_key)
+        current = self.lane_index[2]
+        mandatory = bool(good) and current not in good
+        if not utils.do_every(self.MANDATORY_CHANGE_DELAY if mandatory else self.LANE_CHANGE_DELAY, self.timer):
             return
         self.timer = 0
         if abs(self.speed) < 1:
             return
-        road_key = self.lane_index[:2]
-        good = self.good_lanes.get(road_key)
-        current = self.lane_index[2]
-        if good and current not in good:
+        if mandatory:
             step = 1 if min(good, key=lambda g: abs(g - current)) > current else -1
             cand = (road_key[0], road_key[1], current + step)
             if self._lane_exists(cand) and self._safe_to_enter(cand):
                 self.target_lane_index = cand
             return
+        if self._route_curved_ahead():
+            return  # no discretionary change in a curve or a junction
         for lane_index in self.road.network.side_lanes(self.lane_index):
             if good is not None and lane_index[2] not in good:
                 continue
@@ -196,6 +315,14 @@ class ExpertVehicle(IDMVehicle):
             if self.mobil(lane_index):
                 self.target_lane_index = lane_index
                 return
+
+    def _route_curved_ahead(self, horizon_s: float = 4.0) -> bool:
+        """Whether the route within the next `horizon_s` seconds (at least 30 m) bends noticeably."""
+        if self.path is None:
+            return False
+        i0 = self.path_index
+        i1 = int(np.searchsorted(self.path.s, self.path.s[i0] + max(30.0, self.speed * horizon_s)))
+        return bool(np.any(np.abs(self.path.curvature[i0:i1 + 1]) > self.NO_CHANGE_CURVATURE))
 
     def _lane_exists(self, index: LaneIndex) -> bool:
         lanes = self.road.network.graph.get(index[0], {}).get(index[1], [])

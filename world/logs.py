@@ -26,6 +26,17 @@ DROP_COUNTS: Counter[str] = Counter()  # reason -> number of dropped episodes in
 last_drop_reason: str | None = None
 
 
+def align_agent_frames(frames: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-tick (ids (N_t,), states (N_t, 6)) -> (ids (N,) sorted int64, agents (T, N, 6), NaN where absent)."""
+    ids = np.array(sorted({int(i) for f_ids, _ in frames for i in f_ids}), dtype=np.int64)
+    col = {int(v): k for k, v in enumerate(ids)}
+    agents = np.full((len(frames), len(ids), len(AGENT_FIELDS)), np.nan)
+    for t, (f_ids, states) in enumerate(frames):
+        for i, row in zip(f_ids, states, strict=True):
+            agents[t, col[int(i)]] = row
+    return ids, agents
+
+
 def rollout_episode(scenario: str, seed: int, split: str, duration_s: float = 20.0,
                     density: float = 1.0) -> EpisodeLog | None:
     """Drive the expert for `duration_s` at 10 Hz and log every vehicle; None (reason recorded) if dropped."""
@@ -58,12 +69,7 @@ def rollout_episode(scenario: str, seed: int, split: str, duration_s: float = 20
         last_drop_reason = reason
         DROP_COUNTS[reason] += 1
         return None
-    ids = np.array(sorted({int(i) for f_ids, _ in frames for i in f_ids}), dtype=np.int64)
-    col = {int(v): k for k, v in enumerate(ids)}
-    agents = np.full((n_steps, len(ids), len(AGENT_FIELDS)), np.nan)
-    for t, (f_ids, states) in enumerate(frames):
-        for i, row in zip(f_ids, states, strict=True):
-            agents[t, col[int(i)]] = row
+    ids, agents = align_agent_frames(frames)
     # the first sample has no finite difference: copy the second so accel / yaw rate do not jump at t = 0
     if n_steps > 1:
         ego[0, 4:6] = ego[1, 4:6]

@@ -150,12 +150,9 @@ class ClosedLoopEpisode:
 
     def episode_log(self) -> EpisodeLog:
         """The closed-loop run as a 10 Hz EpisodeLog (what the traffic actually did), for scoring and replay."""
-        ids = np.array(sorted({int(i) for f_ids, _ in self._agent_frames for i in f_ids}), dtype=np.int64)
-        col = {int(v): k for k, v in enumerate(ids)}
-        agents = np.full((len(self._agent_frames), len(ids), len(AGENT_FIELDS)), np.nan)
-        for t, (f_ids, states) in enumerate(self._agent_frames):
-            for i, row in zip(f_ids, states, strict=True):
-                agents[t, col[int(i)]] = row
+        from world.logs import align_agent_frames
+
+        ids, agents = align_agent_frames(self._agent_frames)
         return EpisodeLog(
             scenario=self.scenario, seed=self.seed, split="closed_loop", geometry=self.sim.geometry,
             route_lanes=list(self.sim.route_lanes), route_centerline=self.sim.route_centerline.copy(),

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
+from runtime.geometry import wrap_angle
 from world.expert import ExpertVehicle
 from world.geometry import RoutePath, lane_id_str, lane_successors, road_geometry, route_path, to_navsim
 from world.scenarios import BuiltScenario, build_scenario, good_lanes
@@ -21,11 +22,8 @@ from world.types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, EGO_LENGTH_M, EGO_WI
 DT_S = 0.1
 COMMAND_LOOKAHEAD_M = 30.0
 COMMAND_ANGLE_RAD = 0.35
+YIELDING_SCENARIOS = ("intersection", "roundabout")  # the expert gives way at crossings there
 OFF_ROAD_TOLERANCE_M = 0.3  # a box corner may poke this far out (polygon sampling error) before "off-road"
-
-
-def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def box_corners(x: float, y: float, heading: float, length: float, width: float) -> np.ndarray:
@@ -58,6 +56,7 @@ class WorldSim:
         cruise = float(min(limit, max(float(old.speed), 8.0) if self.scenario != "racetrack" else limit))
         lanes_ok = good_lanes(net, built.route, lane_successors(net))
         self.ego = ExpertVehicle.take_over(old, built.route, self.path, lanes_ok, cruise_speed=cruise)
+        self.ego.yield_at_junctions = self.scenario in YIELDING_SCENARIOS
         vehicles = self.road.vehicles
         vehicles[vehicles.index(old)] = self.ego
         env = built.env
