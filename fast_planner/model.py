@@ -272,4 +272,7 @@ def load_planner(path: str | Path, preset: str | None = None, vocab_id: str | No
         net.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:
         raise ValueError(f"{path}: weights do not match the stored config ({str(exc).splitlines()[0]})") from None
+    if ckpt.get("vocabulary") is None:
+        raise ValueError(f"{path} carries no goal vocabulary (the goal cache needs it for DAC-KE)")
+    net.vocabulary = np.asarray(ckpt["vocabulary"], dtype=np.float32)[:, :2]  # the goal cache's (K, 2) points
     return net.to(device).eval()

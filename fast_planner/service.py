@@ -189,6 +189,7 @@ class PlannerService:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--checkpoint", default=None, help="planner checkpoint (default: the shipped one)")
+    parser.add_argument("--preset", default="tiny", help="the checkpoint's preset (checked on load)")
     parser.add_argument("--model-factory", default=None, help="module:function returning a PlannerModel")
     parser.add_argument("--extension", choices=("dac", "linear", "mlp"), default="dac", help="goal extension")
     parser.add_argument("--max-age-frames", type=int, default=3)
@@ -199,9 +200,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def build_model(args: argparse.Namespace) -> PlannerModel:
     if args.model_factory:
         return load_factory(args.model_factory)()
-    from fast_planner.model import load_planner_model
+    from fast_planner.model import load_planner
+    from perception.checkpoint import shipped_checkpoint
 
-    return load_planner_model(args.checkpoint)
+    return load_planner(args.checkpoint or shipped_checkpoint("planner", args.preset), preset=args.preset)
 
 
 def run(args: argparse.Namespace) -> int:

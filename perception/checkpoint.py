@@ -15,6 +15,13 @@ import numpy as np
 import torch
 
 CHECKPOINT_FORMAT = "mimir-checkpoint/1"
+# The checkpoints `mimir demo` and the services load when none is given: checkpoints/<preset>/<kind>.pt.
+SHIPPED_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
+
+
+def shipped_checkpoint(kind: str, preset: str = "tiny") -> Path:
+    """Path of the shipped checkpoint of `kind` ("guidance" or "planner") for `preset`."""
+    return SHIPPED_DIR / preset / f"{kind}.pt"
 
 
 def array_id(array: np.ndarray) -> str:

@@ -157,6 +157,13 @@ class PerceptionEncoder(nn.Module):
         return out
 
 
+def _tensor(x: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """A tensor of x; read-only arrays (zero-copy message views) are copied, torch needs writable memory."""
+    if isinstance(x, np.ndarray) and not x.flags.writeable:
+        x = x.copy()
+    return torch.as_tensor(x)
+
+
 def prepare_inputs(batch: dict[str, np.ndarray | torch.Tensor], device: torch.device | str = "cpu") -> dict:
     """Convert dataset arrays (uint8 HWC camera, uint8 hit counts) to network tensors; adds a batch axis to a
     single sample. Raises ValueError on a missing field or a wrong shape."""
@@ -164,19 +171,19 @@ def prepare_inputs(batch: dict[str, np.ndarray | torch.Tensor], device: torch.de
     for key in ("camera", "lidar_bev", "ego_status"):
         if key not in batch:
             raise ValueError(f"sample is missing field {key!r}")
-    cam = torch.as_tensor(np.asarray(batch["camera"]) if isinstance(batch["camera"], np.ndarray) else batch["camera"])
+    cam = _tensor(batch["camera"])
     if cam.dim() == 3:
         cam = cam[None]
     if cam.dim() != 4 or cam.shape[-1] != 3:
         raise ValueError(f"camera must be (H, W, 3) or (B, H, W, 3), got {tuple(cam.shape)}")
     out["camera"] = cam.to(device).permute(0, 3, 1, 2).float().div_(255.0)
-    lid = torch.as_tensor(batch["lidar_bev"])
+    lid = _tensor(batch["lidar_bev"])
     if lid.dim() == 3:
         lid = lid[None]
     if lid.dim() != 4 or lid.shape[1] != 1:
         raise ValueError(f"lidar_bev must be (1, H, W) or (B, 1, H, W), got {tuple(lid.shape)}")
     out["lidar"] = lid.to(device).float().clamp_(0, LIDAR_HIT_CLIP).div_(LIDAR_HIT_CLIP)
-    st = torch.as_tensor(batch["ego_status"]).to(device).float()
+    st = _tensor(batch["ego_status"]).to(device).float()
     if st.dim() == 1:
         st = st[None]
     if st.shape[-1] != 8:

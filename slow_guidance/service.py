@@ -111,15 +111,17 @@ class GuidanceService:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--checkpoint", default=None, help="guidance checkpoint (default: the shipped one)")
+    parser.add_argument("--preset", default="tiny", help="the checkpoint's preset (checked on load)")
     parser.add_argument("--model-factory", default=None, help="module:function returning a GuidanceModel")
 
 
 def build_model(args: argparse.Namespace) -> GuidanceModel:
     if args.model_factory:
         return load_factory(args.model_factory)()
-    from slow_guidance.model import load_guidance_model
+    from perception.checkpoint import shipped_checkpoint
+    from slow_guidance.model import load_guidance
 
-    return load_guidance_model(args.checkpoint)
+    return load_guidance(args.checkpoint or shipped_checkpoint("guidance", args.preset), preset=args.preset)
 
 
 def run(args: argparse.Namespace) -> int:
