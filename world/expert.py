@@ -93,6 +93,20 @@ class ExpertVehicle(IDMVehicle):
         ego.target_speed = float(cruise_speed)
         return ego
 
+    def settle_start(self, max_brake: float = 1.5) -> None:
+        """Make the start state consistent: at most cruise speed, slow enough that the leader needs no hard
+        braking (the envs start the ego at 30 m/s on 20 m/s roads or 25 m behind slower traffic), and the
+        acceleration memory at the acceleration the expert wants (no jerk spike on the first tick)."""
+        v_max = min(float(self.speed), self.cruise_speed, self.curve_speed())
+        front, _ = self.road.neighbour_vehicles(self, self.lane_index)
+        for v in np.arange(v_max, -0.25, -0.5):
+            self.speed = float(max(v, 0.0))
+            if front is None or self.acceleration(ego_vehicle=self, front_vehicle=front) >= -max_brake:
+                break
+        acc = self.acceleration(ego_vehicle=self, front_vehicle=front)
+        acc = min(acc, self.curve_acceleration(), self.route_end_acceleration())
+        self._prev_acc = float(np.clip(acc, -max_brake, self.COMFORT_ACC_MAX))
+
     # ---- longitudinal ---------------------------------------------------------------------------------
     # ---- longitudinal ---------------------------------------------------------------------------------
     def _profile_speed(self) -> tuple[float, bool]:

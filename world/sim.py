@@ -59,6 +59,7 @@ class WorldSim:
         self.ego.yield_at_junctions = self.scenario in YIELDING_SCENARIOS
         vehicles = self.road.vehicles
         vehicles[vehicles.index(old)] = self.ego
+        self.ego.settle_start()  # after the swap: the env's own ego must not count as a leader
         env = built.env
         env.vehicle = self.ego
         env.controlled_vehicles = [self.ego]
