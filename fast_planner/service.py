@@ -147,9 +147,10 @@ class PlannerService:
             self._busy_since = None
 
     def _plan(self, frame: SensorFrame) -> None:
-        t0 = time.perf_counter()
+        t_wait = time.perf_counter()
         self._wait_for_guidance(frame.frame_id)
-        t_ext = time.perf_counter()
+        t0 = t_ext = time.perf_counter()
+        self.node.stats.record("guidance_wait", (t0 - t_wait) * 1e3)
         ego_pose = np.asarray(frame.ego_pose, dtype=np.float64)
         with self._cond:
             q = self.cache.query(frame.frame_id, frame.stamp_ns / 1e9, ego_pose)

@@ -1,15 +1,298 @@
-"""`mimir demo`: the main job (closed-loop driving on the shipped checkpoint). Not built yet."""
+"""`mimir demo`: the main job. Launch the `sim` profile on the shipped checkpoint, drive a mix of scenarios
+closed-loop, show a live table, and write runs/<stamp>/ (session.mcap, report.md, report.json, BEV pictures).
+
+Everything runs as real processes under the built-in supervisor (the same unit files systemd would use):
+recorder, slow guidance, fast planner and world, on a free loopback port range so several demos can share a
+machine. The demo itself is a connect-only zenoh tool that listens to the stats and episode topics.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import hashlib
+import json
+import shlex
+import socket
+import sys
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
 
 from runtime.cli import CliError
+from runtime.stats import format_stats_table
+from schemas.messages import Episode, ModuleStats
+
+DEFAULT_SCENARIOS = "highway,exit,roundabout,intersection"
+WORLD_UNIT = "mimir-world.service"
+
+
+def free_base_port(span: int = 4) -> int:
+    """The first of `span` consecutive free loopback ports (bind-tested)."""
+    import random
+
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randint(20000, 60000)
+        try:
+            socks = []
+            for p in range(base, base + span):
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise CliError("no free loopback port range for the stack")
+
+
+def file_sha(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+class Monitor:
+    """Collects the latest ModuleStats per node and the episode events, as a connect-only zenoh tool."""
+
+    def __init__(self, namespace: str, network: Any) -> None:
+        from runtime.node import Node
+
+        self.node = Node("mimir-demo", namespace, network, listen=False, stats_period_s=0)
+        self.latest: dict[str, ModuleStats] = {}
+        self.episodes: list[Episode] = []
+        self._lock = threading.Lock()
+        self.node.subscribe("stats/*", self._on_stats, depth=64, key_expr=f"mimir/{namespace}/stats/*")
+        self.node.subscribe("episode", self._on_episode, depth=64)
+
+    def _on_stats(self, msg: ModuleStats) -> None:
+        with self._lock:
+            self.latest[msg.node] = msg
+
+    def _on_episode(self, msg: Episode) -> None:
+        with self._lock:
+            self.episodes.append(msg)
+
+    def snapshot(self) -> tuple[dict[str, ModuleStats], list[Episode]]:
+        with self._lock:
+            return dict(self.latest), list(self.episodes)
+
+    def close(self) -> None:
+        self.node.close()
+
+
+def live_text(latest: dict[str, ModuleStats], episodes: list[Episode], total: int, elapsed_s: float) -> str:
+    done = [e for e in episodes if e.event == "end"]
+    lines = [f"mimir demo: {len(done)}/{total} episodes, {elapsed_s:.0f} s", format_stats_table(latest)]
+    planner = latest.get("fast_planner")
+    if planner is not None:
+        modes = {k[5:]: v for k, v in planner.counters.items() if k.startswith("mode_")}
+        lines.append("guidance modes so far: " + ", ".join(f"{k} {v}" for k, v in sorted(modes.items())))
+    for e in done[-6:]:
+        s = e.scores
+        lines.append(
+            f"  episode {e.episode} {e.scenario:<12} seed {e.seed}: EPDMS {s.get('epdms', float('nan')):.3f}  "
+            f"route {s.get('route_completion', 0):.2f}  crashed {bool(s.get('crashed'))}  ({e.reason})"
+        )
+    return "\n".join(lines)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="runs")
+    parser.add_argument("--scenarios", default=DEFAULT_SCENARIOS, help="comma list (world.splits.SCENARIOS)")
+    parser.add_argument("--episodes", type=int, default=4, help="episodes, round-robin over the scenarios")
+    parser.add_argument("--seeds", default="900000:900100", help="A:B (default: the holdout split)")
+    parser.add_argument("--duration", type=float, default=15.0, help="simulated seconds per episode")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--rate", type=float, default=2.0, help="realtime: frames per wall-clock second")
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--checkpoint-dir", default=None, help="guidance.pt + planner.pt (default: shipped)")
+    parser.add_argument("--out", default="runs", help="parent directory of runs/<stamp>/")
+    parser.add_argument("--timeout", type=float, default=1500.0, help="give up after this many seconds")
+    parser.add_argument("--pictures", type=int, default=16, help="BEV pictures to draw (0: none)")
 
 
 def run(args: argparse.Namespace) -> int:
-    raise CliError("the demo is not built yet (it needs the world, the networks and a shipped checkpoint)")
+    from perception.checkpoint import SHIPPED_DIR
+    from runtime.launcher import Supervisor, resolve_profile, units_for_profile
+    from runtime.transport import LocalNetwork
+    from world.splits import parse_scenarios, parse_seeds
+
+    scenarios = parse_scenarios(args.scenarios)
+    seeds = parse_seeds(args.seeds)
+    if args.episodes <= 0 or args.episodes > len(seeds):
+        raise CliError(f"--episodes must be in 1..{len(seeds)} (the number of --seeds)")
+    ckpt_dir = Path(args.checkpoint_dir) if args.checkpoint_dir else SHIPPED_DIR / args.preset
+    ckpts = {kind: ckpt_dir / f"{kind}.pt" for kind in ("guidance", "planner")}
+    for kind, path in ckpts.items():
+        if not path.is_file():
+            raise CliError(f"no {kind} checkpoint at {path} (train one: see docs/results.md, `make checkpoint`)")
+    out = Path(args.out) / datetime.now().strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=False)
+    port = free_base_port()
+    metadata = {
+        "command": "mimir demo " + " ".join(shlex.quote(a) for a in sys.argv[2:]),
+        "checkpoints": {k: {"path": str(p), "sha256_16": file_sha(p)} for k, p in ckpts.items()},
+        "preset": args.preset,
+        "mode": args.mode,
+        "scenarios": list(scenarios),
+        "seeds": args.seeds,
+    }
+    common = ["--mode", args.mode, "--log-level", "WARNING"]
+    profile = resolve_profile("sim")
+    profile = dataclasses.replace(
+        profile,
+        env={**profile.env, "MIMIR_ZENOH_BASE_PORT": str(port)},
+        unit_args={
+            WORLD_UNIT: (*common, "--preset", args.preset, "--scenarios", ",".join(scenarios),
+                         "--episodes", str(args.episodes), "--seeds", args.seeds, "--duration", str(args.duration),
+                         "--rate", str(args.rate), "--results", str(out / "episodes.jsonl")),
+            "mimir-slow-guidance.service": (*common, "--preset", args.preset, "--checkpoint", str(ckpts["guidance"])),
+            "mimir-fast-planner.service": (*common, "--preset", args.preset, "--checkpoint", str(ckpts["planner"])),
+            "mimir-recorder.service": ("--log-level", "WARNING", "--out", str(out),
+                                       "--metadata", json.dumps(metadata)),
+        },
+    )
+    units = units_for_profile(profile)
+    print(f"mimir demo: {args.episodes} episodes of {', '.join(scenarios)} in {args.mode} mode -> {out}", flush=True)
+    monitor = Monitor("default", LocalNetwork(base_port=port))
+    supervisor = Supervisor(units, out / "launch")
+    t0 = time.monotonic()
+    ok = False
+    try:
+        print("starting recorder, guidance, planner and world (loading models takes a few seconds) ...", flush=True)
+        if not supervisor.start(timeout=240):
+            raise CliError("the stack did not start: " + "; ".join(s.line() for s in supervisor.status()))
+        ok = watch(supervisor, monitor, args, t0)
+    finally:
+        supervisor.stop()
+        supervisor.close()
+        latest, episodes = monitor.snapshot()
+        monitor.close()
+    report = write_report(out, args, latest, episodes, time.monotonic() - t0)
+    print(f"\nwrote {out}/report.md, report.json, session.mcap and {report['pictures']} BEV pictures")
+    print(f"overall: EPDMS {report['overall'].get('epdms', float('nan')):.3f}, "
+          f"collisions {report['overall']['collisions']}, route completion "
+          f"{report['overall'].get('route_completion', 0):.2f}")
+    return 0 if ok else 1
+
+
+def watch(supervisor: Any, monitor: Monitor, args: argparse.Namespace, t0: float) -> bool:
+    """Redraw the live table until the world has driven every episode (it then exits) or the timeout."""
+    interactive = sys.stdout.isatty()
+    last_print = 0.0
+    while True:
+        time.sleep(1.0)
+        latest, episodes = monitor.snapshot()
+        now = time.monotonic()
+        status = {s.name: s for s in supervisor.status()}
+        world = status[WORLD_UNIT]
+        if interactive or now - last_print >= 10.0:
+            text = live_text(latest, episodes, args.episodes, now - t0)
+            print(("\x1b[2J\x1b[H" if interactive else "\n") + text, flush=True)
+            last_print = now
+        if world.active_state in ("inactive", "failed") and world.sub_state in ("dead", "failed"):
+            if world.result != "success":
+                print(f"mimir demo: the world stopped: {world.line()}", file=sys.stderr)
+            return world.result == "success"
+        if now - t0 > args.timeout:
+            print(f"mimir demo: timed out after {args.timeout:.0f} s", file=sys.stderr)
+            return False
+
+
+def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleStats], episodes: list[Episode],
+                 wall_s: float) -> dict[str, Any]:
+    from runtime.recording import summary
+    from runtime.viz import render_recording
+
+    results = []
+    path = out / "episodes.jsonl"
+    if path.is_file():
+        results = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    modules = {
+        node: {"fps": s.fps, "frames_processed": s.frames_processed, "frames_dropped": s.frames_dropped,
+               "rejected": s.rejected, "rss_mb": s.rss_mb,
+               "latency_ms": {m: {"p50": v.p50_ms, "p99": v.p99_ms} for m, v in s.latency.items()}}
+        for node, s in sorted(latest.items())
+    }
+    modes: dict[str, int] = {}
+    for r in results:
+        for k, v in r.get("modes", {}).items():
+            modes[k] = modes.get(k, 0) + v
+    per_scenario: dict[str, dict[str, float]] = {}
+    for scen in sorted({r["scenario"] for r in results}):
+        rs = [r for r in results if r["scenario"] == scen]
+        per_scenario[scen] = summarise(rs)
+    overall = summarise(results)
+    try:
+        rec = summary(out / "session.mcap")
+        recording = {"file": "session.mcap", "messages": rec["message_count"],
+                     "topics": {t: v["count"] for t, v in rec["topics"].items()}}
+    except (FileNotFoundError, ValueError) as exc:
+        recording = {"error": str(exc)}
+    pictures = []
+    if args.pictures > 0 and "error" not in recording:
+        try:
+            pictures = [p.name for p in render_recording(out / "session.mcap", out / "bev", every=6,
+                                                         max_pictures=args.pictures)]
+        except (ValueError, OSError) as exc:
+            print(f"mimir demo: pictures failed: {exc}", file=sys.stderr)
+    report = {"mode": args.mode, "preset": args.preset, "wall_s": wall_s, "episodes": results,
+              "per_scenario": per_scenario, "overall": overall, "guidance_modes": modes, "modules": modules,
+              "recording": recording, "pictures": len(pictures)}
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "report.md").write_text(markdown_report(report, pictures))
+    return report
+
+
+def summarise(rs: list[dict[str, Any]]) -> dict[str, float]:
+    scored = [r["mean_epdms"] for r in rs if r.get("mean_epdms") is not None]
+    km = sum(r["distance_m"] for r in rs) / 1000.0
+    crashes = sum(bool(r["crashed"]) for r in rs)
+    out = {"episodes": len(rs), "collisions": crashes, "off_road": sum(bool(r["off_road"]) for r in rs),
+           "km": km}
+    if rs:
+        out["route_completion"] = sum(r["route_completion"] for r in rs) / len(rs)
+        out["collisions_per_km"] = crashes / km if km > 0 else 0.0
+    if scored:
+        out["epdms"] = sum(scored) / len(scored)
+        pd = [r["mean_pdms"] for r in rs if r.get("mean_pdms") is not None]
+        out["pdms"] = sum(pd) / len(pd)
+    return out
+
+
+def markdown_report(report: dict[str, Any], pictures: list[str]) -> str:
+    def f(v: Any, spec: str = ".3f") -> str:
+        return format(v, spec) if isinstance(v, int | float) else "-"
+
+    lines = [f"# mimir demo ({report['mode']}, preset {report['preset']})", "",
+             f"{len(report['episodes'])} episodes in {report['wall_s']:.0f} s wall.", "",
+             "## Per scenario", "", "| scenario | episodes | EPDMS | PDMS | route completion | collisions | off-road |",
+             "|---|---|---|---|---|---|---|"]
+    for scen, s in [*report["per_scenario"].items(), ("**overall**", report["overall"])]:
+        lines.append(f"| {scen} | {s['episodes']} | {f(s.get('epdms'))} | {f(s.get('pdms'))} | "
+                     f"{f(s.get('route_completion'), '.2f')} | {s['collisions']} | {s['off_road']} |")
+    lines += ["", "## Guidance modes (plans per mode)", "",
+              ", ".join(f"{k}: {v}" for k, v in sorted(report["guidance_modes"].items())) or "-", "",
+              "## Modules (last 5 s window of each node)", "", "| node | FPS | module latencies p50 / p99 ms |",
+              "|---|---|---|"]
+    for node, m in report["modules"].items():
+        lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(m["latency_ms"].items()))
+        lines.append(f"| {node} | {m['fps']:.1f} | {lat} |")
+    lines += ["", "## Episodes", "", "| # | scenario | seed | frames | EPDMS | route | crashed | modes |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in report["episodes"]:
+        lines.append(f"| {r['episode']} | {r['scenario']} | {r['seed']} | {r['frames']} | {f(r.get('mean_epdms'))} | "
+                     f"{r['route_completion']:.2f} | {r['crashed']} | {r.get('modes', {})} |")
+    lines += ["", "## Recording", "", f"`session.mcap`: {report['recording']}", ""]
+    if pictures:
+        lines += ["## BEV pictures", "", "Goal as a cross, its Laplace uncertainty as a 2b ellipse, the 20 "
+                  "candidates faint, the chosen plan coloured by guidance mode.", ""]
+        lines += [f"![{p}](bev/{p})" for p in pictures]
+    return "\n".join(lines) + "\n"

@@ -28,7 +28,11 @@ MODULES = (
 
 
 class NodeStats:
-    """Thread-safe recorder of latencies (ms) per module, frame counters and reject reasons."""
+    """Thread-safe recorder of latencies (ms) per module, frame counters and reject reasons.
+
+    Latency percentiles are over the last `max_samples` samples of each module (not a time window, so a node
+    that pauses between episodes still reports its cost); FPS is the processing rate over the last `window_s`.
+    """
 
     def __init__(self, node: str, window_s: float = 5.0, max_samples: int = 4096) -> None:
         self.node = node
@@ -79,7 +83,7 @@ class NodeStats:
         with self._lock:
             lat = {}
             for module, samples in self._lat.items():
-                values = [ms for t, ms in samples if t >= lo]
+                values = [ms for _, ms in samples]
                 if values:
                     p50, p95, p99 = np.percentile(values, [50, 95, 99])
                     lat[module] = LatencyStats(

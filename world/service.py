@@ -43,6 +43,7 @@ class EpisodeResult:
     off_road: bool
     route_progress_m: float
     route_length_m: float
+    expert_progress_m: float  # how far the expert gets along the route in the same time: completion's 100%
     distance_m: float
     mean_epdms: float | None
     mean_pdms: float | None
@@ -51,7 +52,9 @@ class EpisodeResult:
 
     @property
     def route_completion(self) -> float:
-        return min(1.0, self.route_progress_m / self.route_length_m) if self.route_length_m > 0 else 0.0
+        """Progress along the route relative to the expert's in the same time (routes can be 10 km long)."""
+        target = min(self.route_length_m, self.expert_progress_m)
+        return min(1.0, max(0.0, self.route_progress_m) / target) if target > 0 else 0.0
 
     def as_dict(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -68,7 +71,7 @@ class ClosedLoopEpisode:
             raise ValueError(f"duration_s must be > 0, got {duration_s}")
         self.sim = WorldSim(scenario, seed, density)
         self.spec = spec
-        self.scenario, self.seed, self.episode = scenario, int(seed), int(episode)
+        self.scenario, self.seed, self.episode, self.density = scenario, int(seed), int(episode), float(density)
         self.n_frames = int(round(duration_s / PLAN_DT_S))
         self.frame_id = 0
         self.follower = PlanFollower()
@@ -172,9 +175,21 @@ class ClosedLoopEpisode:
             episode=self.episode, scenario=self.scenario, seed=self.seed, frames=self.frame_id,
             plans_received=len(self.executed), plans_missing=self.plans_missing, crashed=self.sim.crashed,
             off_road=bool(self.sim.off_road), route_progress_m=self.sim.route_progress_m,
-            route_length_m=route_len, distance_m=distance, mean_epdms=epdms, mean_pdms=pdms, metrics=metrics,
+            route_length_m=route_len, expert_progress_m=expert_progress_m(self.scenario, self.seed, self.density,
+                                                                          self.frame_id * PLAN_DT_S),
+            distance_m=distance, mean_epdms=epdms, mean_pdms=pdms, metrics=metrics,
             modes=dict(self.modes),
         )
+
+
+def expert_progress_m(scenario: str, seed: int, density: float, duration_s: float) -> float:
+    """Route progress of the expert driving the same world for `duration_s` (it may crash: then until then)."""
+    sim = WorldSim(scenario, seed, density)
+    for _ in range(int(round(duration_s / DT_S))):
+        sim.step()
+        if sim.crashed:
+            break
+    return sim.route_progress_m
 
 
 def score_executed_plans(
