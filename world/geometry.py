@@ -267,3 +267,30 @@ def route_path(net: RoadNetwork, lanes: list[LaneIndex]) -> RoutePath:
     kernel = np.ones(7) / 7.0
     kappa = np.convolve(np.pad(kappa, 3, mode="edge"), kernel, mode="valid")
     return RoutePath(lanes=list(lanes), xy=xy, s=s, heading=heading, curvature=kappa)
+
+
+TURN_CURVATURE = 0.004  # 1/m: route points bending more than this (R < 250 m) belong to a turn
+TURN_MERGE_GAP_M = 12.0  # turns closer than this are one manoeuvre (a roundabout: entry, ring, exit)
+TURN_ANGLE_RAD = 0.35  # net heading change that names a turn left / right (else straight)
+
+
+def route_turns(path: RoutePath) -> list[tuple[float, float, str]]:
+    """The route's manoeuvres as (s_start, s_end, "left" | "straight" | "right"), NAVSIM sign.
+
+    A manoeuvre is a maximal run of curved route points (gaps under TURN_MERGE_GAP_M joined), named by its
+    *net* heading change: a roundabout's right-left-right wiggle nets to the exit it takes, an exit ramp's
+    diverge to "right", a straight crossing of an intersection to nothing at all.
+    """
+    curved = np.abs(path.curvature) > TURN_CURVATURE
+    runs: list[list[int]] = []
+    for i in np.flatnonzero(curved):
+        if runs and path.s[i] - path.s[runs[-1][1]] <= TURN_MERGE_GAP_M:
+            runs[-1][1] = int(i)
+        else:
+            runs.append([int(i), int(i)])
+    out: list[tuple[float, float, str]] = []
+    for a, b in runs:
+        turn = -float(path.heading[b] - path.heading[a])  # sim headings are clockwise: flip to NAVSIM
+        name = "left" if turn > TURN_ANGLE_RAD else "right" if turn < -TURN_ANGLE_RAD else "straight"
+        out.append((float(path.s[a]), float(path.s[b]), name))
+    return out

@@ -15,13 +15,20 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from runtime.geometry import wrap_angle
 from world.expert import ExpertVehicle
-from world.geometry import RoutePath, lane_id_str, lane_successors, road_geometry, route_path, to_navsim
+from world.geometry import (
+    RoutePath,
+    lane_id_str,
+    lane_successors,
+    road_geometry,
+    route_path,
+    route_turns,
+    to_navsim,
+)
 from world.scenarios import BuiltScenario, build_scenario, good_lanes
 from world.types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, EGO_LENGTH_M, EGO_WIDTH_M, RoadGeometry
 
 DT_S = 0.1
 COMMAND_LOOKAHEAD_M = 30.0
-COMMAND_ANGLE_RAD = 0.35
 YIELDING_SCENARIOS = ("intersection", "roundabout")  # the expert gives way at crossings there
 OFF_ROAD_TOLERANCE_M = 0.3  # a box corner may poke this far out (polygon sampling error) before "off-road"
 
@@ -68,6 +75,7 @@ class WorldSim:
         self.geometry: RoadGeometry = road_geometry(self.road)
         self.route_lanes: list[str] = [lane_id_str(i) for i in built.route]
         self.route_centerline: np.ndarray = to_navsim(self.path.xy)
+        self._turns = route_turns(self.path)
         self.time_s = 0.0
         self.steps = 0
         self._next_id = 1
@@ -145,21 +153,18 @@ class WorldSim:
         return ids, states
 
     def command(self) -> int:
-        """Driving command from the route: the sign of the angle to the route point 30 m ahead (+-0.35 rad)."""
-        i = self._path_index
-        target_s = self.path.s[i] + COMMAND_LOOKAHEAD_M
-        j = int(np.searchsorted(self.path.s, target_s))
-        if j >= len(self.path.s):
-            j = len(self.path.s) - 1
-        if j <= i:
-            return COMMANDS.index("straight")
-        d = to_navsim(self.path.xy[j] - self.ego.position)
-        yaw = -float(self.ego.heading)
-        angle = float(wrap_angle(np.arctan2(d[1], d[0]) - yaw))
-        if angle > COMMAND_ANGLE_RAD:
-            return COMMANDS.index("left")
-        if angle < -COMMAND_ANGLE_RAD:
-            return COMMANDS.index("right")
+        """Driving command from the route: the manoeuvre (route_turns) within the next COMMAND_LOOKAHEAD_M.
+
+        A junction is named once, by its net turn, from COMMAND_LOOKAHEAD_M (or 3 s, if longer) before it to
+        its end -- a roundabout says which exit it takes instead of flickering with the ring's wiggles.
+        """
+        s_now = float(self.path.s[self._path_index])
+        ahead = max(COMMAND_LOOKAHEAD_M, 3.0 * float(self.ego.speed))
+        for start, end, name in self._turns:
+            if start - ahead <= s_now <= end:
+                return COMMANDS.index(name)
+            if start > s_now + ahead:
+                break
         return COMMANDS.index("straight")
 
     def ego_corners(self) -> np.ndarray:
