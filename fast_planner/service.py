@@ -25,6 +25,7 @@ from runtime.service_base import (
     set_torch_threads,
     setup_process,
 )
+from runtime.stats import NodeStats
 from schemas.messages import Guidance, Plan, SensorFrame
 
 log = logging.getLogger("mimir.fast_planner")
@@ -93,17 +94,7 @@ class PlannerService:
         if not msg.valid:
             self.node.reject("invalid_guidance", "guidance")
             return
-        sample = GuidanceSample(
-            frame_id=msg.frame_id,
-            stamp_s=msg.stamp_ns / 1e9,
-            ego_pose=np.asarray(msg.ego_pose, dtype=np.float64),
-            mu=np.asarray(msg.mu, dtype=np.float64),
-            b=np.asarray(msg.b, dtype=np.float64),
-            vocab_id=msg.vocab_id,
-            dac_scores=np.asarray(msg.dac_scores, dtype=np.float32),
-            mu_next=None if msg.mu_next is None else np.asarray(msg.mu_next, dtype=np.float64),
-            b_next=None if msg.b_next is None else np.asarray(msg.b_next, dtype=np.float64),
-        )
+        sample = guidance_sample(msg)
         with self._cond:
             verdict = self.cache.update_guidance(sample)
             if verdict == "accepted":
@@ -149,42 +140,72 @@ class PlannerService:
     def _plan(self, frame: SensorFrame) -> None:
         t_wait = time.perf_counter()
         self._wait_for_guidance(frame.frame_id)
-        t0 = t_ext = time.perf_counter()
-        self.node.stats.record("guidance_wait", (t0 - t_wait) * 1e3)
-        ego_pose = np.asarray(frame.ego_pose, dtype=np.float64)
-        with self._cond:
-            q = self.cache.query(frame.frame_id, frame.stamp_ns / 1e9, ego_pose)
-        self.node.stats.record("extrapolation", (time.perf_counter() - t_ext) * 1e3)
-        goal = q.mode != "none"
-        t_model = time.perf_counter()
-        out = self.model.infer(frame.to_sample(), q.mu if goal else None, q.b if goal else None)
-        model_ms = (time.perf_counter() - t_model) * 1e3
-        self.node.stats.record_many(out.get("timings", {}))
-        poses = np.asarray(out["poses"], dtype=np.float32).reshape(8, 3)
-        with self._cond:
-            self.cache.update_plan(poses.astype(np.float64), ego_pose)
-        self.mode_counts[q.mode] = self.mode_counts.get(q.mode, 0) + 1
-        self.node.stats.count(f"mode_{q.mode}")
-        candidates = out.get("candidates")
-        plan = Plan(
-            stamp_ns=frame.stamp_ns,
-            frame_id=frame.frame_id,
-            valid=frame.valid,
-            poses=poses,
-            guidance_frame=q.guidance_frame,
-            guidance_age_frames=max(0, q.age_frames),
-            guidance_age_s=max(0.0, q.age_s),
-            guidance_mode=q.mode,
-            mu=np.asarray(q.mu, dtype=np.float32),
-            b=np.asarray(q.b, dtype=np.float32),
-            candidate_scores=np.asarray(out["candidate_scores"], dtype=np.float32).reshape(-1),
-            candidates=None if candidates is None else np.asarray(candidates, dtype=np.float32),
-            latency_ms=model_ms,
-            e2e_latency_ms=max(0.0, (time.monotonic_ns() - frame.mono_ns) / 1e6),
-        )
+        self.node.stats.record("guidance_wait", (time.perf_counter() - t_wait) * 1e3)
+        with self._cond:  # the guidance thread updates the cache concurrently
+            plan = plan_frame(self.model, self.cache, frame, self.node.stats, lock=self._cond)
+        self.mode_counts[plan.guidance_mode] = self.mode_counts.get(plan.guidance_mode, 0) + 1
         self._pub.put(plan)
-        self.node.stats.record("total", (time.perf_counter() - t0) * 1e3)
         self.node.stats.frame_processed()
+
+
+def guidance_sample(msg: Guidance) -> GuidanceSample:
+    """What the goal cache keeps of a Guidance message."""
+    return GuidanceSample(
+        frame_id=msg.frame_id,
+        stamp_s=msg.stamp_ns / 1e9,
+        ego_pose=np.asarray(msg.ego_pose, dtype=np.float64),
+        mu=np.asarray(msg.mu, dtype=np.float64),
+        b=np.asarray(msg.b, dtype=np.float64),
+        vocab_id=msg.vocab_id,
+        dac_scores=np.asarray(msg.dac_scores, dtype=np.float32),
+        mu_next=None if msg.mu_next is None else np.asarray(msg.mu_next, dtype=np.float64),
+        b_next=None if msg.b_next is None else np.asarray(msg.b_next, dtype=np.float64),
+    )
+
+
+def plan_frame(model: PlannerModel, cache: GoalCache, frame: SensorFrame, stats: NodeStats,
+               lock: threading.Condition | None = None) -> Plan:
+    """One frame of the planner: goal from the cache, the network, the cache told about the plan. Pure apart
+    from `stats`; shared by the service and by `mimir replay`. `lock` (held by the caller) is released while
+    the network runs so guidance can arrive meanwhile."""
+    t0 = time.perf_counter()
+    ego_pose = np.asarray(frame.ego_pose, dtype=np.float64)
+    q = cache.query(frame.frame_id, frame.stamp_ns / 1e9, ego_pose)
+    stats.record("extrapolation", (time.perf_counter() - t0) * 1e3)
+    goal = q.mode != "none"
+    t_model = time.perf_counter()
+    if lock is not None:
+        lock.release()
+    try:
+        out = model.infer(frame.to_sample(), q.mu if goal else None, q.b if goal else None)
+    finally:
+        if lock is not None:
+            lock.acquire()
+    model_ms = (time.perf_counter() - t_model) * 1e3
+    stats.record_many(out.get("timings", {}))
+    poses = np.asarray(out["poses"], dtype=np.float32).reshape(8, 3)
+    cache.update_plan(poses.astype(np.float64), ego_pose)
+    stats.count(f"mode_{q.mode}")
+    candidates = out.get("candidates")
+    plan = Plan(
+        stamp_ns=frame.stamp_ns,
+        frame_id=frame.frame_id,
+        valid=frame.valid,
+        source="fast_planner",
+        poses=poses,
+        guidance_frame=q.guidance_frame,
+        guidance_age_frames=max(0, q.age_frames),
+        guidance_age_s=max(0.0, q.age_s),
+        guidance_mode=q.mode,
+        mu=np.asarray(q.mu, dtype=np.float32),
+        b=np.asarray(q.b, dtype=np.float32),
+        candidate_scores=np.asarray(out["candidate_scores"], dtype=np.float32).reshape(-1),
+        candidates=None if candidates is None else np.asarray(candidates, dtype=np.float32),
+        latency_ms=model_ms,
+        e2e_latency_ms=max(0.0, (time.monotonic_ns() - frame.mono_ns) / 1e6),
+    )
+    stats.record("total", (time.perf_counter() - t0) * 1e3)
+    return plan
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -23,6 +23,7 @@ from runtime.service_base import (
     set_torch_threads,
     setup_process,
 )
+from runtime.stats import NodeStats
 from schemas.messages import Guidance, SensorFrame
 
 log = logging.getLogger("mimir.slow_guidance")
@@ -80,32 +81,37 @@ class GuidanceService:
                 self._busy_since = None
 
     def _compute(self, frame: SensorFrame) -> None:
-        t0 = time.perf_counter()
-        out = self.model.infer(frame.to_sample())
-        latency_ms = (time.perf_counter() - t0) * 1e3
-        self.node.stats.record_many(out.get("timings", {}))
-        self.node.stats.record("total", latency_ms)
-
-        def vec(name: str) -> np.ndarray | None:
-            v = out.get(name)
-            return None if v is None else np.asarray(v, dtype=np.float32).reshape(2)
-
-        msg = Guidance(
-            stamp_ns=frame.stamp_ns,
-            frame_id=frame.frame_id,
-            valid=frame.valid,
-            ego_pose=np.asarray(frame.ego_pose, dtype=np.float64),
-            mu=vec("mu"),
-            b=vec("b"),
-            raw_goal=vec("raw_goal"),
-            vocab_id=self.model.vocab_id,
-            dac_scores=np.asarray(out["dac_scores"], dtype=np.float16),
-            mu_next=vec("mu_next"),
-            b_next=vec("b_next"),
-            latency_ms=latency_ms,
-        )
-        self._pub.put(msg)
+        self._pub.put(compute_guidance(self.model, frame, self.node.stats))
         self.node.stats.frame_processed()
+
+
+def compute_guidance(model: GuidanceModel, frame: SensorFrame, stats: NodeStats) -> Guidance:
+    """One guidance result for a frame; pure apart from `stats` (shared by the service and `mimir replay`)."""
+    t0 = time.perf_counter()
+    out = model.infer(frame.to_sample())
+    latency_ms = (time.perf_counter() - t0) * 1e3
+    stats.record_many(out.get("timings", {}))
+    stats.record("total", latency_ms)
+
+    def vec(name: str) -> np.ndarray | None:
+        v = out.get(name)
+        return None if v is None else np.asarray(v, dtype=np.float32).reshape(2)
+
+    return Guidance(
+        stamp_ns=frame.stamp_ns,
+        frame_id=frame.frame_id,
+        valid=frame.valid,
+        source="slow_guidance",
+        ego_pose=np.asarray(frame.ego_pose, dtype=np.float64),
+        mu=vec("mu"),
+        b=vec("b"),
+        raw_goal=vec("raw_goal"),
+        vocab_id=model.vocab_id,
+        dac_scores=np.asarray(out["dac_scores"], dtype=np.float16),
+        mu_next=vec("mu_next"),
+        b_next=vec("b_next"),
+        latency_ms=latency_ms,
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,0 +1,181 @@
+"""`mimir replay FILE --node fast_planner|slow_guidance`: process replay, the regression test of models and cache.
+
+The recorded inputs of one node are fed, in recording order, through the same per-frame functions the node
+runs (`fast_planner.service.plan_frame`, `slow_guidance.service.compute_guidance`), and every output is compared
+with the recorded one within tolerances; timing fields (mono_ns, latencies) are ignored. For the planner the
+recorded guidance is replayed too, and each frame is planned at the point where its recorded plan appears, so
+the cache holds exactly the guidance the live planner had.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.recording import iter_messages
+from runtime.stats import NodeStats
+from schemas.arrays import MessageError
+from schemas.codec import decode
+from schemas.messages import Episode, Guidance, Plan, SensorFrame
+
+NODES = ("fast_planner", "slow_guidance")
+
+
+@dataclass
+class Tolerances:
+    poses_m: float = 1e-3
+    goal_m: float = 1e-3
+    scale: float = 1e-3
+    dac: float = 2e-3  # float16 on the wire
+
+
+@dataclass
+class ReplayReport:
+    node: str
+    compared: int = 0
+    mismatches: list[dict[str, Any]] = field(default_factory=list)
+    max_abs: dict[str, float] = field(default_factory=dict)
+
+    def note(self, name: str, value: float) -> None:
+        self.max_abs[name] = max(self.max_abs.get(name, 0.0), float(value))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"node": self.node, "compared": self.compared, "mismatches": len(self.mismatches),
+                "first_mismatches": self.mismatches[:20], "max_abs_diff": self.max_abs}
+
+
+def _diff(report: ReplayReport, frame: int, name: str, a: np.ndarray | None, b: np.ndarray | None,
+          tol: float) -> None:
+    if a is None or b is None:
+        if (a is None) != (b is None):
+            report.mismatches.append({"frame": frame, "field": name, "recorded": a is not None})
+        return
+    d = float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)))) if np.size(a) else 0.0
+    report.note(name, d)
+    if not d <= tol:
+        report.mismatches.append({"frame": frame, "field": name, "max_abs_diff": d, "tolerance": tol})
+
+
+def replay_planner(path: str | Path, model: Any, every_k: int = 2, extension: str = "dac",
+                   tol: Tolerances | None = None) -> ReplayReport:
+    from fast_planner.service import guidance_sample, plan_frame
+    from runtime.goal_cache import GoalCache
+
+    tol = tol or Tolerances()
+    report = ReplayReport("fast_planner")
+    cache = GoalCache(model.vocabulary, model.vocab_id, extension=extension)
+    stats = NodeStats("replay")
+    frames: dict[int, SensorFrame] = {}
+    episode = None
+    for topic, _log, _pub, payload in iter_messages(path):
+        suffix = topic.split("/", 2)[-1]
+        try:
+            if suffix == "episode":
+                ep = decode(payload, Episode)
+                if ep.event == "start" and ep.episode != episode:
+                    episode = ep.episode
+                    cache.reset()
+                    frames.clear()
+            elif suffix == "sensors/frame":
+                f = decode(payload, SensorFrame)
+                frames[f.frame_id] = f
+            elif suffix == "guidance":
+                cache.update_guidance(guidance_sample(decode(payload, Guidance)))
+            elif suffix == "plan":
+                recorded = decode(payload, Plan)
+                frame = frames.pop(recorded.frame_id, None)
+                if frame is None:
+                    report.mismatches.append({"frame": recorded.frame_id, "field": "input frame missing"})
+                    continue
+                got = plan_frame(model, cache, frame, stats)
+                report.compared += 1
+                fid = recorded.frame_id
+                if got.guidance_mode != recorded.guidance_mode or got.guidance_frame != recorded.guidance_frame:
+                    report.mismatches.append({"frame": fid, "field": "guidance_mode",
+                                              "recorded": recorded.guidance_mode, "replayed": got.guidance_mode})
+                _diff(report, fid, "poses", recorded.poses, got.poses, tol.poses_m)
+                _diff(report, fid, "mu", recorded.mu, got.mu, tol.goal_m)
+                _diff(report, fid, "b", recorded.b, got.b, tol.scale)
+                _diff(report, fid, "candidate_scores", recorded.candidate_scores, got.candidate_scores, 1e-3)
+        except MessageError as exc:
+            report.mismatches.append({"topic": topic, "field": "undecodable", "reason": exc.reason})
+    return report
+
+
+def replay_guidance(path: str | Path, model: Any, tol: Tolerances | None = None) -> ReplayReport:
+    from slow_guidance.service import compute_guidance
+
+    tol = tol or Tolerances()
+    report = ReplayReport("slow_guidance")
+    stats = NodeStats("replay")
+    frames: dict[tuple[int, int], SensorFrame] = {}
+    for topic, _log, _pub, payload in iter_messages(path):
+        suffix = topic.split("/", 2)[-1]
+        try:
+            if suffix == "sensors/frame":
+                f = decode(payload, SensorFrame)
+                frames[(f.episode, f.frame_id)] = f
+                if len(frames) > 64:
+                    frames.pop(next(iter(frames)))
+            elif suffix == "guidance":
+                recorded = decode(payload, Guidance)
+                frame = next((f for (e, n), f in reversed(frames.items()) if n == recorded.frame_id), None)
+                if frame is None:
+                    report.mismatches.append({"frame": recorded.frame_id, "field": "input frame missing"})
+                    continue
+                got = compute_guidance(model, frame, stats)
+                report.compared += 1
+                fid = recorded.frame_id
+                if got.vocab_id != recorded.vocab_id:
+                    report.mismatches.append({"frame": fid, "field": "vocab_id"})
+                _diff(report, fid, "raw_goal", recorded.raw_goal, got.raw_goal, tol.goal_m)
+                _diff(report, fid, "mu", recorded.mu, got.mu, tol.goal_m)
+                _diff(report, fid, "b", recorded.b, got.b, tol.scale)
+                _diff(report, fid, "dac_scores", recorded.dac_scores, got.dac_scores, tol.dac)
+                _diff(report, fid, "mu_next", recorded.mu_next, got.mu_next, tol.goal_m)
+        except MessageError as exc:
+            report.mismatches.append({"topic": topic, "field": "undecodable", "reason": exc.reason})
+    return report
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", help="MCAP recording of a live stack (e.g. runs/<stamp>/session.mcap)")
+    parser.add_argument("--node", choices=NODES, required=True)
+    parser.add_argument("--checkpoint", default=None, help="the node's checkpoint (default: the shipped one)")
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--every-k", type=int, default=2)
+    parser.add_argument("--extension", choices=("dac", "linear", "mlp"), default="dac")
+    parser.add_argument("--json", dest="json_path", default=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from perception.checkpoint import shipped_checkpoint
+
+    torch.set_num_threads(1)
+    if args.node == "fast_planner":
+        from fast_planner.model import load_planner
+
+        model = load_planner(args.checkpoint or shipped_checkpoint("planner", args.preset), preset=args.preset)
+        report = replay_planner(args.file, model, args.every_k, args.extension)
+    else:
+        from slow_guidance.model import load_guidance
+
+        model = load_guidance(args.checkpoint or shipped_checkpoint("guidance", args.preset), preset=args.preset)
+        report = replay_guidance(args.file, model)
+    result = report.as_dict()
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json_path:
+        Path(args.json_path).write_text(text + "\n")
+    if report.compared == 0:
+        print(f"mimir replay: nothing to compare for {args.node} in {args.file}", file=sys.stderr)
+        return 1
+    return 0 if not report.mismatches else 1
