@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
-.PHONY: demo test lint install clean
+.PHONY: demo test lint install clean checkpoint
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -28,3 +28,11 @@ lint: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
+# Reproduce the shipped tiny checkpoint (seed 0): dataset of ~21k train samples, then guidance and planner
+# trained side by side (1 thread each), then copied to checkpoints/tiny/. See docs/results.md for timings.
+TRAIN_SCENARIOS := highway,merge,exit,roundabout,intersection,racetrack,two-way
+checkpoint: $(STAMP)
+	$(BIN)/mimir world dataset --out data/train --split train --episodes 860 --workers 2 \
+		--scenarios $(TRAIN_SCENARIOS) --overwrite
+	$(BIN)/python -m training.make_checkpoint --data data/train --out runs/train-tiny --seed 0

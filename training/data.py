@@ -48,7 +48,28 @@ def _stack(samples: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 
 
 def load_samples(path: str | Path, preset: Preset, max_samples: int | None = None) -> SampleSet:
-    """Load every sample under `path`, checking fields, dtypes and shapes against the preset."""
+    """Load every sample under `path` (or a comma-separated list of dataset directories, concatenated with
+    episode indices kept distinct), checking fields, dtypes and shapes against the preset."""
+    if isinstance(path, str) and "," in path:
+        sets = [_load_one(p, preset, None) for p in path.split(",") if p.strip()]
+        arrays: dict[str, list[np.ndarray]] = {}
+        offset = 0
+        for part in sets:
+            for k, v in part.arrays.items():
+                if k == "episode":
+                    v = v + offset
+                arrays.setdefault(k, []).append(v)
+            if "episode" in part.arrays and len(part.arrays["episode"]):
+                offset += int(part.arrays["episode"].max()) + 1
+        joined = {k: np.concatenate(v) for k, v in arrays.items()}
+        if max_samples is not None:
+            joined = {k: v[:max_samples] for k, v in joined.items()}
+        digest = hashlib.sha256("".join(p.manifest_hash for p in sets).encode()).hexdigest()[:16]
+        return SampleSet(joined, digest)
+    return _load_one(path, preset, max_samples)
+
+
+def _load_one(path: str | Path, preset: Preset, max_samples: int | None = None) -> SampleSet:
     root = Path(path)
     man = root / MANIFEST
     if not root.is_dir():
