@@ -57,6 +57,7 @@ class ExpertVehicle(IDMVehicle):
     CONFLICT_LOOKAHEAD_M = 45.0
     YIELD_GAP_S = 1.5
     STOP_MARGIN_M = 3.0
+    STOP_LINE_REACH_M = 15.0
     # lane changes
     LANE_CHANGE_DELAY = 2.0
     MANDATORY_CHANGE_DELAY = 0.5
@@ -203,7 +204,7 @@ class ExpertVehicle(IDMVehicle):
             t_clear = (-self.speed + np.sqrt(self.speed**2 + 2 * a * clear)) / a
             if t_other > t_clear + self.YIELD_GAP_S:
                 continue
-            stop_at = d_conflict - self.STOP_MARGIN_M
+            stop_at = self._stop_line(d_conflict - self.STOP_MARGIN_M, s_ahead)
             if self.speed**2 / (2 * self.BRAKE_MAX) > stop_at + 1.0:
                 continue  # too late to stop before it: commit
             other_priority = getattr(getattr(other, "lane", None), "priority", 0)
@@ -211,6 +212,29 @@ class ExpertVehicle(IDMVehicle):
                 continue  # it has to give way and still can
             best = min(best, self.stop_acceleration(stop_at))
         return best
+
+    def _stop_line(self, limit: float, s_ahead: np.ndarray) -> float:
+        """Where to wait for a conflict `limit` metres ahead: the last lane seam of the route before it (the
+        junction entry) if there is one within STOP_LINE_REACH_M, -inf if we have just passed one (inside the
+        junction: commit), else `limit` itself."""
+        assert self.path is not None
+        s0 = float(self.path.s[self.path_index])
+        seams = [b - s0 for b in self._seams if 0.0 <= b - s0 - self.LENGTH / 2 <= limit]
+        if seams and limit - (seams[-1] - self.LENGTH / 2) <= self.STOP_LINE_REACH_M:
+            return seams[-1] - self.LENGTH / 2
+        passed = [b - s0 for b in self._seams if -self.STOP_LINE_REACH_M <= b - s0 - self.LENGTH / 2 < 0.0]
+        if passed and limit - (passed[-1] - self.LENGTH / 2) <= self.STOP_LINE_REACH_M:
+            return -np.inf  # already past the junction entry: never wait inside the junction, clear it
+        return limit
+
+    @property
+    def _seams(self) -> list[float]:
+        """Arc lengths of the route's lane seams (cached)."""
+        if getattr(self, "_seam_cache", None) is None:
+            assert self.path is not None
+            lengths = [self.road.network.get_lane(i).length for i in self.path.lanes]
+            self._seam_cache = list(np.cumsum(lengths)[:-1])
+        return self._seam_cache
 
     @staticmethod
     def _predict(other: Vehicle, times: np.ndarray) -> np.ndarray:
@@ -235,6 +259,7 @@ class ExpertVehicle(IDMVehicle):
         """
         lane = self.road.network.get_lane(target_lane_index)
         s, r = lane.local_coordinates(self.position)
+        s = max(float(s), 0.0)  # before a lane's start, not its (circular) extrapolation backwards
         s_ahead = s + self.speed * self.TAU_PURSUIT
         kappa = float(utils.wrap_to_pi(lane.heading_at(s_ahead + 1.0) - lane.heading_at(s_ahead - 1.0))) / 2.0
         speed = max(float(self.speed), 1.0)
