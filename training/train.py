@@ -26,6 +26,7 @@ from schemas.presets import PRESETS, get_preset
 from slow_guidance.config import GuidanceConfig
 from slow_guidance.loss import guidance_loss
 from slow_guidance.model import GUIDANCE_KIND, GuidanceNet
+from training.baselines import BASELINE_NETWORKS, BaselineStep, baseline_kind, build_baseline
 from training.checkpoint import load_resume, save_checkpoint
 from training.data import SampleSet, load_samples, split_by_episode
 from training.vocabulary import VOCAB_FILE, Vocabulary, build_vocabulary
@@ -36,6 +37,8 @@ BASELINES: dict[str, tuple[str, dict]] = {
     "goalflow": ("planner", {"guidance": "deterministic"}),  # M1
     "mimir-gaussian": ("guidance", {"distribution": "gaussian"}),  # M2 (its planner is the M3 planner)
     "mimir": ("planner", {}),  # M3
+    "mlp": ("mlp", {}),  # ego-status MLP (training.baselines)
+    "transfuser": ("transfuser", {}),  # TransFuser (training.baselines)
 }
 
 
@@ -196,6 +199,10 @@ def _train(args: argparse.Namespace, name: str, network: str, overrides: dict, r
         net: nn.Module = GuidanceNet(cfg, voc.goals, voc.vocab_id)
         step: nn.Module = GuidanceStep(net, torch.from_numpy(voc.goals))
         kind, key_metric = GUIDANCE_KIND, "goal_err_m"
+    elif network in BASELINE_NETWORKS:
+        cfg, net = build_baseline(network, preset, overrides)  # type: ignore[assignment]
+        step = BaselineStep(net)  # type: ignore[arg-type]
+        kind, key_metric = baseline_kind(network), "ade_m"
     else:
         cfg = PlannerConfig.from_preset(preset, **overrides)
         net = PlannerNet(cfg, voc.anchors, voc.vocab_id)

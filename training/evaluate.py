@@ -1,0 +1,518 @@
+"""`mimir eval`: score one planner (training.planners) on a protocol and a split, write JSON.
+
+Protocols:
+- `open` (NAVSIM v1/v2 one-stage, non-reactive): expert episodes are rolled out for the split's seeds (or
+  read from a `mimir world dataset` folder with --data); every 2 Hz sample with 5 s of log ahead is planned
+  from its sensors (or its scene, for rule-based planners) and scored with scoring.pdms.score_trajectory
+  against the log (EC from the plan of the sample 0.5 s earlier).
+- `two-stage` (Navhard-like pseudo closed loop): scoring.two_stage.two_stage_score at log steps every
+  --two-stage-stride steps; synthetic stage-2 frames get sensors rendered from their start state.
+- `closed`: whole episodes with world.service.ClosedLoopEpisode, in process and in lockstep (no zenoh): the
+  guidance runs every k-th frame and a runtime.goal_cache.GoalCache (DAC-KE by default) serves the frames
+  between; every executed plan is scored with EPDMS against what the traffic did; route completion,
+  collisions per km, off-road rate and guidance-mode counts are reported. The live-runtime closed loop
+  (separate processes over zenoh) is `mimir demo --mode lockstep`.
+
+Episodes run in worker processes (spawn), one torch thread each, with a progress bar. JSON keys: planner,
+protocol, split, n (scored samples / two-stage groups / closed-loop replans), episodes, pdms, epdms,
+metrics (mean of every sub-metric), per_scenario, timings, plus protocol extras.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from training.planners import PLANNER_NAMES, EvalPlanner, canonical_name, check_poses, load_planner_by_name
+from world.splits import SCENARIOS, SPLITS, parse_scenarios, parse_seeds
+
+PROTOCOLS = ("open", "two-stage", "closed")
+_PLANNERS: dict[tuple, EvalPlanner] = {}  # per-process cache: workers load a planner once
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def get_planner(name: str, checkpoint_dir: str | None, device: str = "cpu") -> EvalPlanner:
+    key = (name, checkpoint_dir, device)
+    if key not in _PLANNERS:
+        _PLANNERS[key] = load_planner_by_name(name, checkpoint_dir, device)
+    return _PLANNERS[key]
+
+
+def _safe_plan(counters: dict[str, int], fn: Callable[..., Any], *args: Any) -> np.ndarray:
+    """fn(*args)'s plan (or the poses of a (poses, mode) pair), or the stop plan (counted `invalid_plans`)
+    when the planner returns garbage."""
+    try:
+        out = fn(*args)
+        return check_poses(out[0] if isinstance(out, tuple) else out)
+    except ValueError:
+        counters["invalid_plans"] = counters.get("invalid_plans", 0) + 1
+        return np.zeros((8, 3))
+
+
+def _finite_dict(d: dict[str, float]) -> dict[str, float]:
+    return {k: float(v) for k, v in d.items() if v is not None and math.isfinite(float(v))}
+
+
+def sample_from_scene(scene: Any, command: int, spec: Any, geometry: Any) -> dict[str, np.ndarray]:
+    """Network inputs rendered at a scoring scene's start state (stage-2 frames have no logged sample)."""
+    from scoring.tracker import AX, AY, HEADING, VX, X, Y
+    from world.dataset import ego_status_of
+    from world.sensors import renderer_for
+
+    st = scene.initial_state
+    speed = float(st[VX])
+    row = np.array([st[X], st[Y], st[HEADING], speed, st[AX], st[AY] / speed if abs(speed) > 0.1 else 0.0, 0.0])
+    sensors = renderer_for(geometry, spec).render(st[[X, Y, HEADING]], scene.agents[0])
+    return {"camera": sensors["camera"], "lidar_bev": sensors["lidar_bev"], "ego_status": ego_status_of(row, command)}
+
+
+def _episode_log(job: dict[str, Any]) -> tuple[Any, str | None]:
+    """(EpisodeLog, None) or (None, drop reason) for an open / two-stage job."""
+    from world import logs
+
+    if job.get("data"):
+        from world.dataset import SampleReader
+
+        return SampleReader(job["data"]).log(job["episode"]), None
+    try:
+        log = logs.rollout_episode(job["scenario"], job["seed"], job["split"], job["duration_s"], job["density"])
+    except Exception as exc:  # noqa: BLE001 - one broken seed is counted, not fatal
+        return None, f"error:{type(exc).__name__}"
+    return log, (None if log is not None else (logs.last_drop_reason or "rejected"))
+
+
+def _spread(items: list, limit: int | None) -> list:
+    """At most `limit` items evenly spread over the list (all when limit is None)."""
+    if limit is None or len(items) <= limit:
+        return items
+    idx = np.unique(np.linspace(0, len(items) - 1, limit).round().astype(int))
+    return [items[i] for i in idx]
+
+
+# ------------------------------------------------------------------------------------------------ jobs
+def _open_job(job: dict[str, Any]) -> dict[str, Any]:
+    """Open-loop scores of every (or --max-samples-per-episode spread) sample of one episode."""
+    from schemas.presets import get_preset
+    from scoring.pdms import score_trajectory
+    from scoring.scene import FUTURE_FRAMES, scene_from_log
+    from world.dataset import episode_samples, sample_steps
+
+    out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"], "records": [],
+                           "counters": {}, "plan_s": 0.0, "score_s": 0.0}
+    log, reason = _episode_log(job)
+    if log is None:
+        out["dropped"] = reason
+        return out
+    planner = get_planner(job["planner"], job["checkpoint_dir"], job["device"])
+    preset = get_preset(planner.preset or job["preset"])
+    steps = [int(s) for s in sample_steps(log, preset) if s + FUTURE_FRAMES <= log.n_steps]
+    samples: dict[int, dict[str, np.ndarray]] = {}
+    if planner.uses_sample:
+        arrays = episode_samples(log, preset)
+        for k, s in enumerate(arrays["step"]):
+            samples[int(s)] = {f: arrays[f][k] for f in ("camera", "lidar_bev", "ego_status")}
+    plans: dict[int, np.ndarray] = {}
+
+    def plan_at(step: int) -> np.ndarray | None:
+        if step not in plans:
+            if planner.uses_sample and step not in samples:
+                return None
+            scene = scene_from_log(log, step) if planner.uses_scene else None
+            t0 = time.perf_counter()
+            plans[step] = _safe_plan(out["counters"], planner.plan_frame, samples.get(step), scene)
+            out["plan_s"] += time.perf_counter() - t0
+        return plans[step]
+
+    for step in _spread(steps, job["max_samples"]):
+        prev = plan_at(step - 5) if step - 5 >= 0 else None
+        poses = plan_at(step)
+        t0 = time.perf_counter()
+        res = score_trajectory(scene_from_log(log, step), poses, previous_poses=prev)
+        out["score_s"] += time.perf_counter() - t0
+        out["records"].append({"step": step, **res.as_dict()})
+    out["episode_name"] = f"{log.scenario}_{log.seed}"
+    return out
+
+
+def _two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
+    from schemas.presets import get_preset
+    from scoring.two_stage import STAGE_STEPS, two_stage_score
+
+    out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"], "records": [],
+                           "counters": {}, "plan_s": 0.0, "score_s": 0.0}
+    log, reason = _episode_log(job)
+    if log is None:
+        out["dropped"] = reason
+        return out
+    planner = get_planner(job["planner"], job["checkpoint_dir"], job["device"])
+    spec = get_preset(planner.preset or job["preset"]).sensors
+    first = 20  # HISTORY_STEPS + 5: history and the previous frame must exist
+    steps = list(range(first, log.n_steps - 2 * STAGE_STEPS, job["two_stage_stride"]))
+
+    def fn(scene: Any) -> np.ndarray:
+        t0 = time.perf_counter()
+        sample = None
+        if planner.uses_sample:
+            step = int(scene.meta.get("step", 0))
+            command = int(log.commands[min(max(step, 0), log.n_steps - 1)])
+            sample = sample_from_scene(scene, command, spec, log.geometry)
+        poses = _safe_plan(out["counters"], planner.plan_frame, sample, scene)
+        out["plan_s"] += time.perf_counter() - t0
+        return poses
+
+    for step in _spread(steps, job["max_samples"]):
+        t0 = time.perf_counter()
+        plan_before = out["plan_s"]
+        r = two_stage_score(log, step, fn)
+        out["score_s"] += time.perf_counter() - t0 - (out["plan_s"] - plan_before)
+        w2 = r.weights_now
+        stage2 = {k: float(np.nansum([w * s.as_dict()[k] for w, s in zip(w2, r.stage2_now, strict=True)]))
+                  for k in r.stage1_now.as_dict()}
+        out["records"].append({"step": step, **r.stage1_now.as_dict(), "epdms": r.epdms,
+                               "epdms_stage1": r.epdms_stage1, "epdms_stage2": r.epdms_stage2,
+                               "stage2": stage2})
+    return out
+
+
+def _closed_job(job: dict[str, Any]) -> dict[str, Any]:
+    """One closed-loop episode, lockstep and in process, guidance every k-th frame with a goal cache."""
+    from runtime.goal_cache import GoalCache, GuidanceSample
+    from schemas.messages import Plan
+    from schemas.presets import get_preset
+    from scoring.pdms import score_trajectory
+    from scoring.reference import reference_plan
+    from scoring.scene import FUTURE_FRAMES, scene_from_log
+    from scoring.tracker import absolute_to_relative
+    from world.service import ClosedLoopEpisode
+
+    out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"], "records": [],
+                           "counters": {}, "plan_s": 0.0, "guide_s": 0.0, "score_s": 0.0}
+    planner = get_planner(job["planner"], job["checkpoint_dir"], job["device"])
+    spec = get_preset(planner.preset or job["preset"]).sensors
+    t_start = time.perf_counter()
+    ep = ClosedLoopEpisode(job["scenario"], job["seed"], spec, job["duration_s"], job["density"], episode=job["index"])
+    cache = None
+    if planner.guided and planner.vocabulary is not None:
+        cache = GoalCache(planner.vocabulary, planner.vocab_id, extension=job["extension"])
+    expert_log = None
+    if planner.name == "expert":  # closed-loop expert: follow the expert rollout of the same seed
+        from world.logs import rollout_episode
+
+        expert_log = rollout_episode(job["scenario"], job["seed"], job["split"], job["duration_s"] + 4.5,
+                                     job["density"])
+    k = max(int(job["every_k"]), 1)
+    while not ep.done:
+        frame, _truth = ep.frame_messages()
+        n = frame.frame_id
+        stamp_s = frame.stamp_ns / 1e9
+        pose = np.asarray(frame.ego_pose, np.float64)
+        sample = frame.to_sample() if planner.uses_sample else None
+        goal, mode, q = None, "none", None
+        if cache is not None and sample is not None:
+            if n % k == 0:
+                t0 = time.perf_counter()
+                g = planner.guide(sample)
+                out["guide_s"] += time.perf_counter() - t0
+                if g is not None:
+                    cache.update_guidance(GuidanceSample(
+                        frame_id=n, stamp_s=stamp_s, ego_pose=pose, mu=g["mu"], b=g["b"], vocab_id=g["vocab_id"],
+                        dac_scores=np.asarray(g["dac_scores"], np.float32), mu_next=g.get("mu_next"),
+                        b_next=g.get("b_next")))
+            q = cache.query(n, stamp_s, pose)
+            mode = q.mode
+            if q.mode != "none":
+                goal = (q.mu, q.b)
+        scene = None
+        if planner.uses_scene:
+            log_now = ep.episode_log()
+            scene = scene_from_log(log_now, log_now.n_steps - 1)
+            if expert_log is not None:
+                step = log_now.n_steps - 1
+                if step + 40 < expert_log.n_steps:
+                    scene.expert_poses = absolute_to_relative(pose, expert_log.ego[step + 5 : step + 41 : 5, :3])
+        t0 = time.perf_counter()
+        if planner.name == "expert" and (scene is None or scene.expert_poses is None):
+            out["counters"]["expert_fallback"] = out["counters"].get("expert_fallback", 0) + 1
+            poses = reference_plan(scene)
+        else:
+            poses = _safe_plan(out["counters"], planner.plan, sample, scene, goal)
+        out["plan_s"] += time.perf_counter() - t0
+        if cache is not None:
+            cache.update_plan(poses, pose)
+        mu = np.zeros(2) if q is None or goal is None else q.mu
+        b = np.ones(2) if q is None or goal is None else q.b
+        ep.take_plan(Plan(stamp_ns=frame.stamp_ns, frame_id=n, poses=poses.astype(np.float32),
+                          guidance_frame=-1 if q is None else q.guidance_frame,
+                          guidance_age_frames=0 if q is None else max(0, q.age_frames),
+                          guidance_age_s=0.0 if q is None else max(0.0, q.age_s), guidance_mode=mode,
+                          mu=np.asarray(mu, np.float32), b=np.asarray(b, np.float32),
+                          candidate_scores=np.zeros(1, np.float32), source="eval"))
+        ep.advance()
+    result = ep.result(score=False)
+    t0 = time.perf_counter()
+    log = ep.episode_log()
+    previous = None
+    for step, poses in ep.executed:
+        if step + FUTURE_FRAMES <= log.n_steps:
+            res = score_trajectory(scene_from_log(log, step), poses, previous)
+            out["records"].append({"step": step, **res.as_dict()})
+        previous = poses
+    out["score_s"] = time.perf_counter() - t0
+    out["episode_s"] = time.perf_counter() - t_start
+    out["episode"] = {"frames": result.frames, "crashed": bool(result.crashed), "off_road": bool(result.off_road),
+                      "route_completion": float(result.route_completion), "distance_m": float(result.distance_m),
+                      "route_progress_m": float(result.route_progress_m), "modes": dict(result.modes),
+                      "ended_by": ep.ended_by or "duration"}
+    return out
+
+
+JOBS: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+    "open": _open_job, "two-stage": _two_stage_job, "closed": _closed_job}
+
+
+# ------------------------------------------------------------------------------------------------ running
+def _worker_init() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover - cv2 is a dependency of the world
+        pass
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_jobs(fn: Callable[[dict[str, Any]], dict[str, Any]], jobs: list[dict[str, Any]], workers: int,
+             progress: bool = True, desc: str = "eval") -> list[dict[str, Any]]:
+    """Run jobs inline (workers <= 1) or on a spawn pool; results in job order."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc=desc, unit="ep", dynamic_ncols=True)
+    results: list[dict[str, Any]] = []
+
+    def each() -> Iterator[dict[str, Any]]:
+        if workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                yield fn(job)
+            return
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init) as pool:
+            yield from pool.imap_unordered(fn, jobs, chunksize=1)
+
+    try:
+        for res in each():
+            results.append(res)
+            if bar is not None:
+                done = [r for r in results if r["records"]]
+                if done:
+                    bar.set_postfix(epdms=f"{np.mean([x['epdms'] for r in done for x in r['records']]):.3f}")
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return sorted(results, key=lambda r: r["index"])
+
+
+def _means(records: list[dict[str, Any]], skip: tuple[str, ...] = ("step", "stage2")) -> dict[str, float]:
+    keys = [k for k in records[0] if k not in skip] if records else []
+    out = {}
+    for k in keys:
+        vals = np.array([r[k] for r in records], dtype=np.float64)
+        vals = vals[np.isfinite(vals)]
+        if vals.size:
+            out[k] = float(vals.mean())
+    return out
+
+
+def summarize(protocol: str, planner: str, results: list[dict[str, Any]]) -> dict[str, Any]:
+    """The JSON report from per-episode job results."""
+    records = [r for res in results for r in res["records"]]
+    kept = [res for res in results if not res.get("dropped")]
+    dropped: dict[str, int] = {}
+    for res in results:
+        if res.get("dropped"):
+            dropped[res["dropped"]] = dropped.get(res["dropped"], 0) + 1
+    counters: dict[str, int] = {}
+    for res in results:
+        for k, v in res["counters"].items():
+            counters[k] = counters.get(k, 0) + v
+    means = _means(records)
+    report: dict[str, Any] = {
+        "planner": planner, "protocol": protocol, "n": len(records), "episodes": len(kept),
+        "dropped": dropped, "pdms": means.get("pdms"), "epdms": means.get("epdms"),
+        "metrics": {k: v for k, v in means.items() if k not in ("pdms", "epdms")}, "counters": counters,
+    }
+    per: dict[str, Any] = {}
+    for scen in dict.fromkeys(res["scenario"] for res in kept):
+        group = [res for res in kept if res["scenario"] == scen]
+        recs = [r for res in group for r in res["records"]]
+        m = _means(recs)
+        per[scen] = {"episodes": len(group), "n": len(recs), "pdms": m.get("pdms"), "epdms": m.get("epdms")}
+        if protocol == "closed":
+            per[scen].update(_closed_stats(group))
+    report["per_scenario"] = per
+    plan_s = sum(res.get("plan_s", 0.0) + res.get("guide_s", 0.0) for res in results)
+    score_s = sum(res.get("score_s", 0.0) for res in results)
+    report["timings"] = {"plan_s_total": plan_s, "score_s_total": score_s,
+                         "plan_s_per_sample": plan_s / max(len(records), 1),
+                         "score_s_per_sample": score_s / max(len(records), 1)}
+    if protocol == "two-stage" and records:
+        stage2 = [r["stage2"] for r in records]
+        report["metrics_stage2"] = _means(stage2)
+    if protocol == "closed":
+        report.update(_closed_stats(kept))
+        report["timings"]["s_per_episode"] = float(np.mean([res["episode_s"] for res in kept])) if kept else None
+    return report
+
+
+def _closed_stats(results: list[dict[str, Any]]) -> dict[str, Any]:
+    eps = [res["episode"] for res in results if "episode" in res]
+    if not eps:
+        return {}
+    km = sum(e["distance_m"] for e in eps) / 1000.0
+    crashes = sum(e["crashed"] for e in eps)
+    modes: dict[str, int] = {}
+    for e in eps:
+        for k, v in e["modes"].items():
+            modes[k] = modes.get(k, 0) + v
+    return {"route_completion": float(np.mean([e["route_completion"] for e in eps])),
+            "collisions": int(crashes), "distance_km": km,
+            "collisions_per_km": crashes / km if km > 0 else (math.inf if crashes else 0.0),
+            "off_road_rate": float(np.mean([e["off_road"] for e in eps])),
+            "guidance_modes": modes}
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Score one planner on a protocol: open (NAVSIM-style log replay), two-stage (Navhard-style pseudo "
+        "closed loop) or closed (whole episodes, in process and lockstep, guidance every k-th frame with the "
+        "goal cache between; no zenoh: the live-runtime closed loop is `mimir demo --mode lockstep`).")
+    parser.add_argument("--planner", required=True, help=f"one of {', '.join(PLANNER_NAMES)}")
+    parser.add_argument("--protocol", required=True, choices=PROTOCOLS)
+    parser.add_argument("--split", default="test", choices=SPLITS, help="seed split (default test)")
+    parser.add_argument("--seeds", default=None, help="seed range A:B inside the split (default: its start)")
+    parser.add_argument("--scenarios", default="all", help="comma list of scenarios, round-robin (default all)")
+    parser.add_argument("--episodes", type=int, default=None, help="number of episodes (default: all --seeds, "
+                        "else 8)")
+    parser.add_argument("--data", default=None, help="open/two-stage: score the episodes of this dataset folder "
+                        "instead of rolling out --split/--seeds")
+    parser.add_argument("--checkpoint-dir", default=None, help="where learned planners' checkpoints are "
+                        "(default checkpoints/tiny/)")
+    parser.add_argument("--preset", default="tiny", help="sensor preset for rule-based planners (default tiny)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="seconds per episode (default: open 20, two-stage 20, closed 15)")
+    parser.add_argument("--density", type=float, default=1.0, help="traffic density factor")
+    parser.add_argument("--max-samples-per-episode", type=int, default=None,
+                        help="open/two-stage: score at most N samples per episode, evenly spread")
+    parser.add_argument("--two-stage-stride", type=int, default=20, help="two-stage: log steps between groups")
+    parser.add_argument("--every-k", type=int, default=2, help="closed: guidance every k-th frame (default 2)")
+    parser.add_argument("--extension", choices=("dac", "linear", "mlp"), default="dac",
+                        help="closed: goal-cache extension on frames without fresh guidance")
+    parser.add_argument("--json", required=True, help="write the report here")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+DEFAULT_DURATION = {"open": 20.0, "two-stage": 20.0, "closed": 15.0}
+
+
+def build_jobs(args: argparse.Namespace, planner: str) -> list[dict[str, Any]]:
+    """One job per episode from --split/--seeds/--scenarios/--episodes, or from a dataset's episodes."""
+    duration = float(args.duration) if args.duration is not None else DEFAULT_DURATION[args.protocol]
+    if not math.isfinite(duration) or duration <= 0:
+        raise ValueError(f"--duration must be > 0, got {args.duration}")
+    if args.max_samples_per_episode is not None and args.max_samples_per_episode < 1:
+        raise ValueError("--max-samples-per-episode must be >= 1")
+    if args.two_stage_stride < 1 or args.every_k < 1:
+        raise ValueError("--two-stage-stride and --every-k must be >= 1")
+    common = {"planner": planner, "checkpoint_dir": args.checkpoint_dir, "device": args.device,
+              "preset": args.preset, "split": args.split, "duration_s": duration, "density": float(args.density),
+              "max_samples": args.max_samples_per_episode, "two_stage_stride": int(args.two_stage_stride),
+              "every_k": int(args.every_k), "extension": args.extension}
+    scenarios = parse_scenarios(args.scenarios)
+    if args.data:
+        if args.protocol == "closed":
+            raise ValueError("--data is for the open and two-stage protocols; closed runs its own episodes")
+        from world.dataset import SampleReader
+
+        reader = SampleReader(args.data)
+        eps = [(i, e) for i, e in enumerate(reader.episodes) if e.get("scenario") in scenarios]
+        if args.episodes is not None:
+            eps = eps[: args.episodes]
+        if not eps:
+            raise ValueError(f"{args.data} has no episodes of scenarios {', '.join(scenarios)}")
+        return [{**common, "index": j, "episode": i, "data": str(args.data), "scenario": e.get("scenario"),
+                 "seed": e.get("seed")} for j, (i, e) in enumerate(eps)]
+    from world.dataset import plan_episodes
+
+    seeds = parse_seeds(args.seeds) if args.seeds else None
+    n = args.episodes if (args.episodes is not None or seeds is not None) else 8
+    plan = plan_episodes(args.split, n, seeds, scenarios)
+    return [{**common, "index": i, "scenario": s, "seed": seed} for i, (s, seed) in enumerate(plan)]
+
+
+def run(args: argparse.Namespace) -> int:
+    planner = canonical_name(args.planner)
+    if args.workers < 1:
+        raise ValueError("--workers must be >= 1")
+    jobs = build_jobs(args, planner)
+    loaded = get_planner(planner, args.checkpoint_dir, args.device)  # fail fast, in one line, before spawning
+    t0 = time.perf_counter()
+    results = run_jobs(JOBS[args.protocol], jobs, args.workers, progress=not args.no_progress,
+                       desc=f"{planner} {args.protocol}")
+    wall = time.perf_counter() - t0
+    report = summarize(args.protocol, planner, results)
+    report.update({"split": args.split, "seeds": args.seeds, "scenarios": sorted({j["scenario"] for j in jobs}),
+                   "checkpoint_dir": args.checkpoint_dir, "preset": loaded.preset or args.preset,
+                   "data": args.data, "workers": args.workers, "wall_s": wall})
+    if args.protocol == "closed":
+        report.update({"every_k": args.every_k, "extension": args.extension if loaded.guided else None})
+    report["timings"]["wall_s_per_sample"] = wall / max(report["n"], 1)
+    report["episode_results"] = [
+        {"index": r["index"], "scenario": r["scenario"], "seed": r["seed"], "dropped": r.get("dropped"),
+         "n": len(r["records"]), **({"epdms": _means(r["records"]).get("epdms")} if r["records"] else {}),
+         **r.get("episode", {})} for r in results]
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_jsonable(report), indent=1))
+    ep = report["epdms"]
+    print(f"{planner} {args.protocol}: n={report['n']} episodes={report['episodes']} "
+          f"pdms={_fmt(report['pdms'])} epdms={_fmt(ep)} in {wall:.1f} s -> {path}")
+    return 0
+
+
+def _fmt(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.4f}"
+
+
+def _jsonable(x: Any) -> Any:
+    """Plain JSON: NaN/inf become null, numpy scalars become Python numbers."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+__all__ = ["PROTOCOLS", "SCENARIOS", "add_arguments", "run", "summarize", "run_jobs", "sample_from_scene"]

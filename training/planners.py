@@ -1,0 +1,263 @@
+"""One planner interface for evaluation, with an adapter for every row of the paper's tables.
+
+`EvalPlanner.plan(sample, scene, goal) -> (8, 3)` ego-frame poses 0.5 s apart, where
+
+- `sample` is the network input of the frame (camera, lidar_bev, ego_status: world.types.sample_fields),
+  given to planners with `uses_sample`;
+- `scene` is the scoring scene (scoring.scene.ScoringScene, privileged ground truth: map, agents, logged
+  future), given only to planners with `uses_scene` (expert, pdm-closed, cv, stop);
+- `goal` is `(mu, b)` in the frame's ego frame or None (goal-free, mode `none`), used by `guided` planners.
+
+Guided planners (goalflow, mimir-gauss, mimir) also have the slow system: `guide(sample)` returns the
+guidance of a frame (mu, b, raw goal, DAC scores, Gamma1/Gamma4 heads), so a closed loop can run it every
+k-th frame and serve the frames between from a runtime.goal_cache.GoalCache over `vocabulary`.
+`plan_frame(sample, scene)` is the single-rate shortcut (guidance on this very frame), used open-loop.
+
+| name | paper row | checkpoints in the checkpoint dir |
+|---|---|---|
+| cv | constant velocity | - |
+| stop | stays where it is | - |
+| expert | the logged (human/expert) future | - |
+| pdm-closed | PDM-Closed-like rule-based reference | - |
+| mlp | ego-status MLP | baseline_mlp.pt |
+| transfuser | TransFuser | baseline_transfuser.pt |
+| diffusiondrive | M0: planner without guidance | baseline_diffusiondrive.pt |
+| goalflow | M1: deterministic goal injection of the scorer's raw goal | baseline_goalflow.pt + guidance.pt |
+| mimir-gauss | M2: Gaussian uncertainty guidance | baseline_mimir-gaussian.pt + planner.pt |
+| mimir | M3: Laplace mu/b guidance | guidance.pt + planner.pt |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from perception.checkpoint import SHIPPED_DIR
+from schemas.presets import PRESETS
+
+Goal = tuple[np.ndarray, np.ndarray]
+Sample = dict[str, np.ndarray]
+HORIZON = 8
+
+SCENE_PLANNERS = ("cv", "stop", "expert", "pdm-closed")
+LEARNED_PLANNERS = ("mlp", "transfuser", "diffusiondrive", "goalflow", "mimir-gauss", "mimir")
+PLANNER_NAMES = SCENE_PLANNERS + LEARNED_PLANNERS
+ALIASES = {"mimir-gaussian": "mimir-gauss", "pdm_closed": "pdm-closed", "pdm": "pdm-closed", "constant-velocity": "cv"}
+DEFAULT_PRESET = "tiny"
+
+# planner -> the `mimir train ...` target that writes each checkpoint file it needs
+_FILES: dict[str, list[tuple[str, str]]] = {
+    "mlp": [("baseline_mlp.pt", "baseline mlp")],
+    "transfuser": [("baseline_transfuser.pt", "baseline transfuser")],
+    "diffusiondrive": [("baseline_diffusiondrive.pt", "baseline diffusiondrive")],
+    "goalflow": [("baseline_goalflow.pt", "baseline goalflow"), ("guidance.pt", "guidance")],
+    "mimir-gauss": [("baseline_mimir-gaussian.pt", "baseline mimir-gaussian"), ("planner.pt", "planner")],
+    "mimir": [("guidance.pt", "guidance"), ("planner.pt", "planner")],
+}
+
+
+def default_checkpoint_dir(preset: str = DEFAULT_PRESET) -> Path:
+    """Where learned planners are looked up by default: checkpoints/<preset>/ (the shipped ones)."""
+    return SHIPPED_DIR / preset
+
+
+def canonical_name(name: str) -> str:
+    """The planner's canonical name; ValueError (one line) for an unknown one."""
+    key = ALIASES.get(name.strip().lower(), name.strip().lower())
+    if key not in PLANNER_NAMES:
+        raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(PLANNER_NAMES)}")
+    return key
+
+
+def check_poses(poses: Any) -> np.ndarray:
+    """(8, 3) float64 poses, or ValueError naming what is wrong."""
+    arr = np.asarray(poses, dtype=np.float64)
+    if arr.shape != (HORIZON, 3):
+        raise ValueError(f"a plan must be ({HORIZON}, 3) poses, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("plan contains non-finite poses")
+    return arr
+
+
+def _preset_of(perception_cfg: Any) -> str:
+    """Name of the preset whose sensor sizes match a network's perception config."""
+    for name, p in PRESETS.items():
+        if (tuple(p.sensors.camera_hw) == tuple(perception_cfg.camera_hw)
+                and tuple(p.sensors.bev_hw) == tuple(perception_cfg.bev_hw)):
+            return name
+    raise ValueError(f"no preset has camera {perception_cfg.camera_hw} and BEV {perception_cfg.bev_hw}")
+
+
+class EvalPlanner:
+    """Base class: what an evaluation protocol may ask of a planner (see the module docstring)."""
+
+    name: str = ""
+    uses_scene: bool = False  # plans from the privileged scoring scene
+    uses_sample: bool = False  # plans from sensor inputs
+    guided: bool = False  # has a slow guidance system: guide() and a goal in plan()
+    preset: str | None = None  # sensor preset of the inputs it expects (learned planners)
+    vocabulary: np.ndarray | None = None  # (K, 2) goal vocabulary of the guidance (guided planners)
+    vocab_id: str = ""
+
+    def guide(self, sample: Sample) -> dict[str, Any] | None:
+        """The slow system on one frame: {mu, b, raw_goal, dac_scores, mu_next, b_next, vocab_id}; None if
+        the planner has no guidance."""
+        return None
+
+    def plan(self, sample: Sample | None, scene: Any | None, goal: Goal | None = None) -> np.ndarray:
+        raise NotImplementedError
+
+    def plan_frame(self, sample: Sample | None, scene: Any | None) -> tuple[np.ndarray, str]:
+        """Single-rate planning (guidance on this very frame) -> (poses, guidance mode)."""
+        g = self.guide(sample) if self.guided and sample is not None else None
+        goal = None if g is None else (g["mu"], g["b"])
+        return check_poses(self.plan(sample, scene, goal)), ("fresh" if goal is not None else "none")
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name}>"
+
+
+class ScenePlanner(EvalPlanner):
+    """A rule-based planner on the scoring scene (cv, stop, expert, pdm-closed)."""
+
+    uses_scene = True
+
+    def __init__(self, name: str, fn: Callable[[Any], np.ndarray]) -> None:
+        self.name = name
+        self.fn = fn
+
+    def plan(self, sample: Sample | None, scene: Any | None, goal: Goal | None = None) -> np.ndarray:
+        if scene is None:
+            raise ValueError(f"planner {self.name!r} needs the scoring scene")
+        return check_poses(self.fn(scene))
+
+
+class BaselineNetPlanner(EvalPlanner):
+    """mlp / transfuser: a single network from sensors (and ego status) to poses."""
+
+    uses_sample = True
+
+    def __init__(self, name: str, model: Any) -> None:
+        self.name = name
+        self.model = model
+        self.preset = model.preset
+
+    def plan(self, sample: Sample | None, scene: Any | None, goal: Goal | None = None) -> np.ndarray:
+        if sample is None:
+            raise ValueError(f"planner {self.name!r} needs the sensor sample")
+        return check_poses(self.model.infer(sample)["poses"])
+
+
+class DiffusionPlanner(EvalPlanner):
+    """The truncated-diffusion planner (fast_planner.PlannerNet), optionally with a guidance net.
+
+    goal_source: "none" (diffusiondrive, M0), "raw" (goalflow, M1: the scorer's raw goal, injected as
+    certain), "mu" (mimir-gauss M2 / mimir M3: the uncertainty module's mu and b).
+    """
+
+    uses_sample = True
+
+    def __init__(self, name: str, planner: Any, guidance: Any | None = None, goal_source: str = "none",
+                 seed: int = 0) -> None:
+        if goal_source not in ("none", "raw", "mu"):
+            raise ValueError(f"goal_source must be none, raw or mu, got {goal_source!r}")
+        if goal_source != "none" and guidance is None:
+            raise ValueError(f"planner {name!r} needs a guidance network")
+        if guidance is not None and planner.vocab_id and guidance.vocab_id != planner.vocab_id:
+            raise ValueError(f"planner {name!r}: guidance vocabulary {guidance.vocab_id} differs from the "
+                             f"planner's {planner.vocab_id}; use checkpoints of one training run")
+        self.name = name
+        self.planner = planner
+        self.guidance = guidance if goal_source != "none" else None
+        self.goal_source = goal_source
+        self.guided = self.guidance is not None
+        self.seed = seed
+        self.preset = _preset_of(planner.cfg.perception)
+        if self.guidance is not None:
+            gp = _preset_of(self.guidance.cfg.perception)
+            if gp != self.preset:
+                raise ValueError(f"planner {name!r}: guidance preset {gp!r} differs from the planner's {self.preset!r}")
+            self.vocabulary = np.asarray(self.guidance.vocabulary, dtype=np.float64)[:, :2]
+            self.vocab_id = str(self.guidance.vocab_id)
+
+    def guide(self, sample: Sample) -> dict[str, Any] | None:
+        if self.guidance is None:
+            return None
+        out = self.guidance.infer(sample)
+        if self.goal_source == "raw":  # GoalFlow-like: the raw goal, taken as certain (b is not used)
+            return {"mu": np.asarray(out["raw_goal"], np.float64), "b": np.ones(2), "raw_goal": out["raw_goal"],
+                    "dac_scores": out["dac_scores"], "mu_next": None, "b_next": None, "vocab_id": out["vocab_id"],
+                    "timings": out.get("timings", {})}
+        return {"mu": np.asarray(out["mu"], np.float64), "b": np.asarray(out["b"], np.float64),
+                "raw_goal": out["raw_goal"], "dac_scores": out["dac_scores"], "mu_next": out.get("mu_next"),
+                "b_next": out.get("b_next"), "vocab_id": out["vocab_id"], "timings": out.get("timings", {})}
+
+    def plan(self, sample: Sample | None, scene: Any | None, goal: Goal | None = None) -> np.ndarray:
+        if sample is None:
+            raise ValueError(f"planner {self.name!r} needs the sensor sample")
+        mu = b = None
+        if goal is not None and self.guidance is not None:
+            mu = np.asarray(goal[0], np.float32).reshape(2)
+            b = None if self.goal_source == "raw" else np.asarray(goal[1], np.float32).reshape(2)
+        return check_poses(self.planner.infer(sample, mu, b, seed=self.seed)["poses"])
+
+
+def _scene_planner(name: str) -> ScenePlanner:
+    from scoring.reference import constant_velocity_plan, expert_plan, reference_plan, stop_plan
+
+    fns = {"cv": constant_velocity_plan, "stop": stop_plan, "expert": expert_plan, "pdm-closed": reference_plan}
+    return ScenePlanner(name, fns[name])
+
+
+def checkpoint_paths(name: str, checkpoint_dir: str | Path | None = None) -> list[Path]:
+    """The checkpoint files a planner needs (empty for rule-based ones); FileNotFoundError (one line) if
+    one is missing."""
+    name = canonical_name(name)
+    root = Path(checkpoint_dir) if checkpoint_dir is not None else default_checkpoint_dir()
+    paths = []
+    for fname, target in _FILES.get(name, []):
+        path = root / fname
+        if not path.is_file():
+            raise FileNotFoundError(f"planner {name!r} needs checkpoint {path}; train it with "
+                                    f"`mimir train {target} --data DATA --out {root}`")
+        paths.append(path)
+    return paths
+
+
+def load_planner_by_name(name: str, checkpoint_dir: str | Path | None = None,
+                         device: str = "cpu") -> EvalPlanner:
+    """Build the evaluation planner `name` (PLANNER_NAMES); learned ones load their checkpoints from
+    `checkpoint_dir` (default checkpoints/tiny/). One-line ValueError / FileNotFoundError on any problem."""
+    name = canonical_name(name)
+    if name in SCENE_PLANNERS:
+        return _scene_planner(name)
+    paths = checkpoint_paths(name, checkpoint_dir)
+    if name in ("mlp", "transfuser"):
+        from training.baselines import load_baseline
+
+        return BaselineNetPlanner(name, load_baseline(paths[0], name, device=device))
+    from fast_planner.model import load_planner
+    from slow_guidance.model import load_guidance
+
+    if name == "diffusiondrive":
+        net = load_planner(paths[0], device=device)
+        if net.cfg.guidance != "none":
+            raise ValueError(f"{paths[0]} is a {net.cfg.guidance!r}-guidance planner, diffusiondrive needs 'none'")
+        return DiffusionPlanner(name, net)
+    if name == "goalflow":
+        net = load_planner(paths[0], device=device)
+        if net.cfg.guidance != "deterministic":
+            raise ValueError(f"{paths[0]} is a {net.cfg.guidance!r}-guidance planner, goalflow needs 'deterministic'")
+        return DiffusionPlanner(name, net, load_guidance(paths[1], device=device), goal_source="raw")
+    if name == "mimir-gauss":
+        guid, net = load_guidance(paths[0], device=device), load_planner(paths[1], device=device)
+        if guid.cfg.distribution != "gaussian":
+            raise ValueError(f"{paths[0]} is a {guid.cfg.distribution!r} guidance net, mimir-gauss needs 'gaussian'")
+        return DiffusionPlanner(name, net, guid, goal_source="mu")
+    guid, net = load_guidance(paths[0], device=device), load_planner(paths[1], device=device)
+    if net.cfg.guidance != "uncertainty":
+        raise ValueError(f"{paths[1]} is a {net.cfg.guidance!r}-guidance planner, mimir needs 'uncertainty'")
+    return DiffusionPlanner(name, net, guid, goal_source="mu")
