@@ -236,6 +236,17 @@ class ExpertVehicle(IDMVehicle):
             self._seam_cache = list(np.cumsum(lengths)[:-1])
         return self._seam_cache
 
+    def predict_trajectory_constant_speed(self, times: np.ndarray) -> tuple[list[np.ndarray], list[float]]:
+        """Constant-speed positions along our RoutePath (RegulatedRoad's conflict test asks every vehicle).
+
+        highway-env's version walks the lane route with the current lane id, which fails where the next
+        road has fewer lanes (roundabout ring -> exit)."""
+        if self.path is None:
+            return super().predict_trajectory_constant_speed(times)
+        s = self.path.s[self.path_index] + float(self.speed) * np.asarray(times, dtype=np.float64)
+        j = np.clip(np.searchsorted(self.path.s, s), 0, len(self.path.s) - 1)
+        return [self.path.xy[k].copy() for k in j], [float(self.path.heading[k]) for k in j]
+
     @staticmethod
     def _predict(other: Vehicle, times: np.ndarray) -> np.ndarray:
         """(T, 2) constant-speed positions of `other` along its route (straight ahead if it has none)."""

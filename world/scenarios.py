@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -170,6 +171,8 @@ def build_scenario(name: str, seed: int, density: float = 1.0) -> BuiltScenario:
     finally:
         for attr, value in saved.items():
             setattr(IDMVehicle, attr, value)
+    if name == "roundabout":
+        _regulate_roundabout(env)
     road = env.road
     choice = route_choice(name, int(seed))
     ego = env.vehicle
@@ -186,6 +189,42 @@ def build_scenario(name: str, seed: int, density: float = 1.0) -> BuiltScenario:
     route = resolve_route(road.network, start_lane, choice.destination, loop=spec.loop)
     hook = _intersection_hook(env) if name == "intersection" else None
     return BuiltScenario(name, int(seed), float(density), env, road, ego, choice, route, hook)
+
+
+class RoundaboutRoad(RegulatedRoad):
+    """RegulatedRoad whose conflict test survives highway-env's route prediction bug.
+
+    `predict_trajectory_constant_speed` keeps the current lane id on the next road of the route, which
+    raises IndexError where that road has fewer lanes (inner ring lane -> single-lane exit); such a pair is
+    treated as "no conflict this regulation tick".
+    """
+
+    @staticmethod
+    def is_conflict_possible(v1: Vehicle, v2: Vehicle, horizon: int = 3, step: float = 0.25) -> bool:
+        try:
+            return bool(RegulatedRoad.is_conflict_possible(v1, v2, horizon, step))
+        except (IndexError, KeyError):
+            return False
+
+
+def _regulate_roundabout(env: AbstractEnv) -> None:
+    """Move the roundabout onto a RegulatedRoad: ring lanes (circular) have priority over the entries.
+
+    highway-env builds it on a plain Road, so traffic entering the ring never gives way. Same network,
+    vehicles, objects and random generator; every vehicle's `road` is repointed.
+    """
+    from highway_env.road.lane import CircularLane
+
+    old = env.road
+    for tos in old.network.graph.values():
+        for lanes in tos.values():
+            for lane in lanes:
+                lane.priority = 1 if isinstance(lane, CircularLane) else 0
+    road = RoundaboutRoad(network=old.network, vehicles=old.vehicles, obstacles=old.objects,
+                         np_random=old.np_random, record_history=old.record_history)
+    for thing in [*road.vehicles, *road.objects]:
+        thing.road = road
+    env.road = road
 
 
 def _clear_around(road: Road, ego: Vehicle, radius: float) -> None:
