@@ -993,6 +993,8 @@ class Supervisor:
         assert run.proc is not None
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(run.proc.pid, signum)
+            if signum not in (signal.SIGKILL, signal.SIGCONT):  # as systemd: a stopped (hung) process must
+                os.killpg(run.proc.pid, signal.SIGCONT)  # see the signal now, not only SIGKILL later
         run.killed_by = reason
         run.kill_sent = time.monotonic()
         run.kill_deadline = run.kill_sent + escalate_after_s
