@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import json
 import logging
+import os
 import queue
 import subprocess
 import threading
@@ -65,6 +66,8 @@ class Recorder:
         out = Path(out)
         if out.suffix != ".mcap":  # a directory: <dir>/session.mcap
             out.mkdir(parents=True, exist_ok=True)
+            if (out / "session.mcap").exists():  # left by a killed predecessor: keep it, start a new file
+                out = out / time.strftime(f"session-%Y%m%d-%H%M%S-{os.getpid()}.mcap")
         meta = {"commit": git_commit(), "namespace": node.namespace, **(metadata or {})}
         self.mcap = McapRecorder(
             out, meta, chunk_size=chunk_size, split_bytes=split_bytes, split_seconds=split_seconds,
