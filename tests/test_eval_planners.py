@@ -1,0 +1,160 @@
+"""training.planners: every adapter plans (8, 3) poses on a fake sample/scene; names, checkpoints, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fast_planner.config import PlannerConfig
+from fast_planner.model import PLANNER_KIND, PlannerNet
+from schemas.presets import get_preset
+from slow_guidance.config import GuidanceConfig
+from slow_guidance.model import GUIDANCE_KIND, GuidanceNet
+from training.baselines import BaselineStep, baseline_kind, build_baseline, load_baseline
+from training.checkpoint import save_checkpoint
+from training.data import make_fake_arrays
+from training.planners import (
+    LEARNED_PLANNERS,
+    PLANNER_NAMES,
+    SCENE_PLANNERS,
+    canonical_name,
+    checkpoint_paths,
+    load_planner_by_name,
+)
+from training.vocabulary import build_vocabulary
+
+torch.set_num_threads(1)
+PRESET = get_preset("tiny")
+VOCAB = 32
+
+
+def write_fake_checkpoints(root: Path) -> Path:
+    """Untrained but well-formed checkpoints of every learned planner (one shared vocabulary)."""
+    torch.manual_seed(0)
+    arrays = make_fake_arrays(64, PRESET, seed=1)
+    voc = build_vocabulary(arrays["trajectory"], VOCAB, PRESET.n_anchors, seed=0)
+    common = dict(preset=PRESET.name, vocab_id=voc.vocab_id, vocabulary=voc.goals, anchors=voc.anchors,
+                  manifest_hash=None)
+
+    def guidance(fname: str, **over: object) -> None:
+        cfg = GuidanceConfig.from_preset(PRESET, vocab_size=VOCAB, **over)
+        save_checkpoint(root / fname, kind=GUIDANCE_KIND, config=cfg.to_dict(),
+                        model=GuidanceNet(cfg, voc.goals, voc.vocab_id), **common)
+
+    def planner(fname: str, **over: object) -> None:
+        cfg = PlannerConfig.from_preset(PRESET, **over)
+        save_checkpoint(root / fname, kind=PLANNER_KIND, config=cfg.to_dict(),
+                        model=PlannerNet(cfg, voc.anchors, voc.vocab_id), **common)
+
+    guidance("guidance.pt")
+    guidance("baseline_mimir-gaussian.pt", distribution="gaussian")
+    planner("planner.pt")
+    planner("baseline_diffusiondrive.pt", guidance="none")
+    planner("baseline_goalflow.pt", guidance="deterministic")
+    for name in ("mlp", "transfuser"):
+        cfg, net = build_baseline(name, PRESET)
+        save_checkpoint(root / f"baseline_{name}.pt", kind=baseline_kind(name), config=cfg.to_dict(), model=net,
+                        **common)
+    return root
+
+
+@pytest.fixture(scope="module")
+def ckpt_dir(tmp_path_factory) -> Path:
+    return write_fake_checkpoints(tmp_path_factory.mktemp("ckpt"))
+
+
+@pytest.fixture(scope="module")
+def sample() -> dict[str, np.ndarray]:
+    a = make_fake_arrays(1, PRESET, seed=5)
+    return {k: a[k][0] for k in ("camera", "lidar_bev", "ego_status")}
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from scoring.scene import scene_from_log
+    from world.logs import rollout_episode
+
+    log = rollout_episode("highway", 200_000, "test", 6.0)
+    assert log is not None
+    return scene_from_log(log, 15)
+
+
+def test_names_and_aliases() -> None:
+    assert set(PLANNER_NAMES) == set(SCENE_PLANNERS) | set(LEARNED_PLANNERS)
+    assert canonical_name("mimir-gaussian") == "mimir-gauss" and canonical_name(" CV ") == "cv"
+    with pytest.raises(ValueError, match="unknown planner 'nope'; choose one of cv"):
+        canonical_name("nope")
+
+
+@pytest.mark.parametrize("name", SCENE_PLANNERS)
+def test_scene_planners(name: str, scene) -> None:
+    p = load_planner_by_name(name)
+    assert p.uses_scene and not p.uses_sample and not p.guided
+    poses = p.plan(None, scene, None)
+    assert poses.shape == (8, 3) and np.isfinite(poses).all()
+    with pytest.raises(ValueError, match="needs the scoring scene"):
+        p.plan(None, None, None)
+
+
+@pytest.mark.parametrize("name", LEARNED_PLANNERS)
+def test_learned_planners(name: str, ckpt_dir: Path, sample) -> None:
+    p = load_planner_by_name(name, ckpt_dir)
+    assert p.uses_sample and p.preset == "tiny"
+    poses, mode = p.plan_frame(sample, None)
+    assert poses.shape == (8, 3) and np.isfinite(poses).all()
+    assert p.guided == (name in ("goalflow", "mimir-gauss", "mimir"))
+    assert mode == ("fresh" if p.guided else "none")
+    if p.guided:
+        g = p.guide(sample)
+        assert g is not None and g["mu"].shape == (2,) and (g["b"] > 0).all()
+        assert p.vocabulary is not None and p.vocabulary.shape == (VOCAB, 2) and g["vocab_id"] == p.vocab_id
+        free = p.plan(sample, None, None)  # goal-free (mode none) also works
+        assert free.shape == (8, 3)
+    else:
+        assert p.guide(sample) is None
+    with pytest.raises(ValueError, match="needs the sensor sample"):
+        p.plan(None, None, None)
+
+
+def test_goalflow_ignores_b_mimir_uses_it(ckpt_dir: Path, sample) -> None:
+    gf = load_planner_by_name("goalflow", ckpt_dir)
+    mu = np.array([20.0, 0.5])
+    a = gf.plan(sample, None, (mu, np.array([0.3, 0.3])))
+    b = gf.plan(sample, None, (mu, np.array([5.0, 5.0])))
+    assert np.allclose(a, b)
+    mm = load_planner_by_name("mimir", ckpt_dir)
+    assert mm.plan(sample, None, (mu, np.array([0.3, 0.3]))).shape == (8, 3)
+
+
+def test_missing_checkpoint_is_one_line(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError) as err:
+        load_planner_by_name("diffusiondrive", tmp_path)
+    msg = str(err.value)
+    assert "\n" not in msg and "baseline_diffusiondrive.pt" in msg and "mimir train baseline diffusiondrive" in msg
+    assert checkpoint_paths("cv", tmp_path) == []
+
+
+def test_wrong_checkpoint_kind(ckpt_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    shutil.copy(ckpt_dir / "planner.pt", tmp_path / "baseline_diffusiondrive.pt")
+    with pytest.raises(ValueError, match="diffusiondrive needs 'none'"):
+        load_planner_by_name("diffusiondrive", tmp_path)
+
+
+def test_baseline_step_trains_and_reloads(ckpt_dir: Path, tmp_path: Path) -> None:
+    arrays = make_fake_arrays(8, PRESET, seed=2)
+    batch = {k: torch.from_numpy(v) for k, v in arrays.items()}
+    for name in ("mlp", "transfuser"):
+        _, net = build_baseline(name, PRESET)
+        loss, parts = BaselineStep(net)(batch)
+        loss.backward()
+        assert torch.isfinite(loss) and parts["ade_m"] > 0
+        assert name != "transfuser" or {"agent_cls", "agent_box", "bev"} <= set(parts)
+    model = load_baseline(ckpt_dir / "baseline_transfuser.pt", "transfuser", preset="tiny")
+    assert model.infer({k: arrays[k][0] for k in ("camera", "lidar_bev", "ego_status")})["poses"].shape == (8, 3)
+    with pytest.raises(ValueError, match="holds a 'baseline:mlp' model"):
+        load_baseline(ckpt_dir / "baseline_mlp.pt", "transfuser")
