@@ -35,4 +35,7 @@ TRAIN_SCENARIOS := highway,merge,exit,roundabout,intersection,racetrack,two-way
 checkpoint: $(STAMP)
 	$(BIN)/mimir world dataset --out data/train --split train --episodes 860 --workers 2 \
 		--scenarios $(TRAIN_SCENARIOS) --overwrite
-	$(BIN)/python -m training.make_checkpoint --data data/train --out runs/train-tiny --seed 0
+	$(BIN)/mimir world dataset --out data/train2 --split train --episodes 140 --seeds 5000:6000 --workers 2 \
+		--scenarios $(TRAIN_SCENARIOS) --overwrite
+	$(BIN)/python -m training.make_checkpoint --data data/train,data/train2 --out runs/train-tiny --seed 0 \
+		--guidance-epochs 3 --planner-epochs 3
