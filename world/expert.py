@@ -58,6 +58,7 @@ class ExpertVehicle(IDMVehicle):
     YIELD_GAP_S = 1.5
     STOP_MARGIN_M = 3.0
     STOP_LINE_REACH_M = 15.0
+    YIELD_DECEL_MAX = 3.0  # never brake harder than this to give way (commit instead)
     # lane changes
     LANE_CHANGE_DELAY = 2.0
     MANDATORY_CHANGE_DELAY = 0.5
@@ -205,12 +206,12 @@ class ExpertVehicle(IDMVehicle):
             if t_other > t_clear + self.YIELD_GAP_S:
                 continue
             stop_at = self._stop_line(d_conflict - self.STOP_MARGIN_M, s_ahead)
-            if self.speed**2 / (2 * self.BRAKE_MAX) > stop_at + 1.0:
-                continue  # too late to stop before it: commit
+            if self.speed**2 / (2 * self.YIELD_DECEL_MAX) > stop_at + 1.0:
+                continue  # too late to stop comfortably before it: commit
             other_priority = getattr(getattr(other, "lane", None), "priority", 0)
             if other_priority < my_priority and other.speed * t_other > other.speed**2 / (2 * 5.0) + 2.0:
                 continue  # it has to give way and still can
-            best = min(best, self.stop_acceleration(stop_at))
+            best = min(best, max(self.stop_acceleration(stop_at), -self.YIELD_DECEL_MAX))
         return best
 
     def _stop_line(self, limit: float, s_ahead: np.ndarray) -> float:
@@ -290,7 +291,8 @@ class ExpertVehicle(IDMVehicle):
 
     def _smooth(self, acc: float, steer: float) -> tuple[float, float]:
         acc = float(np.clip(acc, -self.BRAKE_MAX, self.ACC_MAX))
-        jerk_down = self.JERK_EMERGENCY if acc < -self.BRAKE_EMERGENCY else self.JERK_MAX
+        emergency = acc < -self.BRAKE_EMERGENCY and self.speed > 3.0
+        jerk_down = self.JERK_EMERGENCY if emergency else self.JERK_MAX
         acc = float(np.clip(acc, self._prev_acc - jerk_down * DT, self._prev_acc + self.JERK_MAX * DT))
         # stop smoothly: braking fades out as the speed goes to zero (|a| <= sqrt(2 J v)), no step at standstill
         if acc < 0:
