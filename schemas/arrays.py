@@ -66,7 +66,10 @@ class ArraySpec:
             raise MessageError("oversized", f"{name}: {n * itemsize} bytes > {self.max_bytes}")
         if len(data) != n * itemsize:
             raise MessageError("bad_size", f"{name}: {len(data)} bytes for shape {tuple(shape)} {dtype}")
-        arr = np.frombuffer(data, dtype=self.np_dtype).reshape(shape)
+        try:  # e.g. a zero-size shape with a dimension beyond int64, or more than 64 dimensions
+            arr = np.frombuffer(data, dtype=self.np_dtype).reshape(shape)
+        except (ValueError, TypeError, OverflowError):
+            raise MessageError("bad_shape", f"{name}: shape {tuple(shape)!r:.80}") from None
         return self.check(arr, name)
 
     def __get_pydantic_core_schema__(self, source: Any, handler: Any) -> core_schema.CoreSchema:
