@@ -62,6 +62,7 @@ class ExpertVehicle(IDMVehicle):
     # lane changes
     LANE_CHANGE_DELAY = 2.0
     MANDATORY_CHANGE_DELAY = 0.5
+    MERGE_DECEL_MAX = 2.0  # braking allowed to line up behind the target lane's leader
     POLITENESS = 0.3
     LANE_CHANGE_MIN_ACC_GAIN = 0.4
     NO_CHANGE_CURVATURE = 0.01  # 1/m: no discretionary lane change where the route is this curved
@@ -140,6 +141,22 @@ class ExpertVehicle(IDMVehicle):
             return self.ACC_MAX
         ff = -self.DECEL_CURVE if braking else 0.0
         return float(ff + self.K_SPEED * (v_prof - self.speed))
+
+    def merge_acceleration(self) -> float:
+        """While a mandatory lane change is pending, also follow the target lane's leader (gently), so the
+        ego slots in behind slower traffic there instead of driving past every gap (exit ramps)."""
+        good = self.good_lanes.get(self.lane_index[:2])
+        current = self.lane_index[2]
+        if not good or current in good or self.lane_index != self.target_lane_index:
+            return self.ACC_MAX
+        step = 1 if min(good, key=lambda g: abs(g - current)) > current else -1
+        cand = (self.lane_index[0], self.lane_index[1], current + step)
+        if not self._lane_exists(cand):
+            return self.ACC_MAX
+        front, _ = self.road.neighbour_vehicles(self, cand)
+        if front is None:
+            return self.ACC_MAX
+        return max(float(self.acceleration(ego_vehicle=self, front_vehicle=front)), -self.MERGE_DECEL_MAX)
 
     def stop_acceleration(self, distance: float) -> float:
         """IDM braking toward a standing point `distance` metres ahead of the front bumper."""
@@ -322,7 +339,8 @@ class ExpertVehicle(IDMVehicle):
         if self.lane_index != self.target_lane_index:
             front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
             acc = min(acc, self.acceleration(ego_vehicle=self, front_vehicle=front, rear_vehicle=rear))
-        acc = min(acc, self.curve_acceleration(), self.route_end_acceleration(), self.junction_acceleration())
+        acc = min(acc, self.curve_acceleration(), self.route_end_acceleration(), self.junction_acceleration(),
+                  self.merge_acceleration())
         if self.speed <= 0.05 and acc < 0:
             acc = 0.0  # standing: never roll backwards
         acc, steer = self._smooth(acc, steer)
