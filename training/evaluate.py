@@ -11,7 +11,10 @@ Protocols:
   guidance runs every k-th frame and a runtime.goal_cache.GoalCache (DAC-KE by default) serves the frames
   between; every executed plan is scored with EPDMS against what the traffic did; route completion,
   collisions per km, off-road rate and guidance-mode counts are reported. The live-runtime closed loop
-  (separate processes over zenoh) is `mimir demo --mode lockstep`.
+  (separate processes over zenoh) is `mimir demo --mode lockstep`. Rule-based planners get a causal scene
+  (the closed-loop log up to now: map, route, agents at t = 0, no future); `expert` follows the expert
+  rollout of the same seed re-expressed in the current ego frame (pdm-closed when that rollout was dropped,
+  counted `expert_fallback`).
 
 Episodes run in worker processes (spawn), one torch thread each, with a progress bar. JSON keys: planner,
 protocol, split, n (scored samples / two-stage groups / closed-loop replans), episodes, pdms, epdms,
