@@ -99,21 +99,7 @@ class Node:
         ke = key_expr or key(self.namespace, topic)
         msg_type = message or SERVICE_TABLE[topic].message
         sub = self.session.declare_subscriber(ke, zenoh.handlers.RingChannel(depth))
-        self._spawn(self._drain, sub, msg_type, handler, name=f"sub:{topic}")
-
-    def subscribe_raw(self, key_expr: str, handler: Callable[[zenoh.Sample], None], *, depth: int = 256) -> None:
-        """Raw samples (the recorder): no decoding, the handler gets the zenoh Sample."""
-        sub = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(depth))
-
-        def loop() -> None:
-            while not self.shutdown.is_set():
-                try:
-                    sample = sub.recv()
-                except zenoh.ZError:
-                    return
-                self._call(handler, sample)
-
-        self._spawn(loop, name=f"raw:{key_expr}")
+        self._spawn(self._pump, sub, lambda sample: self._deliver(sample, msg_type, handler), name=f"sub:{topic}")
 
     def watch_peers(self, handler: Callable[[str, bool], None]) -> None:
         """handler(node_name, alive) on every liveliness PUT/DELETE under mimir/<ns>/alive/*."""
@@ -125,16 +111,7 @@ class Node:
 
         ring = zenoh.handlers.RingChannel(64)
         sub = self.session.liveliness().declare_subscriber(prefix + "*", ring, history=True)
-
-        def loop() -> None:
-            while not self.shutdown.is_set():
-                try:
-                    sample = sub.recv()
-                except zenoh.ZError:
-                    return
-                on_token(sample)
-
-        self._spawn(loop, name="liveliness")
+        self._spawn(self._pump, sub, on_token, name="liveliness")
 
     def alive_peers(self, timeout_s: float = 1.0) -> set[str]:
         prefix = alive_key(self.namespace, "")
@@ -181,23 +158,27 @@ class Node:
         t.start()
         self._threads.append(t)
 
-    def _drain(self, sub: Any, msg_type: type[Message], handler: Callable[[Any], None]) -> None:
+    def _pump(self, sub: Any, fn: Callable[[zenoh.Sample], None]) -> None:
+        """Worker loop of one subscription: block on the channel until the session closes."""
         while not self.shutdown.is_set():
             try:
                 sample = sub.recv()
-            except zenoh.ZError:
+            except zenoh.ZError:  # channel closed with the session
                 return
-            t0 = time.perf_counter()
-            try:
-                msg = decode(sample.payload.to_bytes(), msg_type)
-            except MessageError as exc:
-                self.reject(exc.reason, str(sample.key_expr), exc.detail)
-                continue
-            now_ns = time.monotonic_ns()
-            self.stats.record("codec", (time.perf_counter() - t0) * 1e3)
-            if msg.mono_ns <= now_ns:
-                self.stats.record("transport", (now_ns - msg.mono_ns) / 1e6)
-            self._call(handler, msg)
+            fn(sample)
+
+    def _deliver(self, sample: zenoh.Sample, msg_type: type[Message], handler: Callable[[Any], None]) -> None:
+        t0 = time.perf_counter()
+        try:
+            msg = decode(sample.payload.to_bytes(), msg_type)
+        except MessageError as exc:
+            self.reject(exc.reason, str(sample.key_expr), exc.detail)
+            return
+        now_ns = time.monotonic_ns()
+        self.stats.record("codec", (time.perf_counter() - t0) * 1e3)
+        if msg.mono_ns <= now_ns:  # one machine: CLOCK_MONOTONIC is shared by all processes
+            self.stats.record("transport", (now_ns - msg.mono_ns) / 1e6)
+        self._call(handler, msg)
 
     def reject(self, reason: str, where: str, detail: str = "") -> None:
         """Count a dropped message by reason; log it at most once per reason per second."""

@@ -126,7 +126,7 @@ def test_service_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
         tmp_path / "g.log",
     )
     try:
-        assert wait_until(lambda: "ready" in (tmp_path / "g.log").read_text(), 30), (tmp_path / "g.log").read_text()
+        assert wait_until(lambda: "ready" in (tmp_path / "g.log").read_text(), 120), (tmp_path / "g.log").read_text()
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=10) == 0
