@@ -19,7 +19,16 @@ from torch import nn
 from torch.nn import functional as F
 
 from fast_planner.config import PlannerConfig
-from perception.blocks import MLP, sine_embed, timestep_embed
+from perception.blocks import (
+    MLP,
+    WeightCache,
+    attend,
+    inference_fast_path,
+    project_kv,
+    sine_embed,
+    single_key_attention,
+    timestep_embed,
+)
 from perception.checkpoint import read_checkpoint
 from perception.encoder import PerceptionEncoder, PerceptionOutput, check_input_shapes, prepare_inputs
 from perception.sampling import sample_bev
@@ -120,6 +129,41 @@ class DecoderLayer(nn.Module):
         traj = torch.cat((xy + reg[..., :2], torch.pi * torch.tanh(reg[..., 2:])), dim=-1)
         return q, logits, traj
 
+    def infer_context(self, per: PerceptionOutput, g_feat: torch.Tensor | None,
+                      has_goal: torch.Tensor | None) -> tuple:
+        """The terms of this layer that stay the same in every denoising step of one inference (eval, no grad):
+        agent keys/values, the ego attention output (one key, so independent of the query) and the injected
+        guidance residual."""
+        k, v = project_kv(self.agent_attn, per.agent_queries)
+        ego = single_key_attention(self.ego_attn, per.ego_query)
+        inj = None
+        if self.inject is not None and g_feat is not None:
+            inj = self.inject.out(g_feat)[:, None] * has_goal.view(-1, 1, 1)
+        return k, v, ego, inj
+
+    def forward_infer(self, q: torch.Tensor, xy: torch.Tensor, bev: torch.Tensor,
+                      scale_shift: tuple[torch.Tensor, torch.Tensor], ctx: tuple
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """`forward` in eval mode without autograd, with the step-invariant terms of `infer_context`."""
+        b, a, t, _ = xy.shape
+        pc = self.cfg.perception
+        feats = F.relu(self.bev_value(sample_bev(bev, xy.reshape(b, a * t, 2), pc.bev_x_range,
+                                                 pc.bev_y_range))).view(b, a, t, -1)
+        wts = torch.softmax(self.point_weights(q), dim=-1)[..., None]
+        q = self.norm0(q + self.bev_out((feats * wts).sum(2)))
+        k, v, ego, inj = ctx
+        if inj is not None:
+            q = q + inj
+        q = self.norm1(q + attend(self.agent_attn, q, k, v))
+        q = self.norm2(q + ego)
+        q = self.norm3(q + self.ffn(q))
+        scale, shift = scale_shift
+        q = q * (1 + scale) + shift
+        logits = self.cls_head(q).squeeze(-1)
+        reg = self.reg_head(q).view(b, a, t, 3)
+        traj = torch.cat((xy + reg[..., :2], torch.pi * torch.tanh(reg[..., 2:])), dim=-1)
+        return q, logits, traj
+
 
 class PlannerNet(nn.Module):
     """Perception + anchor queries (+ (mu, b) embedding) + truncated-diffusion cascade decoder."""
@@ -146,6 +190,7 @@ class PlannerNet(nn.Module):
         self.goal_encoder = (MLP([2 * w, w, w], layer_norm=True)
                              if cfg.guidance != "none" else None)
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.decoder_layers))
+        self._cache = WeightCache()  # inference: timestep FiLM terms and normalised anchors
 
     # -- normalisation of xy for the diffusion process
     def normalize(self, xy: torch.Tensor) -> torch.Tensor:
@@ -216,7 +261,8 @@ class PlannerNet(nn.Module):
               b: np.ndarray | None = None, seed: int = 0) -> dict:
         """Single-sample inference for the service; mu None = goal-free planning (mode none)."""
         was_training = self.training
-        self.eval()
+        if was_training:  # eval()/train() walk every submodule: only when needed (~3 ms on the tiny preset)
+            self.eval()
         dev = self.anchors.device
         inputs = prepare_inputs(sample, dev)
         check_input_shapes(inputs, self.cfg.perception)
@@ -237,7 +283,8 @@ class PlannerNet(nn.Module):
         t2 = time.perf_counter()
         logits, traj = self._sample_with(per, guidance, gen)
         t3 = time.perf_counter()
-        self.train(was_training)
+        if was_training:
+            self.train()
         scores = torch.sigmoid(logits[0])
         best = int(scores.argmax())
         cands = traj[0].float().cpu().numpy()
@@ -245,8 +292,49 @@ class PlannerNet(nn.Module):
                 "best_index": best, "timings": {"perception": (t1 - t0) * 1e3, "injection": (t2 - t1) * 1e3,
                                                 "diffusion": (t3 - t2) * 1e3}}
 
+    def _film_terms(self, t: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per layer (scale, shift) of the timestep FiLM at timestep t, (1, 1, w) each (cached: weights only)."""
+        def compute() -> list[tuple[torch.Tensor, torch.Tensor]]:
+            t_emb = self.time_mlp(timestep_embed(torch.full((1,), t, device=self.anchors.device),
+                                                 self.cfg.perception.width))
+            return [tuple(layer.film(t_emb)[:, None].chunk(2, dim=-1)) for layer in self.layers]
+
+        sources = [*self.time_mlp.parameters(), *(p for layer in self.layers for p in layer.film.parameters())]
+        return self._cache.get(("film", t), sources, compute)
+
+    def _sample_fast(self, per: PerceptionOutput, guidance: tuple, generator: torch.Generator
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`_sample_with` for eval mode without autograd: step-invariant terms computed once per inference,
+        timestep terms once per weights; the same arithmetic otherwise."""
+        bsz = per.bev.shape[0]
+        dev = self.anchors.device
+        steps = torch.linspace(self.cfg.trunc_t, 0, self.cfg.infer_steps).round().long().tolist()
+        x0 = self._cache.get("x0", [self.anchors, self.norm_lo, self.norm_hi],
+                             lambda: self.normalize(self.anchors)[None])
+        x0 = x0.expand(bsz, -1, -1, -1)
+        noise = torch.randn(x0.shape, generator=generator, device="cpu").to(dev)
+        x_t = self.schedule.add_noise(x0, noise, torch.full((bsz,), steps[0], device=dev)).clamp(-1, 1)
+        goal_q, g_feat, has_goal = guidance
+        ctxs = [layer.infer_context(per, g_feat, has_goal) for layer in self.layers]
+        logits = traj = None
+        a = x0.shape[1]
+        for i, t in enumerate(steps):
+            xy = self.denormalize(x_t)
+            q = self.anchor_encoder(sine_embed(xy, self.point_dim).reshape(bsz, a, -1))
+            if goal_q is not None:
+                q = q + goal_q[:, None]
+            for layer, ctx, film in zip(self.layers, ctxs, self._film_terms(t), strict=True):
+                q, logits, traj = layer.forward_infer(q, xy, per.bev, film, ctx)
+                xy = traj[..., :2]
+            if i + 1 < len(steps):
+                x0_hat = self.normalize(traj[..., :2]).clamp(-1, 1)
+                x_t = self.schedule.step(x0_hat, x_t, t, steps[i + 1])
+        return logits, traj
+
     def _sample_with(self, per: PerceptionOutput, guidance: tuple, generator: torch.Generator
                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        if inference_fast_path(self):
+            return self._sample_fast(per, guidance, generator)
         bsz = per.bev.shape[0]
         dev = self.anchors.device
         steps = torch.linspace(self.cfg.trunc_t, 0, self.cfg.infer_steps).round().long().tolist()

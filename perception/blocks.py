@@ -134,3 +134,67 @@ class FusionTransformer(nn.Module):
         cam = cam + F.interpolate(cam_out, size=cam.shape[2:], mode="bilinear", align_corners=False)
         lidar = lidar + F.interpolate(lid_out, size=lidar.shape[2:], mode="bilinear", align_corners=False)
         return cam, lidar
+
+
+# --- inference-only fast paths (same weights, same outputs within float rounding) -----------------------------
+
+def inference_fast_path(module: nn.Module) -> bool:
+    """True when a module may take its inference shortcuts: eval mode and no autograd (dropout off, nothing to
+    differentiate, cached weight-derived tensors are safe to reuse)."""
+    return not module.training and not torch.is_grad_enabled()
+
+
+class WeightCache:
+    """Memo of tensors derived only from weights (and fixed buffers), for inference.
+
+    An entry is keyed on the storage pointer and version counter of every tensor it was computed from, so any
+    in-place change (optimizer step, load_state_dict) or move (`.to(device)`) recomputes it. Not a module: it
+    adds nothing to the state_dict.
+    """
+
+    def __init__(self) -> None:
+        self._store: dict[object, tuple[tuple, object]] = {}
+
+    def get(self, name: object, sources: list[torch.Tensor], compute):  # noqa: ANN001, ANN201 - any value
+        key = tuple((t.data_ptr(), t._version) for t in sources)
+        hit = self._store.get(name)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        value = compute()
+        self._store[name] = (key, value)
+        return value
+
+
+def _mha_check(attn: nn.MultiheadAttention) -> None:
+    if not attn._qkv_same_embed_dim or attn.bias_k is not None or attn.add_zero_attn or not attn.batch_first:
+        raise ValueError("the inference fast path supports plain batch_first self-sized attention only")
+
+
+def single_key_attention(attn: nn.MultiheadAttention, kv: torch.Tensor) -> torch.Tensor:
+    """`attn(q, kv, kv)` when kv holds one token (B, 1, E): softmax over a single key is exactly 1, so the output
+    is out_proj(v_proj(kv)) for every query; returns (B, 1, E), which broadcasts over the queries."""
+    _mha_check(attn)
+    e = attn.embed_dim
+    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[2 * e:]
+    return attn.out_proj(F.linear(kv, attn.in_proj_weight[2 * e:], bias))
+
+
+def project_kv(attn: nn.MultiheadAttention, kv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Key and value projections of `attn` for memory kv (B, S, E), split in heads: 2 x (B, H, S, E/H)."""
+    _mha_check(attn)
+    e, h = attn.embed_dim, attn.num_heads
+    bsz, s = kv.shape[:2]
+    w = attn.in_proj_weight[e:]
+    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[e:]
+    k, v = F.linear(kv, w, bias).view(bsz, s, 2, h, e // h).permute(2, 0, 3, 1, 4).unbind(0)
+    return k, v
+
+
+def attend(attn: nn.MultiheadAttention, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """`attn(q, kv, kv)[0]` (no mask, no dropout) with k, v from `project_kv`: q (B, L, E) -> (B, L, E)."""
+    e, h = attn.embed_dim, attn.num_heads
+    bsz, n = q.shape[:2]
+    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[:e]
+    qh = F.linear(q, attn.in_proj_weight[:e], bias).view(bsz, n, h, e // h).transpose(1, 2)
+    out = F.scaled_dot_product_attention(qh, k, v)
+    return attn.out_proj(out.transpose(1, 2).reshape(bsz, n, e))

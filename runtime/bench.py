@@ -1,14 +1,20 @@
 """`mimir bench`: one run that measures the runtime's costs side by side and prints/writes JSON.
 
 Sections: codec (encode/decode per message), goal_cache (extrapolation p50/p99 with an 8192-point vocabulary),
-transport (guidance -> planner over zenoh between two processes), networks and multirate (when a checkpoint
-or preset is available). Ratios are only compared within one run: this machine is noisy.
+networks (per-module latency and FPS of the guidance and planner networks, one thread each on CPU; keys
+`slow_guidance` and `fast_planner`), transport (one-way guidance/sensor-frame latency over zenoh between two
+processes, shared memory off and on), multirate (k=1 vs k=2 vs asynchronous guidance with the real services
+as processes, plus the recorder check at 10 Hz) and, on request, scaling (cost against vocabulary size and
+number of anchors; `--plot PNG`). Networks are the shipped checkpoints of the preset when present, else
+`--checkpoint-dir`, else untrained weights of the preset. Ratios are only compared within one run: this
+machine is noisy, so the network section also reports thread CPU time, which other processes do not inflate.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -91,34 +97,214 @@ def bench_codec(preset: str = "tiny", n: int = 2000) -> dict[str, Any]:
     return out
 
 
+def _pct(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=np.float64)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+
+
+def resolve_checkpoint_dir(preset: str, checkpoint_dir: str | None) -> str | None:
+    """--checkpoint-dir, else the shipped checkpoints of the preset when both exist, else None (untrained)."""
+    from perception.checkpoint import SHIPPED_DIR
+
+    if checkpoint_dir:
+        for kind in ("guidance", "planner"):
+            if not os.path.isfile(os.path.join(checkpoint_dir, f"{kind}.pt")):
+                raise FileNotFoundError(f"{checkpoint_dir} has no {kind}.pt")
+        return checkpoint_dir
+    shipped = SHIPPED_DIR / preset
+    if (shipped / "guidance.pt").is_file() and (shipped / "planner.pt").is_file():
+        return str(shipped)
+    return None
+
+
+def _time_model(fn: Callable[[], dict[str, Any]], n: int, warmup: int) -> dict[str, Any]:
+    """Latency of one inference (wall and thread CPU time) and of its modules (the model's own timings)."""
+    for _ in range(warmup):
+        fn()
+    wall, cpu, modules = [], [], {}
+    for _ in range(n):
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        out = fn()
+        cpu.append((time.thread_time_ns() - c0) / 1e6)
+        wall.append((time.perf_counter_ns() - t0) / 1e6)
+        for k, v in out.get("timings", {}).items():
+            modules.setdefault(k, []).append(v)
+    total = _pct(wall)
+    return {
+        "fps": 1e3 / total["p50"],
+        "ms_p50": total["p50"],
+        "ms_p99": total["p99"],
+        "cpu_ms_p50": float(np.median(cpu)),
+        "fps_cpu": 1e3 / float(np.median(cpu)),
+        "modules_ms": {k: _pct(v) for k, v in modules.items()},
+        "n": n,
+    }
+
+
+def bench_networks(preset: str, device: str, checkpoint_dir: str | None, n: int) -> dict[str, Any]:
+    """Guidance and planner inference on frames of the preset, one torch thread, one model at a time."""
+    import torch
+
+    from runtime import bench_multirate as mr
+
+    torch.set_num_threads(1)
+    env = {mr.PRESET_ENV: preset, mr.DEVICE_ENV: device}
+    if checkpoint_dir:
+        env[mr.CKPT_ENV] = checkpoint_dir
+    old = {k: os.environ.get(k) for k in (*env, mr.CKPT_ENV)}
+    os.environ.update(env)
+    try:
+        guidance, planner = mr.guidance_model(), mr.planner_model()
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    frames = [mr.FrameSource(preset).frame(i).to_sample() for i in range(4)]
+    goal = guidance.infer(frames[0])
+    it = iter(range(10**9))
+    warm = max(3, n // 10)
+    g = _time_model(lambda: guidance.infer(frames[next(it) % 4]), n, warm)
+    p = _time_model(lambda: planner.infer(frames[next(it) % 4], goal["mu"], goal["b"]), n, warm)
+    source = f"checkpoint {checkpoint_dir}" if checkpoint_dir else f"untrained {preset} (seeded)"
+    return {"slow_guidance": {**g, "weights": source, "threads": 1},
+            "fast_planner": {**p, "weights": source, "threads": 1}}
+
+
+def bench_scaling(preset: str, n: int, vocab_sizes: tuple[int, ...] = (1024, 2048, 4096, 8192),
+                  anchors: tuple[int, ...] = (10, 20, 40)) -> dict[str, Any]:
+    """Guidance scorer and goal-cache DAC cost against vocabulary size; planner diffusion against anchors."""
+    import torch
+
+    from runtime import bench_multirate as mr
+    from runtime.bench_goal_cache import bench_goal_cache
+
+    torch.set_num_threads(1)
+    frames = [mr.FrameSource(preset).frame(i).to_sample() for i in range(4)]
+    vocab: dict[str, Any] = {}
+    for k in vocab_sizes:
+        net = mr.guidance_model(preset, vocab_size=k)
+        t = _time_model(lambda net=net: net.infer(frames[0]), n, 3)
+        gc = bench_goal_cache(vocab_size=k, n_queries=max(200, 4 * n))
+        vocab[str(k)] = {"scorer_ms_p50": t["modules_ms"]["scorer"]["p50"], "guidance_ms_p50": t["ms_p50"],
+                         "dac_us_p50": gc["dac_us_p50"], "dac_us_p99": gc["dac_us_p99"],
+                         "dac_update_us_p50": gc["dac_update_guidance_us_p50"]}
+    anch: dict[str, Any] = {}
+    mu, b = np.array([30.0, 1.0]), np.array([1.0, 0.5])
+    for a in anchors:
+        net = mr.planner_model(preset, n_anchors=a)
+        t = _time_model(lambda net=net: net.infer(frames[0], mu, b), n, 3)
+        anch[str(a)] = {"diffusion_ms_p50": t["modules_ms"]["diffusion"]["p50"], "planner_ms_p50": t["ms_p50"]}
+    return {"vocab_size": vocab, "anchors": anch}
+
+
+def plot_scaling(scaling: dict[str, Any], path: str, title: str = "") -> None:
+    """Two panels: scorer + goal-cache DAC against vocabulary size; diffusion against anchors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    ks = [int(k) for k in scaling["vocab_size"]]
+    v = scaling["vocab_size"]
+    ax1.plot(ks, [v[str(k)]["scorer_ms_p50"] for k in ks], "o-", label="guidance scorer (ms)")
+    ax1.plot(ks, [v[str(k)]["dac_us_p50"] / 1e3 for k in ks], "s-", label="goal cache DAC-KE query (ms)")
+    ax1.plot(ks, [v[str(k)]["dac_update_us_p50"] / 1e3 for k in ks], "^--", label="goal cache update (ms)")
+    ax1.set_xscale("log", base=2)
+    ax1.set_yscale("log")
+    ax1.set_xticks(ks, [str(k) for k in ks])
+    ax1.set_xlabel("vocabulary size")
+    ax1.set_ylabel("p50 latency (ms)")
+    ax1.legend(fontsize=8)
+    ax1.grid(alpha=0.3)
+    a = scaling["anchors"]
+    ns = [int(x) for x in a]
+    ax2.plot(ns, [a[str(x)]["diffusion_ms_p50"] for x in ns], "o-", label="planner diffusion (ms)")
+    ax2.plot(ns, [a[str(x)]["planner_ms_p50"] for x in ns], "s--", label="planner total (ms)")
+    ax2.set_xticks(ns)
+    ax2.set_xlabel("number of anchors")
+    ax2.set_ylabel("p50 latency (ms)")
+    ax2.set_ylim(bottom=0)
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.suptitle(title or "cost against vocabulary size and anchors (one CPU thread)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", default="tiny", choices=("tiny", "paper"))
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--preset", default=None, choices=("tiny", "paper"),
+                        help="model/sensor preset (default: tiny on cpu, paper on cuda)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run)")
     parser.add_argument("--json", dest="json_path", default=None, help="write the results here")
-    parser.add_argument(
-        "--only", default=None, help="comma list of sections: codec,goal_cache,transport,networks,multirate"
-    )
+    parser.add_argument("--only", default=None, help=f"comma list of sections: {','.join(ALL_SECTIONS)}")
+    parser.add_argument("--checkpoint-dir", default=None,
+                        help="guidance.pt + planner.pt (default: the shipped ones of the preset, else untrained)")
+    parser.add_argument("--standins", action="store_true",
+                        help="multirate: the deterministic stand-in models of tests/ instead of the networks")
+    parser.add_argument("--frames", type=int, default=None, help="multirate: measured frames per schedule")
+    parser.add_argument("--recorder-seconds", type=float, default=None, help="recorder check duration (0: skip)")
+    parser.add_argument("--plot", default=None, help="scaling: write the plot PNG here")
 
 
-SECTIONS = ("codec", "goal_cache", "transport", "networks", "multirate")
+SECTIONS = ("codec", "goal_cache", "networks", "transport", "multirate")
+ALL_SECTIONS = (*SECTIONS, "scaling")
+
+
+def _progress(text: str) -> None:
+    print(f"bench: {text} ...", file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> int:
-    sections = SECTIONS if not args.only else tuple(s.strip() for s in args.only.split(","))
-    unknown = set(sections) - set(SECTIONS)
+    sections = SECTIONS if not args.only else tuple(s.strip() for s in args.only.split(",") if s.strip())
+    unknown = set(sections) - set(ALL_SECTIONS)
     if unknown:
-        raise ValueError(f"unknown bench sections {sorted(unknown)}; choose from {SECTIONS}")
-    n = 300 if args.quick else 3000
-    result: dict[str, Any] = {"preset": args.preset, "device": args.device, "quick": bool(args.quick)}
+        raise ValueError(f"unknown bench sections {sorted(unknown)}; choose from {ALL_SECTIONS}")
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError("--device cuda: CUDA is not available on this machine")
+    preset = args.preset or ("paper" if args.device == "cuda" else "tiny")
+    quick = bool(args.quick)
+    n = 300 if quick else 3000
+    result: dict[str, Any] = {"preset": preset, "device": args.device, "quick": quick,
+                              "load_avg_start": list(os.getloadavg())}
+    needs_models = {"networks", "multirate"} & set(sections)
+    ckpt = resolve_checkpoint_dir(preset, args.checkpoint_dir) if needs_models else None
     if "codec" in sections:
-        print("bench: codec ...", file=sys.stderr, flush=True)
-        result["codec"] = bench_codec(args.preset, n)
+        _progress("codec")
+        result["codec"] = bench_codec(preset, n)
     if "goal_cache" in sections:
-        print("bench: goal cache ...", file=sys.stderr, flush=True)
+        _progress("goal cache")
         from runtime.bench_goal_cache import bench_goal_cache
 
         result["goal_cache"] = bench_goal_cache(vocab_size=8192, n_queries=n)
+    if "networks" in sections:
+        _progress(f"networks ({preset}, {args.device}, {'checkpoint' if ckpt else 'untrained'})")
+        result.update(bench_networks(preset, args.device, ckpt, 30 if quick else 300))
+    if "transport" in sections:
+        _progress("transport (two processes over zenoh)")
+        from runtime.bench_transport import bench_transport
+
+        result["transport"] = bench_transport(preset, n=50 if quick else 1000)
+    if "multirate" in sections:
+        from runtime.bench_multirate import bench_multirate
+
+        frames = args.frames or (30 if quick else 200)
+        rec_s = args.recorder_seconds if args.recorder_seconds is not None else (3.0 if quick else 10.0)
+        result["multirate"] = bench_multirate(preset, frames, standins=args.standins, device=args.device,
+                                              checkpoint_dir=ckpt, recorder_s=rec_s, progress=_progress)
+    if "scaling" in sections:
+        _progress("scaling (vocabulary size, anchors)")
+        result["scaling"] = bench_scaling(preset, 10 if quick else 60)
+        if args.plot:
+            plot_scaling(result["scaling"], args.plot, f"{preset} preset, {args.device}, one thread")
+    result["load_avg_end"] = list(os.getloadavg())
     text = json.dumps(result, indent=2)
     print(text)
     if args.json_path:

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from perception.blocks import MLP, sine_embed
+from perception.blocks import MLP, WeightCache, inference_fast_path, sine_embed, single_key_attention
 from perception.checkpoint import read_checkpoint
 from perception.encoder import PerceptionEncoder, PerceptionOutput, check_input_shapes, prepare_inputs
 from perception.sampling import sample_bev
@@ -49,12 +49,22 @@ class GoalScorer(nn.Module):
         self.norm2 = nn.LayerNorm(d)
         self.dis_head = MLP([d, d // 2, 1])
         self.dac_head = MLP([d, d // 2, 1])
+        self._cache = WeightCache()  # inference: the candidate embeddings depend on the weights only
+
+    def candidate_embedding(self, vocab_xy: torch.Tensor) -> torch.Tensor:
+        """(K, 2) vocabulary -> (K, d) embeddings; cached in inference (they do not depend on the scene)."""
+        def compute() -> torch.Tensor:
+            return self.cand_embed(sine_embed(vocab_xy, self.cfg.scorer_dim // 2))
+
+        if not inference_fast_path(self):
+            return compute()
+        return self._cache.get("cand", [vocab_xy, *self.cand_embed.parameters()], compute)
 
     def forward(self, per: PerceptionOutput, ego_status: torch.Tensor,
                 vocab_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b = ego_status.shape[0]
         pc = self.cfg.perception
-        cand = self.cand_embed(sine_embed(vocab_xy, self.cfg.scorer_dim // 2))  # (K, d)
+        cand = self.candidate_embedding(vocab_xy)  # (K, d)
         at_cand = sample_bev(per.bev, vocab_xy[None].expand(b, -1, -1), pc.bev_x_range, pc.bev_y_range)
         q = cand[None] + self.bev_proj(at_cand) + self.status_proj(ego_status)[:, None]
         mem = self.mem_proj(torch.cat((per.tokens, per.ego_query), dim=1))
@@ -91,7 +101,10 @@ class UncertaintyLayer(nn.Module):
         feat = sample_bev(per.bev, goal[:, None], pc.bev_x_range, pc.bev_y_range)  # (B,1,C)
         q = self.norm0(q + self.drop(self.bev_out(F.relu(self.bev_value(feat)))))
         q = self.norm1(q + self.agent_attn(q, per.agent_queries, per.agent_queries, need_weights=False)[0])
-        q = self.norm2(q + self.ego_attn(q, per.ego_query, per.ego_query, need_weights=False)[0])
+        if inference_fast_path(self):  # one ego key: the attention output does not depend on the query
+            q = self.norm2(q + single_key_attention(self.ego_attn, per.ego_query))
+        else:
+            q = self.norm2(q + self.ego_attn(q, per.ego_query, per.ego_query, need_weights=False)[0])
         q = self.norm3(q + self.ffn(q))
         h = self.shared(q[:, 0])
         mu = goal + self.mu_head(h)
@@ -163,7 +176,8 @@ class GuidanceNet(nn.Module):
     def infer(self, sample: dict[str, np.ndarray]) -> dict:
         """Single-sample inference for the service: numpy outputs plus per-module wall times in ms."""
         was_training = self.training
-        self.eval()
+        if was_training:  # eval()/train() walk every submodule: only when needed
+            self.eval()
         dev = self.vocab_xy.device
         inputs = prepare_inputs(sample, dev)
         check_input_shapes(inputs, self.cfg.perception)
@@ -174,7 +188,8 @@ class GuidanceNet(nn.Module):
         t2 = time.perf_counter()
         un = self.refine(per, sc["raw_goal"], inputs["ego_status"])
         t3 = time.perf_counter()
-        self.train(was_training)
+        if was_training:
+            self.train()
 
         def np0(x: torch.Tensor) -> np.ndarray:
             return x[0].float().cpu().numpy()

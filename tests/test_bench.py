@@ -1,0 +1,39 @@
+"""`mimir bench` writes valid JSON: codec + goal cache in-process, a tiny two-process transport run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from runtime.bench_transport import bench_transport
+from runtime.cli import main
+
+
+def test_bench_quick_codec_goal_cache_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--only", "codec,goal_cache", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["preset"] == "tiny" and data["quick"] is True
+    assert set(data["codec"]) >= {"SensorFrame", "Guidance", "Plan"}
+    assert data["codec"]["Guidance"]["bytes"] > 8192 * 2  # 8192 float16 DAC scores
+    for key in ("linear_us_p50", "linear_us_p99", "dac_us_p50", "dac_us_p99"):
+        assert data["goal_cache"][key] > 0
+    assert data["goal_cache"]["linear_us_p50"] <= data["goal_cache"]["linear_us_p99"]
+    assert json.loads(capsys.readouterr().out) == data  # stdout carries the same JSON
+
+
+def test_bench_rejects_unknown_section(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--only", "codec,bogus"]) == 2
+    assert "unknown bench sections" in capsys.readouterr().err
+
+
+def test_tiny_transport_run_between_two_processes() -> None:
+    res = bench_transport("tiny", n=15, warmup=5, shm_modes=(True,), kinds=["guidance", "sensor_frame"])
+    json.dumps(res)  # serialisable
+    for kind in ("guidance_shm", "sensor_frame_shm"):
+        assert res[kind]["n"] + res[kind]["dropped"] == 15
+        assert res[kind]["n"] > 0 and 0 < res[kind]["us_p50"] <= res[kind]["us_p99"]
+    assert res["guidance_us_p99"] == res["guidance_shm"]["us_p99"]
+    assert res["bytes"]["guidance"] > 16384
