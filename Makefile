@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
-.PHONY: demo test lint install clean checkpoint
+.PHONY: demo test lint install clean checkpoint refresh-replay
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -39,3 +39,9 @@ checkpoint: $(STAMP)
 		--scenarios $(TRAIN_SCENARIOS) --overwrite
 	$(BIN)/python -m training.make_checkpoint --data data/train,data/train2 --out runs/train-tiny --seed 0 \
 		--guidance-epochs 3 --planner-epochs 3
+
+# Re-record the replay regression recording after the shipped checkpoint changed.
+refresh-replay: $(STAMP)
+	rm -rf runs/replay-refresh
+	$(BIN)/mimir demo --episodes 1 --duration 6 --scenarios roundabout --pictures 0 --out runs/replay-refresh
+	cp runs/replay-refresh/*/session.mcap tests/data/replay_session.mcap

@@ -216,7 +216,8 @@ def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleSt
     if path.is_file():
         results = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     modules = {
-        node: {"fps": s.fps, "frames_processed": s.frames_processed, "frames_dropped": s.frames_dropped,
+        node: {"fps": capacity_fps(s), "rate_hz_last_window": s.fps, "frames_processed": s.frames_processed,
+               "frames_dropped": s.frames_dropped,
                "rejected": s.rejected, "rss_mb": s.rss_mb,
                "latency_ms": {m: {"p50": v.p50_ms, "p99": v.p99_ms} for m, v in s.latency.items()}}
         for node, s in sorted(latest.items())
@@ -251,6 +252,13 @@ def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleSt
     return report
 
 
+def capacity_fps(s: ModuleStats) -> float | None:
+    """Frames per second the node can process: 1000 / median per-frame work ("total", waits excluded). The
+    achieved rate in lockstep is set by the slowest node and the world, so it says less about the module."""
+    total = s.latency.get("total")
+    return 1000.0 / total.p50_ms if total is not None and total.p50_ms > 0 else None
+
+
 def summarise(rs: list[dict[str, Any]]) -> dict[str, float]:
     scored = [r["mean_epdms"] for r in rs if r.get("mean_epdms") is not None]
     km = sum(r["distance_m"] for r in rs) / 1000.0
@@ -280,11 +288,11 @@ def markdown_report(report: dict[str, Any], pictures: list[str]) -> str:
                      f"{f(s.get('route_completion'), '.2f')} | {s['collisions']} | {s['off_road']} |")
     lines += ["", "## Guidance modes (plans per mode)", "",
               ", ".join(f"{k}: {v}" for k, v in sorted(report["guidance_modes"].items())) or "-", "",
-              "## Modules (last 5 s window of each node)", "", "| node | FPS | module latencies p50 / p99 ms |",
-              "|---|---|---|"]
+              "## Modules", "", "FPS = 1000 / median per-frame work of the node (its capacity); latencies over the "
+              "last 4096 frames.", "", "| node | FPS | module latencies p50 / p99 ms |", "|---|---|---|"]
     for node, m in report["modules"].items():
         lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(m["latency_ms"].items()))
-        lines.append(f"| {node} | {m['fps']:.1f} | {lat} |")
+        lines.append(f"| {node} | {f(m['fps'], '.1f')} | {lat} |")
     lines += ["", "## Episodes", "", "| # | scenario | seed | frames | EPDMS | route | crashed | modes |",
               "|---|---|---|---|---|---|---|---|"]
     for r in report["episodes"]:

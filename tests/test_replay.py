@@ -1,0 +1,55 @@
+"""Process replay of the committed recording: the regression test of the models and the goal cache.
+
+tests/data/replay_session.mcap was recorded by `mimir demo` (lockstep) on the shipped checkpoint; replaying
+it through the planner (with the recorded guidance, through the cache) and through the guidance must
+reproduce every recorded output. After retraining the checkpoint, refresh it with `make refresh-replay`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from fast_planner.model import load_planner
+from perception.checkpoint import shipped_checkpoint
+from runtime.recording import summary
+from runtime.replay import replay_guidance, replay_planner
+
+RECORDING = Path(__file__).parent / "data" / "replay_session.mcap"
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def test_recording_is_small_and_complete() -> None:
+    info = summary(RECORDING)
+    assert RECORDING.stat().st_size <= 2 * 1024 * 1024
+    for topic in ("sensors/frame", "guidance", "plan"):
+        assert info["topics"][f"mimir/default/{topic}"]["count"] > 0
+
+
+def test_planner_replay_has_zero_mismatches() -> None:
+    report = replay_planner(RECORDING, load_planner(shipped_checkpoint("planner"), preset="tiny"))
+    assert report.compared == summary(RECORDING)["topics"]["mimir/default/plan"]["count"]
+    assert report.mismatches == []
+
+
+def test_guidance_replay_has_zero_mismatches() -> None:
+    from slow_guidance.model import load_guidance
+
+    report = replay_guidance(RECORDING, load_guidance(shipped_checkpoint("guidance"), preset="tiny"))
+    assert report.compared == summary(RECORDING)["topics"]["mimir/default/guidance"]["count"]
+    assert report.mismatches == []
+
+
+def test_replay_detects_a_different_model(tmp_path: Path) -> None:
+    net = load_planner(shipped_checkpoint("planner"), preset="tiny")
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    report = replay_planner(RECORDING, net)
+    assert report.mismatches, "a perturbed planner must not replay cleanly"
