@@ -363,4 +363,5 @@ def load_planner(path: str | Path, preset: str | None = None, vocab_id: str | No
     if ckpt.get("vocabulary") is None:
         raise ValueError(f"{path} carries no goal vocabulary (the goal cache needs it for DAC-KE)")
     net.vocabulary = np.asarray(ckpt["vocabulary"], dtype=np.float32)[:, :2]  # the goal cache's (K, 2) points
+    net.perception.channels_last_()  # inference speed only: same weights
     return net.to(device).eval()

@@ -119,6 +119,11 @@ class PerceptionEncoder(nn.Module):
         self.register_buffer("box_centre", torch.tensor([(x0 + x1) / 2, (y0 + y1) / 2]), persistent=False)
         self.register_buffer("box_half", torch.tensor([(x1 - x0) / 2, (y1 - y0) / 2]), persistent=False)
 
+    def channels_last_(self) -> PerceptionEncoder:
+        """Store the convolution weights channels_last, in place: same names, shapes and values (the state_dict is
+        unchanged), the batch-1 CPU convolutions pick faster kernels (~10% of perception). Returns self."""
+        return self.to(memory_format=torch.channels_last)
+
     def _last_lidar_hw(self) -> tuple[int, int]:
         h, w = self.cfg.bev_hw
         s = self.cfg.lidar_stem_stride * 2 ** (len(self.cfg.stage_channels) - 1)

@@ -101,7 +101,9 @@ def guidance_model(preset: str | None = None, vocab_size: int | None = None) -> 
     overrides = {} if vocab_size is None else {"vocab_size": vocab_size}
     cfg = GuidanceConfig.from_preset(get_preset(preset), **overrides)
     vocab = bench_vocabulary(preset) if vocab_size is None else _sized_vocabulary(vocab_size)
-    return GuidanceNet(cfg, vocab, array_id(vocab)).to(_device()).eval()
+    net = GuidanceNet(cfg, vocab, array_id(vocab))
+    net.perception.channels_last_()  # as load_guidance does
+    return net.to(_device()).eval()
 
 
 def planner_model(preset: str | None = None, n_anchors: int | None = None) -> Any:
@@ -120,7 +122,9 @@ def planner_model(preset: str | None = None, n_anchors: int | None = None) -> An
     overrides = {} if n_anchors is None else {"n_anchors": n_anchors}
     cfg = PlannerConfig.from_preset(get_preset(preset), **overrides)
     vocab = bench_vocabulary(preset)
-    net = PlannerNet(cfg, bench_anchors(preset, n_anchors), array_id(vocab)).to(_device()).eval()
+    net = PlannerNet(cfg, bench_anchors(preset, n_anchors), array_id(vocab))
+    net.perception.channels_last_()  # as load_planner does
+    net = net.to(_device()).eval()
     net.vocabulary = vocab
     return net
 

@@ -212,4 +212,5 @@ def load_guidance(path: str | Path, preset: str | None = None, vocab_id: str | N
         net.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:
         raise ValueError(f"{path}: weights do not match the stored config ({str(exc).splitlines()[0]})") from None
+    net.perception.channels_last_()  # inference speed only: same weights
     return net.to(device).eval()
