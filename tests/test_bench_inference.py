@@ -59,3 +59,19 @@ def _compare_paths() -> None:
     np.testing.assert_allclose(fast_g["dac_scores"], torch.sigmoid(slow["dac_logits"][0]).detach().numpy(), atol=1e-4)
     np.testing.assert_allclose(fast_p["candidates"], traj[0].detach().numpy(), atol=1e-4)
     np.testing.assert_allclose(fast_p["candidate_scores"], torch.sigmoid(logits[0]).detach().numpy(), atol=1e-4)
+
+
+def test_channels_last_keeps_state_dict_and_outputs() -> None:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        g = guidance_model("tiny")  # channels_last, as load_guidance
+        plain = type(g)(g.cfg, g.vocabulary, g.vocab_id).eval()
+        plain.load_state_dict(g.state_dict())
+        assert {k: v.shape for k, v in plain.state_dict().items()} == {k: v.shape for k, v in g.state_dict().items()}
+        sample = FrameSource("tiny").frame(1).to_sample()
+        a, b = g.infer(sample), plain.infer(sample)
+        for key in ("mu", "b", "dac_scores", "mu_next"):
+            np.testing.assert_allclose(a[key], b[key], atol=1e-4)
+    finally:
+        torch.set_num_threads(threads)
