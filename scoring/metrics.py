@@ -7,7 +7,7 @@ short Python loop, because NC's and TTC's ignore lists make them order-dependent
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -33,16 +33,42 @@ MAX_YAW_ACC, MAX_YAW_RATE = 1.93, 0.95
 EC_ACC, EC_JERK, EC_YAW_RATE, EC_YAW_ACC = 0.7, 0.5, 0.1, 0.1
 
 
-def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Separating-axis test on broadcastable (..., 4, 2) rectangles: touching counts, NaN boxes never hit."""
-    shape = np.broadcast_shapes(a.shape, b.shape)
-    a, b = np.broadcast_to(a, shape), np.broadcast_to(b, shape)
-    axes = np.concatenate([a[..., 1:3, :] - a[..., 0:2, :], b[..., 1:3, :] - b[..., 0:2, :]], axis=-2)
-    pa = np.einsum("...kd,...cd->...kc", axes, a)
-    pb = np.einsum("...kd,...cd->...kc", axes, b)
+def _sat(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis overlap of same-shape (K, 4, 2) rectangles (touching counts)."""
+    axes = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], axis=1)  # (K, 4, 2)
+    pa = np.einsum("kad,kcd->kac", axes, a)
+    pb = np.einsum("kad,kcd->kac", axes, b)
     sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
-    valid = np.isfinite(pb).all(axis=(-1, -2)) & np.isfinite(pa).all(axis=(-1, -2))
-    return ~sep.any(-1) & valid
+    return ~sep.any(-1)
+
+
+def bounding_circles(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 4, 2) rectangles -> centres (..., 2) and radii (...) of circles containing them."""
+    c = boxes.mean(axis=-2)
+    return c, np.sqrt(((boxes - c[..., None, :]) ** 2).sum(-1)).max(-1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray, circles_a: tuple[np.ndarray, np.ndarray] | None = None,
+                  circles_b: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Separating-axis test on broadcastable (..., 4, 2) rectangles: touching counts, NaN boxes never hit.
+
+    Bounding circles (`bounding_circles`, or precomputed ones of the same leading shape) prefilter the pairs:
+    disjoint circles cannot overlap, so only near pairs run the SAT.
+    """
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    ca, ra = bounding_circles(a) if circles_a is None else circles_a
+    cb, rb = bounding_circles(b) if circles_b is None else circles_b
+    d2 = ((ca - cb) ** 2).sum(-1)
+    reach = (ra + rb) * (1.0 + 1e-9) + 1e-9
+    with np.errstate(invalid="ignore"):
+        near = np.broadcast_to(d2 <= reach * reach, shape[:-2])  # NaN boxes compare False
+    out = np.zeros(shape[:-2], dtype=bool)
+    if near.ndim == 0:  # one pair
+        return _sat(a.reshape(1, 4, 2), b.reshape(1, 4, 2)).reshape(()) if near else out
+    idx = np.nonzero(near)
+    if idx[0].size:
+        out[idx] = _sat(np.broadcast_to(a, shape)[idx], np.broadcast_to(b, shape)[idx])
+    return out
 
 
 def _angle_to(origin: np.ndarray, target_xy: np.ndarray) -> float:
@@ -68,6 +94,7 @@ class EgoAreas:
     center_in_junction: np.ndarray
     corners: np.ndarray  # (B, 41, 4, 2)
     centers: np.ndarray  # (B, 41, 2)
+    cache: dict[str, object] = field(default_factory=dict, repr=False)  # shared by TTC v1 and v2
 
 
 def ego_areas(scene: ScoringScene, states: np.ndarray) -> EgoAreas:
@@ -97,20 +124,10 @@ def ego_areas(scene: ScoringScene, states: np.ndarray) -> EgoAreas:
         mask = center_in[i]
         if not mask.any():
             continue
-        lane_h = _lane_tangent(smap.lanes[i].centerline, centers[mask])
+        lane_h = smap.lane_paths[i].tangent(centers[mask])
         agree[mask] |= np.cos(motion[mask] - lane_h) >= 0.0
     junction = shapely.contains_xy(smap.junctions, centers[..., 0].ravel(), centers[..., 1].ravel()).reshape(b, t)
     return EgoAreas(multiple, non_drivable, ~agree, junction, corners, centers)
-
-
-def _lane_tangent(line: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Heading of the nearest centreline segment for each of (P, 2) points."""
-    a, ab = line[:-1], np.diff(line, axis=0)
-    rel = xy[:, None] - a[None]
-    tt = np.clip(np.einsum("psd,sd->ps", rel, ab) / np.maximum((ab**2).sum(-1), 1e-12), 0, 1)
-    d2 = ((rel - tt[..., None] * ab[None]) ** 2).sum(-1)
-    k = np.argmin(d2, axis=1)
-    return np.arctan2(ab[k, 1], ab[k, 0])
 
 
 def agent_boxes(scene: ScoringScene) -> np.ndarray:
@@ -120,11 +137,30 @@ def agent_boxes(scene: ScoringScene) -> np.ndarray:
     return scene.cache["agent_corners"]  # type: ignore[return-value]
 
 
+def agent_circles(scene: ScoringScene) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding circles of `agent_boxes`: centres (FUTURE_FRAMES, N, 2), radii (FUTURE_FRAMES, N) (cached)."""
+    if "agent_circles" not in scene.cache:
+        scene.cache["agent_circles"] = bounding_circles(agent_boxes(scene))
+    return scene.cache["agent_circles"]  # type: ignore[return-value]
+
+
+def _ego_circles(scene: ScoringScene, areas: EgoAreas, shift: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding circles of the ego boxes (B, T), optionally translated by (B, T, 2)."""
+    ego = scene.ego
+    radius = 0.5 * float(np.hypot(ego.length_m, ego.width_m))
+    c = areas.centers if shift is None else areas.centers + shift
+    return c, np.full(c.shape[:-1], radius)
+
+
 def no_at_fault_collision(scene: ScoringScene, states: np.ndarray, areas: EgoAreas) -> np.ndarray:
     """NC (2.1): 0 on an at-fault contact with a vehicle, else 1 (all our objects are vehicles)."""
     b, t = states.shape[:2]
     boxes = agent_boxes(scene)[:t]  # (T, N, 4, 2)
-    hits = boxes_overlap(areas.corners[:, :, None], boxes[None])  # (B, T, N)
+    ac, ar = agent_circles(scene)
+    ec, er = _ego_circles(scene, areas)
+    hits = boxes_overlap(areas.corners[:, :, None], boxes[None], (ec[:, :, None], er[:, :, None]),
+                         (ac[None, :t], ar[None, :t]))  # (B, T, N)
     nc = np.ones(b)
     for p in np.flatnonzero(hits.any(axis=(1, 2))):
         ignored: set[int] = set()
@@ -163,21 +199,9 @@ def drivable_area_compliance(areas: EgoAreas) -> np.ndarray:
 def time_to_collision(scene: ScoringScene, states: np.ndarray, areas: EgoAreas, last_step: int) -> np.ndarray:
     """TTC (2.3) over steps 0..last_step (40 in v1, 31 in v2)."""
     b = states.shape[0]
-    boxes = agent_boxes(scene)
-    n_frames = boxes.shape[0]
     steps = np.arange(last_step + 1)
-    speed = np.hypot(states[:, steps, VX], states[:, steps, VY])  # (B, S)
-    heading = states[:, steps, HEADING]
-    direction = np.stack([np.cos(heading), np.sin(heading)], -1)  # (B, S, 2)
-    hits_by_f = []
-    for f in TTC_OFFSETS:
-        dt = f * SIM_DT_S
-        moved = areas.corners[:, steps] + (speed[..., None] * dt * direction)[:, :, None, :]
-        idx = np.minimum(steps + f, n_frames - 1)
-        hit = boxes_overlap(moved[:, :, None], boxes[idx][None])  # (B, S, N)
-        hit[:, steps + f >= n_frames] = False
-        hits_by_f.append(hit)
-    hits = np.stack(hits_by_f, axis=2)  # (B, S, F, N)
+    hits_all, speed_all = _ttc_hits(scene, states, areas)
+    hits, speed = hits_all[:, steps], speed_all[:, steps]  # (B, S, F, N), (B, S)
     ttc = np.ones(b)
     for p in np.flatnonzero(hits.any(axis=(1, 2, 3))):
         ignored: set[int] = set()
@@ -204,6 +228,32 @@ def time_to_collision(scene: ScoringScene, states: np.ndarray, areas: EgoAreas, 
     return ttc
 
 
+def _ttc_hits(scene: ScoringScene, states: np.ndarray, areas: EgoAreas) -> tuple[np.ndarray, np.ndarray]:
+    """Projected-ego vs agent overlaps for every step and offset, (B, T, F, N), and ego speed (B, T); cached."""
+    hit = areas.cache.get("ttc_hits")
+    if hit is None:
+        boxes = agent_boxes(scene)
+        n_frames = boxes.shape[0]
+        steps = np.arange(states.shape[1])
+        speed = np.hypot(states[:, :, VX], states[:, :, VY])  # (B, T)
+        heading = states[:, :, HEADING]
+        direction = np.stack([np.cos(heading), np.sin(heading)], -1)  # (B, T, 2)
+        ac, ar = agent_circles(scene)
+        hits_by_f = []
+        for f in TTC_OFFSETS:
+            dt = f * SIM_DT_S
+            shift = speed[..., None] * dt * direction
+            moved = areas.corners + shift[:, :, None, :]
+            ec, er = _ego_circles(scene, areas, shift)
+            idx = np.minimum(steps + f, n_frames - 1)
+            h = boxes_overlap(moved[:, :, None], boxes[idx][None], (ec[:, :, None], er[:, :, None]),
+                              (ac[idx][None], ar[idx][None]))  # (B, T, N)
+            h[:, steps + f >= n_frames] = False
+            hits_by_f.append(h)
+        hit = areas.cache["ttc_hits"] = (np.stack(hits_by_f, axis=2), speed)
+    return hit  # type: ignore[return-value]
+
+
 def driving_direction_compliance(areas: EgoAreas, exclude_junctions: bool = True) -> np.ndarray:
     """DDC (3.1): metres driven against traffic within any 1 s window -> 1 / 0.5 / 0."""
     step = np.linalg.norm(np.diff(areas.centers, axis=1), axis=-1)  # (B, 40)
@@ -221,7 +271,7 @@ def driving_direction_compliance(areas: EgoAreas, exclude_junctions: bool = True
 def lane_keeping(scene: ScoringScene, areas: EgoAreas) -> np.ndarray:
     """LK (3.3): 0 if the centre stays > 0.5 m off the centreline for 20 consecutive non-junction steps."""
     b, t = areas.centers.shape[:2]
-    dev = shapely.distance(scene.centerline_line, shapely.points(areas.centers.reshape(-1, 2))).reshape(b, t)
+    dev = scene.path.distance(areas.centers.reshape(-1, 2)).reshape(b, t)
     over = ~areas.center_in_junction & (dev > LK_LIMIT_M)
     reset = ~areas.center_in_junction & ~over  # junction steps neither count nor reset
     count = np.cumsum(over, axis=1)
@@ -232,7 +282,7 @@ def lane_keeping(scene: ScoringScene, areas: EgoAreas) -> np.ndarray:
 def raw_progress(scene: ScoringScene, areas: EgoAreas) -> np.ndarray:
     """Metres along the PDM centreline between the first and last simulated centre (>= 0)."""
     ends = areas.centers[:, [0, -1]].reshape(-1, 2)
-    s = shapely.line_locate_point(scene.centerline_line, shapely.points(ends)).reshape(-1, 2)
+    s = scene.path.project(ends).reshape(-1, 2)
     return np.maximum(0.0, s[:, 1] - s[:, 0])
 
 

@@ -11,9 +11,8 @@ the path, lateral overlap with the ego's half width) instead of polygon distance
 from __future__ import annotations
 
 import numpy as np
-import shapely
-from shapely.geometry import LineString
 
+from scoring.polyline import Polyline
 from scoring.scene import ScoringScene, agent_corners
 from scoring.tracker import SIM_DT_S, SIM_STEPS, wrap_angle
 
@@ -48,7 +47,7 @@ class _Path:
         self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
         self.heading = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
         self.length = float(self.s[-1])
-        self.line = LineString(self.xy)
+        self.line = Polyline(self.xy)
 
     def poses(self, s: np.ndarray) -> np.ndarray:
         s = np.clip(s, 0.0, self.length)
@@ -59,7 +58,7 @@ class _Path:
 
     def frenet(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P, 2) -> arc length and signed lateral offset (left positive)."""
-        s = shapely.line_locate_point(self.line, shapely.points(xy))
+        s = self.line.project(xy)
         base = self.poses(s)
         d = xy - base[:, :2]
         lat = -np.sin(base[:, 2]) * d[:, 0] + np.cos(base[:, 2]) * d[:, 1]
@@ -135,7 +134,10 @@ def reference_proposals(scene: ScoringScene) -> np.ndarray:
     targets = np.maximum(np.asarray(SPEED_FRACTIONS) * limit, 0.1)
     props = []
     for off in LATERAL_OFFSETS:
-        path = _Path(_offset_path(scene.centerline, off))
+        path = scene.path.derived.get(("offset", off))  # shared by every scene on the same centreline
+        if path is None:
+            path = scene.path.derived[("offset", off)] = _Path(_offset_path(scene.centerline, off))
+        assert isinstance(path, _Path)
         prog = _idm_progress(scene, path, targets)
         props.append(scene.to_ego(path.poses(prog.ravel()).reshape(len(targets), SIM_STEPS, 3)))
     return np.concatenate(props, axis=0)

@@ -15,6 +15,7 @@ import shapely
 from shapely.geometry import LineString, MultiPoint, Polygon
 from shapely.geometry.base import BaseGeometry
 
+from scoring.polyline import Polyline
 from scoring.tracker import AX, AY, HEADING, STATE_DIM, VX, EgoParams, X, Y, absolute_to_relative, box_corners
 from world.types import EpisodeLog, Lane, RoadGeometry
 
@@ -36,13 +37,31 @@ class ScoringMap:
     junctions: BaseGeometry  # where lanes branch or merge: NAVSIM's INTERSECTION polygons
     lane_index: dict[str, int]
     route_blocks: list[str]
+    lane_paths: list[Polyline] = field(default_factory=list)  # centreline of each lane, for projections
+    cache: dict[object, object] = field(default_factory=dict, repr=False)  # per-episode results (centrelines)
+
+    def __post_init__(self) -> None:
+        if not self.lane_paths:
+            self.lane_paths = [Polyline(ln.centerline) for ln in self.lanes]
+        self.lane_bounds = np.array([p.bounds for p in self.lane_polygons], dtype=np.float64).reshape(-1, 4)
 
     def lanes_containing(self, xy: np.ndarray) -> np.ndarray:
-        """(P, 2) points -> (L, P) bool, strict interior as NAVSIM's `shapely.vectorized.contains`."""
+        """(P, 2) points -> (L, P) bool, strict interior as NAVSIM's `shapely.vectorized.contains`.
+
+        Only the points inside a lane's bounding box are tested against its polygon.
+        """
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
         out = np.zeros((len(self.lane_polygons), xy.shape[0]), dtype=bool)
-        for i, poly in enumerate(self.lane_polygons):
-            out[i] = shapely.contains_xy(poly, xy[:, 0], xy[:, 1])
+        if xy.shape[0] == 0:
+            return out
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        bb = self.lane_bounds
+        near = (bb[:, 0] <= hi[0]) & (bb[:, 2] >= lo[0]) & (bb[:, 1] <= hi[1]) & (bb[:, 3] >= lo[1])
+        for i in np.flatnonzero(near):
+            x0, y0, x1, y1 = bb[i]
+            cand = np.flatnonzero((xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1))
+            if cand.size:
+                out[i, cand] = shapely.contains_xy(self.lane_polygons[i], xy[cand, 0], xy[cand, 1])
         return out
 
 
@@ -130,16 +149,10 @@ def map_for(geometry: RoadGeometry, route_lanes: list[str]) -> ScoringMap:
     return smap
 
 
-def _lane_heading_at(lane: Lane, xy: np.ndarray) -> tuple[float, float]:
+def _lane_heading_at(path: Polyline, xy: np.ndarray) -> tuple[float, float]:
     """(distance to centreline, heading of the nearest centreline segment) at a point."""
-    c = lane.centerline
-    a, b = c[:-1], c[1:]
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", xy - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
-    proj = a + t[:, None] * ab
-    d = np.linalg.norm(proj - xy, axis=1)
-    k = int(np.argmin(d))
-    return float(d[k]), float(np.arctan2(ab[k, 1], ab[k, 0]))
+    seg, _, dist = path.nearest(xy)
+    return float(dist[0]), float(path.seg_heading[seg[0]])
 
 
 def route_centerline(smap: ScoringMap, pose: np.ndarray) -> tuple[np.ndarray, float]:
@@ -147,13 +160,17 @@ def route_centerline(smap: ScoringMap, pose: np.ndarray) -> tuple[np.ndarray, fl
 
     Returns the (K, 2) polyline and the starting lane's speed limit.
     """
+    path, limit = route_centerline_path(smap, pose)
+    return path.xy, limit
+
+
+def route_centerline_path(smap: ScoringMap, pose: np.ndarray) -> tuple[Polyline, float]:
+    """`route_centerline` as a Polyline; the chain of lanes it follows is built once per map and start lane."""
     xy = np.asarray(pose[:2], np.float64)[None]
     inside = smap.lanes_containing(xy)[:, 0]
     best, best_key = -1, (np.inf, np.inf)
-    for i, ln in enumerate(smap.lanes):
-        if not smap.on_route[i]:
-            continue
-        dist, heading = _lane_heading_at(ln, xy)
+    for i in np.flatnonzero(smap.on_route):
+        dist, heading = _lane_heading_at(smap.lane_paths[i], xy)
         herr = abs(float((heading - pose[2] + np.pi) % (2 * np.pi) - np.pi))
         # lanes containing the point first (smallest heading error), then the nearest one
         key = (0.0, herr) if inside[i] else (1.0, dist + 5.0 * herr)
@@ -161,8 +178,18 @@ def route_centerline(smap: ScoringMap, pose: np.ndarray) -> tuple[np.ndarray, fl
             best, best_key = i, key
     if best < 0:
         raise ValueError("no on-route lane to build the centreline from")
+    best = int(best)
+    key = ("centerline", best)
+    hit = smap.cache.get(key)
+    if hit is None:
+        hit = smap.cache[key] = Polyline(_chain_line(smap, best))
+    return hit, float(smap.lanes[best].speed_limit_mps)  # type: ignore[return-value]
+
+
+def _chain_line(smap: ScoringMap, best: int) -> np.ndarray:
+    """The start lane `best` followed by on-route successors (route order) up to CENTERLINE_MIN_LENGTH_M."""
     chain = [best]
-    length = float(LineString(smap.lanes[best].centerline).length)
+    length = smap.lane_paths[best].length
     while length < CENTERLINE_MIN_LENGTH_M:
         succs = [smap.lane_index[s] for s in smap.lanes[chain[-1]].successors if s in smap.lane_index]
         succs = [s for s in succs if s not in chain]
@@ -174,15 +201,14 @@ def route_centerline(smap: ScoringMap, pose: np.ndarray) -> tuple[np.ndarray, fl
             order = {b: k for k, b in enumerate(smap.route_blocks)}
             pick = min(on, key=lambda s: order.get(_block(smap.lanes[s].lane_id), 1 << 30))
         chain.append(pick)
-        length += float(LineString(smap.lanes[pick].centerline).length)
+        length += smap.lane_paths[pick].length
     pts = [smap.lanes[chain[0]].centerline]
     for i in chain[1:]:
         c = smap.lanes[i].centerline
         if np.linalg.norm(c[0] - pts[-1][-1]) < 1e-6:
             c = c[1:]
         pts.append(c)
-    line = np.concatenate(pts, axis=0)
-    return line, float(smap.lanes[best].speed_limit_mps)
+    return np.concatenate(pts, axis=0)
 
 
 def log_state(ego_row: np.ndarray) -> np.ndarray:
@@ -213,10 +239,25 @@ class ScoringScene:
     synthetic: bool = False  # stage-2 scenes: no human filter
     meta: dict[str, object] = field(default_factory=dict)
     cache: dict[str, object] = field(default_factory=dict, repr=False)
+    centerline_path: Polyline | None = field(default=None, repr=False)  # built from `centerline` when None
 
     def __post_init__(self) -> None:
-        self.centerline_line = LineString(self.centerline)
-        shapely.prepare(self.centerline_line)
+        if self.centerline_path is None or self.centerline_path.xy is not self.centerline:
+            self.centerline_path = Polyline(self.centerline)
+        self._centerline_line: LineString | None = None
+
+    @property
+    def path(self) -> Polyline:
+        """The centreline as a Polyline (EP, LK and the reference project onto it)."""
+        assert self.centerline_path is not None
+        return self.centerline_path
+
+    @property
+    def centerline_line(self) -> LineString:
+        """The centreline as a shapely LineString (built on first use; the scorer uses `path`)."""
+        if self._centerline_line is None:
+            self._centerline_line = LineString(self.centerline)
+        return self._centerline_line
 
     @property
     def pose(self) -> np.ndarray:
@@ -275,7 +316,7 @@ def scene_from_log(log: EpisodeLog, step: int) -> ScoringScene:
     ego = EgoParams(length_m=float(log.ego_length_m), width_m=float(log.ego_width_m))
     state0 = log_state(log.ego[step])
     smap = map_for(log.geometry, list(log.route_lanes))
-    centerline, limit = route_centerline(smap, state0[:3])
+    path, limit = route_centerline_path(smap, state0[:3])
     agents = remove_overlapping(_agents_window(log, step), state0, ego)
     history = None
     if step >= HISTORY_STEPS:
@@ -293,7 +334,8 @@ def scene_from_log(log: EpisodeLog, step: int) -> ScoringScene:
         agent_ids=np.asarray(log.agent_ids),
         agent_stopped=first_appearance_stopped(agents),
         map=smap,
-        centerline=centerline,
+        centerline=path.xy,
+        centerline_path=path,
         speed_limit_mps=limit,
         history=history,
         prev_state=prev,
