@@ -1,0 +1,120 @@
+"""`mimir ablate`: every table on fake checkpoints and very short episodes; JSON shape, markdown, the
+closed-loop cache, Gamma3/Gamma4 b_next switch and the extension latency."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.cli import main as cli_main
+from tests.test_eval_planners import write_fake_checkpoints
+from training import ablate
+
+
+@pytest.fixture(scope="module")
+def ck(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_fake_checkpoints(tmp_path_factory.mktemp("ck"))
+
+
+def _ablate(tmp_path: Path, *args: str, name: str = "out.json") -> tuple[dict, str]:
+    path, md = tmp_path / name, tmp_path / (name + ".md")
+    rc = cli_main(["ablate", *args, "--no-progress", "--json", str(path), "--markdown", str(md)])
+    assert rc == 0
+    return json.loads(path.read_text()), md.read_text()
+
+
+def test_horizon_short(tmp_path: Path, ck: Path) -> None:
+    r, md = _ablate(tmp_path, "horizon", "--checkpoint-dir", str(ck), "--seeds", "200000:200001", "--scenarios",
+                    "highway", "--duration", "9", "--samples-per-episode", "1", "--horizons", "0,1,2")
+    assert r["horizons"] == [0, 1, 2]
+    assert set(r["rows"]) == {"linear@0", "linear@1", "linear@2", "dac@0", "dac@1", "dac@2", "none"}
+    assert all(row["n"] == 1 for row in r["rows"].values())
+    assert r["modes"]["fresh"] == 2 and r["modes"].get("linear", 0) == 2  # n = 0 is fresh for both extensions
+    # n = 0 is the same fresh goal for both extensions: same plan, same score
+    assert r["rows"]["linear@0"]["pdms"] == r["rows"]["dac@0"]["pdms"]
+    assert r["rows"]["linear@0"]["goal_err_m"] == r["rows"]["dac@0"]["goal_err_m"]
+    assert "L-KE PDMS" in md and "DAC-KE PDMS" in md and "n=2" in md
+
+
+def test_planners_share_samples(tmp_path: Path, ck: Path) -> None:
+    r, md = _ablate(tmp_path, "planners", "--checkpoint-dir", str(ck), "--planners", "cv,mimir,expert", "--seeds",
+                    "200000:200001", "--scenarios", "highway", "--duration", "7", "--samples-per-episode", "1")
+    assert list(r["rows"]) == ["cv", "mimir", "expert"]
+    assert all(row["n"] == 1 and 0 <= row["epdms"] <= 1 for row in r["rows"].values())
+    assert r["rows"]["expert"]["pdms"] >= r["rows"]["cv"]["pdms"] - 0.5
+    assert "| cv | 1 |" in md
+
+
+def test_extension_and_components_closed(tmp_path: Path, ck: Path) -> None:
+    cache = tmp_path / "cache"
+    common = ("--checkpoint-dir", str(ck), "--seeds", "200000:200001", "--scenarios", "highway",
+              "--closed-duration", "2", "--cache-dir", str(cache))
+    r, md = _ablate(tmp_path, "extension", *common)
+    assert list(r["rows"]) == ["Gamma0", "Gamma1", "Gamma2", "Gamma3", "Gamma4"]
+    assert r["rows"]["Gamma0"]["guidance_modes"] == {"fresh": 4}
+    assert r["rows"]["Gamma2"]["guidance_modes"] == {"fresh": 2, "linear": 2}
+    assert r["rows"]["Gamma1"]["guidance_modes"] == {"fresh": 2, "mlp": 2}
+    for g in ("Gamma1", "Gamma2", "Gamma3", "Gamma4"):
+        lat = r["rows"][g]["extension_latency_us"]
+        assert lat["count"] == 2 and 0 < lat["p50"] < 1e5
+    assert "extension_latency_us" not in r["rows"]["Gamma0"]  # no stale frame
+    assert "Gamma4" in md and "b_next" in md
+    n_cached = len(list(cache.glob("*.json")))
+    assert n_cached == 5
+    # components closed: M3 (k = 1, dac, no b_next) is Gamma0's cached episode
+    r2, md2 = _ablate(tmp_path, "components", *common, "--protocols", "closed", name="comp.json")
+    assert set(r2["rows"]) == {"M0", "M1", "M2", "M3"}
+    assert r2["rows"]["M0"]["closed"]["guidance_modes"] == {"none": 4}
+    assert r2["rows"]["M3"]["closed"]["guidance_modes"] == r["rows"]["Gamma0"]["guidance_modes"]
+    assert len(list(cache.glob("*.json"))) == n_cached + 3
+    assert "M3" in md2
+
+
+def test_timed_cache_switches_b_next(ck: Path) -> None:
+    from runtime.goal_cache import GuidanceSample
+
+    vocab = np.array([[10.0, 0.0], [20.0, 0.0]])
+    for flag, want in ((False, 1.0), (True, 3.0)):
+        cache = ablate._timed_cache_class(flag)(vocab, "v", extension="dac")
+        cache.update_guidance(GuidanceSample(frame_id=0, stamp_s=0.0, ego_pose=np.zeros(3), mu=np.array([10.0, 0]),
+                                             b=np.ones(2), vocab_id="v", dac_scores=np.ones(2, np.float32),
+                                             mu_next=None, b_next=np.full(2, 3.0)))
+        ablate._QUERY_US.clear()
+        q = cache.query(1, 0.5, np.zeros(3))
+        assert q.mode == "dac" and q.b[0] == want and len(ablate._QUERY_US) == 1
+
+
+def test_goals_on_a_tiny_dataset(tmp_path: Path, ck: Path) -> None:
+    from world.dataset import write_dataset
+
+    data = tmp_path / "ds"
+    write_dataset(data, "test", [("highway", 200000)], duration_s=8.0, workers=1, progress=False)
+    r, md = _ablate(tmp_path, "goals", "--data", str(data), "--checkpoint-dir", str(ck), "--planners",
+                    "mimir-gauss,mimir", "--plot-dir", str(tmp_path / "plots"), "--bev-examples", "1")
+    row = r["rows"]["mimir"]
+    assert row["n"] > 3 and row["raw_goal_l2_m"] >= 0 and -1 <= row["spearman_b_vs_err"] <= 1
+    assert Path(r["plot"]).is_file() and r["bev"] and all(Path(b["path"]).is_file() for b in r["bev"])
+    assert "mimir-gauss" in md
+
+
+def test_markdown_handles_missing_values() -> None:
+    rep = {"table": "planners", "rows": {"cv": {"n": 0, "pdms": None, "epdms": None, "epdms_ci95": None,
+                                                "metrics": {}}}}
+    assert "| cv | 0 | - | - ± - |" in ablate.markdown(rep)
+
+
+def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli_main(["ablate", "goals", "--json", str(tmp_path / "x.json")])
+    assert rc == 2 and "needs --data" in capsys.readouterr().err
+    with pytest.raises(ValueError):
+        ablate.run(argparse.Namespace(**{**vars(_parse(["horizon", "--json", "x"])), "samples_per_episode": 0}))
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    ablate.add_arguments(p)
+    return p.parse_args(argv)
