@@ -119,7 +119,8 @@ class PlannerService:
     def on_frame(self, frame: SensorFrame) -> None:
         stats = self.node.stats
         stats.frames_in += 1
-        new_episode = self._last_episode is not None and frame.episode != self._last_episode
+        # a new episode, or the world restarted it (frame 0 again): start over, do not reject as stale
+        new_episode = self._last_episode is not None and (frame.episode != self._last_episode or frame.frame_id == 0)
         if not new_episode and frame.frame_id <= self._last_frame:
             self.node.reject("stale_frame", "sensors/frame", f"frame {frame.frame_id} after {self._last_frame}")
             return

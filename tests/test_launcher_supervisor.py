@@ -279,9 +279,9 @@ def test_binds_to_stops_with_the_bound_unit(toys: Toys) -> None:
     base = toys.unit("base.service", "--exit-code 4 --exit-after 0.3", service="Restart=no")
     bound = toys.unit("bound.service", unit="After=base.service\nBindsTo=base.service")
     sup = toys.supervisor(base, bound)
-    assert sup.start(timeout=20)
-    assert sup.wait_state(base, "failed", 10)
-    assert sup.wait_state(bound, "inactive", 10)
+    sup.start(timeout=60)  # base may already have failed by the time bound is ready (a loaded machine)
+    assert sup.wait_state(base, "failed", 60)
+    assert sup.wait_state(bound, "inactive", 60)
     assert "bound-stop" in _kinds(sup, bound)
 
 

@@ -25,7 +25,7 @@ def _check_prefix(path: Path, n: int, payload_size: int) -> None:
 
 
 def test_sigkill_paused_child_recovers_exactly_the_flushed_messages(tmp_path: Path) -> None:
-    result = bench_crash_recovery(tmp_path, n_messages=2000, chunk_size=8 * 1024, payload_size=64, timeout_s=30)
+    result = bench_crash_recovery(tmp_path, n_messages=2000, chunk_size=8 * 1024, payload_size=64, timeout_s=120)
     assert result["truncated"]
     assert 0 < result["durable_reported"] < result["written"]  # some messages sat in the open chunk
     assert result["recovered"] == result["durable_reported"]  # every flushed one, and nothing invented

@@ -306,6 +306,19 @@ class WorldService:
         return result
 
 
+def finished_episodes(results_path: Path | None) -> set[int]:
+    """Episodes already driven by a previous run of this world (a restart resumes instead of redriving)."""
+    if results_path is None or not results_path.is_file():
+        return set()
+    done = set()
+    for line in results_path.read_text().splitlines():
+        try:
+            done.add(int(json.loads(line)["episode"]))
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short by a kill: that episode is driven again
+    return done
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from runtime.service_base import add_common_arguments
 
@@ -339,6 +352,9 @@ def run(args: argparse.Namespace) -> int:
     service = WorldService(node, spec, args.mode, args.rate)
     sdnotify.ready(f"{args.mode}: {len(plan)} episodes")
     results_path = Path(args.results) if args.results else None
+    done = finished_episodes(results_path)
+    if done:
+        log.warning("resuming after a restart: episodes %s are already in %s", sorted(done), results_path)
     try:
         if not service.wait_for_peers({"fast_planner"}, args.wait_peers):
             log.error("the planner did not come up within %.0f s", args.wait_peers)
@@ -346,6 +362,8 @@ def run(args: argparse.Namespace) -> int:
         for i, (scenario, seed) in enumerate(plan):
             if node.shutdown.is_set():
                 break
+            if i in done:
+                continue
             sdnotify.status(f"episode {i + 1}/{len(plan)}: {scenario} seed {seed}")
             res = service.run_episode(i, scenario, seed, args.duration, args.density, score=not args.no_score)
             log.info("episode %d %s seed %d: %s", i, scenario, seed, json.dumps(res.as_dict()))
