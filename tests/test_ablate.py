@@ -20,16 +20,18 @@ def ck(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_fake_checkpoints(tmp_path_factory.mktemp("ck"))
 
 
-def _ablate(tmp_path: Path, *args: str, name: str = "out.json") -> tuple[dict, str]:
+def _ablate(tmp_path: Path, *args: str, name: str = "out.json", progress: bool = False) -> tuple[dict, str]:
     path, md = tmp_path / name, tmp_path / (name + ".md")
-    rc = cli_main(["ablate", *args, "--no-progress", "--json", str(path), "--markdown", str(md)])
+    quiet = [] if progress else ["--no-progress"]
+    rc = cli_main(["ablate", *args, *quiet, "--json", str(path), "--markdown", str(md)])
     assert rc == 0
     return json.loads(path.read_text()), md.read_text()
 
 
 def test_horizon_short(tmp_path: Path, ck: Path) -> None:
     r, md = _ablate(tmp_path, "horizon", "--checkpoint-dir", str(ck), "--seeds", "200000:200001", "--scenarios",
-                    "highway", "--duration", "9", "--samples-per-episode", "1", "--horizons", "0,1,2")
+                    "highway", "--duration", "9", "--samples-per-episode", "1", "--horizons", "0,1,2", "--plot-dir",
+                    str(tmp_path / "plots"), progress=True)
     assert r["horizons"] == [0, 1, 2]
     assert set(r["rows"]) == {"linear@0", "linear@1", "linear@2", "dac@0", "dac@1", "dac@2", "none"}
     assert all(row["n"] == 1 for row in r["rows"].values())
@@ -37,16 +39,20 @@ def test_horizon_short(tmp_path: Path, ck: Path) -> None:
     # n = 0 is the same fresh goal for both extensions: same plan, same score
     assert r["rows"]["linear@0"]["pdms"] == r["rows"]["dac@0"]["pdms"]
     assert r["rows"]["linear@0"]["goal_err_m"] == r["rows"]["dac@0"]["goal_err_m"]
+    assert all(Path(x).is_file() for x in r["plots"])
     assert "L-KE PDMS" in md and "DAC-KE PDMS" in md and "n=2" in md
 
 
 def test_planners_share_samples(tmp_path: Path, ck: Path) -> None:
     r, md = _ablate(tmp_path, "planners", "--checkpoint-dir", str(ck), "--planners", "cv,mimir,expert", "--seeds",
-                    "200000:200001", "--scenarios", "highway", "--duration", "7", "--samples-per-episode", "1")
+                    "200000:200001", "--scenarios", "highway", "--duration", "7", "--samples-per-episode", "1",
+                    progress=True)
     assert list(r["rows"]) == ["cv", "mimir", "expert"]
     assert all(row["n"] == 1 and 0 <= row["epdms"] <= 1 for row in r["rows"].values())
     assert r["rows"]["expert"]["pdms"] >= r["rows"]["cv"]["pdms"] - 0.5
     assert "| cv | 1 |" in md
+    written = ablate.plot_report(r, tmp_path / "plots")
+    assert len(written) == 1 and Path(written[0]).stat().st_size > 1000
 
 
 def test_extension_and_components_closed(tmp_path: Path, ck: Path) -> None:

@@ -162,7 +162,8 @@ def _planners_job(job: dict[str, Any]) -> dict[str, Any]:
     from training.evaluate import get_planner
 
     out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"],
-                           "records": {p: [] for p in job["planners"]}, "counters": {}, "plan_s": {}, "score_s": 0.0}
+                           "records": [], "by": {p: [] for p in job["planners"]}, "counters": {}, "plan_s": {},
+                           "score_s": 0.0}
     log, reason = _load_log(job, job.get("duration_s", 20.0))
     if log is None:
         out["dropped"] = reason
@@ -184,7 +185,7 @@ def _planners_job(job: dict[str, Any]) -> dict[str, Any]:
             t0 = time.perf_counter()
             res = score_trajectory(frames.scene(step), poses, previous_poses=prev)
             out["score_s"] += time.perf_counter() - t0
-            out["records"][name].append({"step": step, **res.as_dict()})
+            out["by"][name].append({"step": step, **res.as_dict()})
     return out
 
 
@@ -198,8 +199,8 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
     horizons = [int(n) for n in job["horizons"]]
     keys = [f"{ext}@{n}" for ext in job["extensions"] for n in horizons] + ["none"]
     out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"],
-                           "records": {k: [] for k in keys}, "goal_err": {k: [] for k in keys}, "counters": {},
-                           "modes": {}, "score_s": 0.0}
+                           "records": [], "by": {k: [] for k in keys}, "goal_err": {k: [] for k in keys},
+                           "counters": {}, "modes": {}, "score_s": 0.0}
     log, reason = _load_log(job, job.get("duration_s", 20.0))
     if log is None:
         out["dropped"] = reason
@@ -242,11 +243,11 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
                 t0 = time.perf_counter()
                 res = score_trajectory(scene, poses, previous_poses=prev)
                 out["score_s"] += time.perf_counter() - t0
-                out["records"][key].append({"step": step, **res.as_dict()})
+                out["by"][key].append({"step": step, **res.as_dict()})
                 out["goal_err"][key].append(float(np.hypot(*(np.asarray(q.mu) - truth))))
         poses = _plan_safe(out["counters"], lambda s=step: pl.plan(frames.sample(s), None, None))
         res = score_trajectory(scene, poses, previous_poses=prev)
-        out["records"]["none"].append({"step": step, **res.as_dict()})
+        out["by"]["none"].append({"step": step, **res.as_dict()})
     return out
 
 
@@ -413,10 +414,10 @@ def table_planners(args: argparse.Namespace, planners: tuple[str, ...] | None = 
     results = _run(_planners_job, jobs, args.workers, "planners open")
     rows = {}
     for p in names:
-        recs = [x for r in results if not r.get("dropped") for x in r["records"][p]]
+        recs = [x for r in results if not r.get("dropped") for x in r["by"][p]]
         rows[p] = _row(recs)
         rows[p]["plan_s"] = sum(r["plan_s"].get(p, 0.0) for r in results if not r.get("dropped"))
-        rows[p]["episode_epdms"] = [_mean_records(r["records"][p]).get("epdms") for r in results
+        rows[p]["episode_epdms"] = [_mean_records(r["by"][p]).get("epdms") for r in results
                                     if not r.get("dropped")]
     return {"table": "planners", "protocol": "open", "rows": rows, **_meta(args, results)}
 
@@ -498,7 +499,7 @@ def table_horizon(args: argparse.Namespace) -> dict[str, Any]:
     kept = [r for r in results if not r.get("dropped")]
     rows: dict[str, Any] = {}
     for key in [f"{e}@{n}" for e in exts for n in horizons] + ["none"]:
-        recs = [x for r in kept for x in r["records"][key]]
+        recs = [x for r in kept for x in r["by"][key]]
         rows[key] = _row(recs)
         errs = [e for r in kept for e in r["goal_err"].get(key, [])]
         rows[key]["goal_err_m"] = float(np.mean(errs)) if errs else None
@@ -647,6 +648,63 @@ def _bev_examples(reader: Any, meta: list, b: np.ndarray, e: np.ndarray, out_dir
     return written
 
 
+def plot_report(report: dict[str, Any], plot_dir: str | Path) -> list[str]:
+    """PNG plots of a planners report (sub-metric bars per planner) or a horizon report (PDMS vs n)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(plot_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[str] = []
+    if report["table"] == "planners":
+        rows = report["rows"]
+        keys = ["pdms", "epdms", *SUB_METRICS]
+        fig, ax = plt.subplots(figsize=(12, 4.2), dpi=110)
+        width = 0.8 / max(len(rows), 1)
+        for j, (name, r) in enumerate(rows.items()):
+            vals = [r.get(k) if k in ("pdms", "epdms") else r["metrics"].get(k) for k in keys]
+            vals = [np.nan if v is None else v for v in vals]
+            ax.bar(np.arange(len(keys)) + (j - (len(rows) - 1) / 2) * width, vals, width, label=f"{name} (n={r['n']})")
+        ax.set_xticks(np.arange(len(keys)), [k.upper() for k in keys])
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("score")
+        where = report.get("data") or f"{report.get('split')} {report.get('seeds') or ''}"
+        ax.set_title(f"open loop, {where}: PDMS, EPDMS and sub-metrics per planner", fontsize=9)
+        ax.legend(fontsize=7, ncol=5, loc="lower left")
+        fig.tight_layout()
+        tag = Path(str(report.get("data") or report.get("split"))).name
+        path = out / f"planners_submetrics_{tag}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(str(path))
+    elif report["table"] == "horizon":
+        hs = report["horizons"]
+        fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), dpi=110)
+        for ext, label in (("linear", "L-KE"), ("dac", "DAC-KE")):
+            rows = [report["rows"][f"{ext}@{n}"] for n in hs]
+            axes[0].errorbar(hs, [r["pdms"] for r in rows], yerr=[r.get("pdms_ci95") or 0 for r in rows], marker="o",
+                             capsize=3, label=label)
+            axes[1].plot(hs, [r["goal_err_m"] for r in rows], marker="o", label=label)
+        axes[0].axhline(report["rows"]["none"]["pdms"], color="grey", ls="--", label="goal-free")
+        axes[0].set_xlabel("goal age n (2 Hz frames)")
+        axes[0].set_ylabel("PDMS")
+        axes[0].legend(fontsize=7)
+        axes[1].set_xlabel("goal age n (2 Hz frames)")
+        axes[1].set_ylabel("extended goal L2 error at 4 s (m)")
+        axes[1].set_yscale("log")
+        axes[1].legend(fontsize=7)
+        fig.suptitle(f"Table VI analog, open loop, n={report['rows'][f'dac@{hs[0]}']['n']} samples per point",
+                     fontsize=9)
+        fig.tight_layout()
+        path = out / "horizon_pdms.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(str(path))
+    return written
+
+
 # ------------------------------------------------------------------------------------------------ markdown
 def _f(v: Any, digits: int = 3, scale: float = 1.0) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
@@ -757,7 +815,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planners", default=",".join(ALL_PLANNERS), help="planners/goals: comma list")
     parser.add_argument("--horizons", default=",".join(str(n) for n in HORIZONS))
     parser.add_argument("--max-samples", type=int, default=None, help="goals: at most N samples, spread")
-    parser.add_argument("--plot-dir", default=None, help="goals: write the b-vs-error plot and BEV pictures here")
+    parser.add_argument("--plot-dir", default=None, help="goals/planners/horizon: write PNG plots here")
     parser.add_argument("--bev-examples", type=int, default=4)
     parser.add_argument("--checkpoint-dir", default=None)
     parser.add_argument("--cache-dir", default="runs/ablate-cache", help="closed-loop episode results cache "
@@ -789,6 +847,9 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_jsonable(report), indent=1))
+    if args.plot_dir and args.table in ("planners", "horizon"):
+        report["plots"] = plot_report(report, args.plot_dir)
+        path.write_text(json.dumps(_jsonable(report), indent=1))
     md = markdown(report)
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
