@@ -14,8 +14,10 @@ is back (as fast as the pipeline accepts), then counts plans and guidance over t
 Per schedule: `plan_fps` (end-to-end plans per second), `guidance_fps` (Guidance messages per second),
 `guidance_compute_share` (the share of wall time the guidance network was computing: sum of the messages'
 `latency_ms` over the window) and `high_level_fps` = plan_fps / guidance_compute_share, the frames the high
-level serves per second of its own compute: 1 / T_guidance for k1, k / T_guidance for k2. `speedup_k2` is
-plan_fps k2 / k1 and `high_level_speedup_k2` is high_level_fps k2 / k1 (the paper's "high level" speed-up).
+level serves per second of its own compute: 1 / T_guidance for k1, k / T_guidance for k2 (it also moves with
+T_guidance, which a loaded machine changes between runs; `plans_per_guidance` is the load-free part: 1, k).
+`speedup_k2` is plan_fps k2 / k1 and `high_level_speedup_k2` is high_level_fps k2 / k1 (the paper's "high
+level" speed-up).
 
 The recorder check runs the stack in realtime at 10 Hz with a recorder process and reads the recorder's own
 stats (frames in / dropped / rejected) and the MCAP it wrote (messages per topic vs. sent).
@@ -288,6 +290,7 @@ def run_schedule(name: str, preset: str, frames: int, warmup: int, *, standins: 
         "guidance_fps": len(guid) / window,
         "guidance_compute_share": share,
         "high_level_fps": plan_fps / share if share > 0 else None,
+        "plans_per_guidance": len(plans) / len(guid) if guid else None,
         "guidance_ms_p50": float(np.median([g[2] for g in guid])) if guid else None,
         "frames": frames,
         "plans": len(plans),
