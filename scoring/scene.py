@@ -16,7 +16,20 @@ from shapely.geometry import LineString, MultiPoint, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from scoring.polyline import Polyline
-from scoring.tracker import AX, AY, HEADING, STATE_DIM, VX, EgoParams, X, Y, absolute_to_relative, box_corners
+from scoring.tracker import (
+    AX,
+    AY,
+    HEADING,
+    STATE_DIM,
+    VX,
+    VY,
+    EgoParams,
+    X,
+    Y,
+    absolute_to_relative,
+    box_corners,
+    wrap_angle,
+)
 from world.types import EpisodeLog, Lane, RoadGeometry
 
 FUTURE_FRAMES = 51  # 5 s of agents at 10 Hz: NAVSIM v1 keeps one extra second for TTC
@@ -24,6 +37,8 @@ HISTORY_STEPS = 15  # HC history: 1.5 s of logged ego states
 EXPERT_STRIDE = 5  # 0.5 s at 10 Hz
 FILLER_REACH_M = 4.0  # how much of each lane end goes into a junction filler hull
 CENTERLINE_MIN_LENGTH_M = 300.0
+MERGE_MAX_ANGLE_RAD = np.deg2rad(70.0)  # highway-env's roundabout entries meet the ring at ~60 degrees
+MERGE_MARGIN_M = 1.0  # a merge/diverge point must lie this far inside the other lane (not at its seams)
 
 
 @dataclass
@@ -38,11 +53,14 @@ class ScoringMap:
     lane_index: dict[str, int]
     route_blocks: list[str]
     lane_paths: list[Polyline] = field(default_factory=list)  # centreline of each lane, for projections
+    successors: dict[str, list[str]] = field(default_factory=dict)  # the lane graph, with inferred links
     cache: dict[object, object] = field(default_factory=dict, repr=False)  # per-episode results (centrelines)
 
     def __post_init__(self) -> None:
         if not self.lane_paths:
             self.lane_paths = [Polyline(ln.centerline) for ln in self.lanes]
+        if not self.successors:
+            self.successors = {ln.lane_id: list(ln.successors) for ln in self.lanes}
         self.lane_bounds = np.array([p.bounds for p in self.lane_polygons], dtype=np.float64).reshape(-1, 4)
 
     def lanes_containing(self, xy: np.ndarray) -> np.ndarray:
@@ -90,31 +108,101 @@ def _end_piece(lane: Lane, at_end: bool) -> np.ndarray:
     return np.concatenate([pts + hw * n, pts - hw * n], axis=0)
 
 
+def _piece(path: Polyline, width: float, s_lo: float, s_hi: float) -> np.ndarray:
+    """Corner points of a lane strip between arc lengths s_lo and s_hi (clipped to the lane)."""
+    s_lo, s_hi = max(0.0, s_lo), min(path.length, s_hi)
+    ss = np.concatenate([[s_lo], path.s[(path.s > s_lo) & (path.s < s_hi)], [s_hi]])
+    pts = np.stack([np.interp(ss, path.s, path.xy[:, 0]), np.interp(ss, path.s, path.xy[:, 1])], axis=1)
+    h = path.seg_heading[np.clip(np.searchsorted(path.s, ss, side="right") - 1, 0, path.n_segments - 1)]
+    n = np.stack([-np.sin(h), np.cos(h)], axis=1)
+    return np.concatenate([pts + width / 2 * n, pts - width / 2 * n], axis=0)
+
+
+def merges_and_diverges(lanes: list[Lane], paths: list[Polyline]
+                        ) -> tuple[list[tuple[int, int, float]], list[tuple[int, int, float]]]:
+    """Lanes that end inside another lane part-way along it (merges, (lane, into, s)) or start inside one
+    (diverges, (lane, from, s)), within a lane width and at less than 70 degrees.
+
+    highway-env's roundabout entries end on the ring and its exits start on it without any link in the lane
+    graph; ordinary seams (a lane's successor or predecessor roadblocks, its own roadblock) do not count.
+    """
+    blocks = [_block(ln.lane_id) for ln in lanes]
+    index = {ln.lane_id: i for i, ln in enumerate(lanes)}
+    near = [{blocks[i]} | {_block(x) for x in ln.successors} for i, ln in enumerate(lanes)]
+    for ln in lanes:
+        for x in ln.successors:
+            if x in index:
+                near[index[x]].add(_block(ln.lane_id))
+    ends = np.array([p.xy[-1] for p in paths])
+    starts = np.array([p.xy[0] for p in paths])
+    end_h = np.array([p.seg_heading[-1] for p in paths])
+    start_h = np.array([p.seg_heading[0] for p in paths])
+    merges: list[tuple[int, int, float]] = []
+    diverges: list[tuple[int, int, float]] = []
+    for j, path in enumerate(paths):
+        for pts, heads, out in ((ends, end_h, merges), (starts, start_h, diverges)):
+            seg, t, dist = path.nearest(pts)
+            s = path.s[seg] + t * path.seg_len[seg]
+            dh = np.abs((heads - path.seg_heading[seg] + np.pi) % (2 * np.pi) - np.pi)
+            hit = (dist <= lanes[j].width_m) & (dh < MERGE_MAX_ANGLE_RAD) & (s > MERGE_MARGIN_M)
+            hit &= s < path.length - MERGE_MARGIN_M
+            out.extend((int(i), j, float(s[i])) for i in np.flatnonzero(hit) if blocks[j] not in near[i])
+    return merges, diverges
+
+
 def build_map(geometry: RoadGeometry, route_lanes: list[str]) -> ScoringMap:
     """Lane strips plus junction fillers (convex hulls over each lane end and its successors' starts).
 
     The union of lane strips is narrower than the road at seams (highway-env's roundabout entries), which
     would fail the expert on DAC; the fillers close those gaps, as NAVSIM's roadblock/intersection polygons do.
+    Junctions (NAVSIM's INTERSECTION polygons) are the fillers where lanes branch or merge, plus the
+    merge/diverge zones of lanes that end or start part-way along another (`merges_and_diverges`): a lane
+    ending on the roundabout ring is linked to the ring lane's successors, and the ring from a little before
+    the merge point to its end is junction; likewise for exits, from the ring lane's start to just past the
+    diverge point. Without this, entering or leaving the ring counts as driving against traffic.
     """
     lanes = list(geometry.lanes)
     if not lanes:
         raise ValueError("road geometry has no lanes")
     index = {ln.lane_id: i for i, ln in enumerate(lanes)}
     polys = [_strip(ln) for ln in lanes]
+    paths = [Polyline(ln.centerline) for ln in lanes]
+    links = {ln.lane_id: [x for x in ln.successors if x in index] for ln in lanes}
+    preds0: dict[str, list[str]] = {}
+    for ln in lanes:
+        for succ in links[ln.lane_id]:
+            preds0.setdefault(succ, []).append(ln.lane_id)
+    succ0 = {k: list(v) for k, v in links.items()}
+    junctions = []
+    merges, diverges = merges_and_diverges(lanes, paths)
+    for i, j, s in merges:
+        into = lanes[j].lane_id
+        pts = [_end_piece(lanes[i], True), _piece(paths[j], lanes[j].width_m, s - FILLER_REACH_M, np.inf)]
+        for nxt in succ0[into]:
+            pts.append(_end_piece(lanes[index[nxt]], False))
+            if nxt not in links[lanes[i].lane_id]:
+                links[lanes[i].lane_id].append(nxt)
+        junctions.append(MultiPoint(np.concatenate(pts)).convex_hull)
+    for i, j, s in diverges:
+        src = lanes[j].lane_id
+        pts = [_end_piece(lanes[i], False), _piece(paths[j], lanes[j].width_m, 0.0, s + FILLER_REACH_M)]
+        for prv in preds0.get(src, []):
+            pts.append(_end_piece(lanes[index[prv]], True))
+            if lanes[i].lane_id not in links[prv]:
+                links[prv].append(lanes[i].lane_id)
+        junctions.append(MultiPoint(np.concatenate(pts)).convex_hull)
     preds: dict[str, list[str]] = {}
+    for lid, succs in links.items():
+        for succ in succs:
+            preds.setdefault(succ, []).append(lid)
+    fillers = []
     for ln in lanes:
-        for succ in ln.successors:
-            preds.setdefault(succ, []).append(ln.lane_id)
-    fillers, junctions = [], []
-    for ln in lanes:
-        for succ in ln.successors:
-            if succ not in index:
-                continue
+        for succ in links[ln.lane_id]:
             hull = MultiPoint(
                 np.concatenate([_end_piece(ln, True), _end_piece(lanes[index[succ]], False)])
             ).convex_hull
             fillers.append(hull)
-            if len(ln.successors) > 1 or len(preds.get(succ, [])) > 1:
+            if len(ln.successors) > 1 or len(links[ln.lane_id]) > 1 or len(preds.get(succ, [])) > 1:
                 junctions.append(hull)
     drivable = shapely.unary_union([geometry.drivable, *polys, *fillers]).buffer(0.01)
     shapely.prepare(drivable)
@@ -130,7 +218,8 @@ def build_map(geometry: RoadGeometry, route_lanes: list[str]) -> ScoringMap:
     on_route = np.array([_block(ln.lane_id) in route_blocks for ln in lanes], dtype=bool)
     if not on_route.any():
         raise ValueError("none of the route lanes is in the road geometry")
-    return ScoringMap(lanes, polys, on_route, drivable, junction_area, index, route_blocks)
+    return ScoringMap(lanes, polys, on_route, drivable, junction_area, index, route_blocks, lane_paths=paths,
+                      successors=links)
 
 
 _MAP_CACHE: dict[tuple[int, tuple[str, ...]], tuple[RoadGeometry, ScoringMap]] = {}
@@ -191,7 +280,7 @@ def _chain_line(smap: ScoringMap, best: int) -> np.ndarray:
     chain = [best]
     length = smap.lane_paths[best].length
     while length < CENTERLINE_MIN_LENGTH_M:
-        succs = [smap.lane_index[s] for s in smap.lanes[chain[-1]].successors if s in smap.lane_index]
+        succs = [smap.lane_index[s] for s in smap.successors[smap.lanes[chain[-1]].lane_id] if s in smap.lane_index]
         succs = [s for s in succs if s not in chain]
         if not succs:
             break
@@ -221,6 +310,27 @@ def log_state(ego_row: np.ndarray) -> np.ndarray:
     return s
 
 
+def interpolated_history(rows: np.ndarray) -> np.ndarray:
+    """HC's history as NAVSIM builds it (metrics ref. 3.5) from (16, 11) 10 Hz states at t = -1.5 .. 0 s.
+
+    NAVSIM keeps the past ego states at 2 Hz (-1.5, -1.0, -0.5, 0.0 s) and interpolates them linearly
+    (heading unwrapped) at 0.1 s, dropping the last sample: 14 states t = -1.5 .. -0.2 s, with yaw rate,
+    yaw acceleration and steering lost (0). Using the raw 10 Hz log instead fed the comfort filters the
+    finite-difference noise of the logged acceleration and yaw rate.
+    """
+    rows = np.asarray(rows, np.float64)
+    if rows.shape != (HISTORY_STEPS + 1, STATE_DIM):
+        raise ValueError(f"history needs ({HISTORY_STEPS + 1}, {STATE_DIM}) states, got {rows.shape}")
+    knots = rows[::EXPERT_STRIDE]  # t = -1.5, -1.0, -0.5, 0.0
+    t_knots = np.arange(knots.shape[0]) * EXPERT_STRIDE
+    t = np.arange(HISTORY_STEPS - 1, dtype=np.float64)  # 0.1 s units from -1.5 s: -1.5 .. -0.2
+    out = np.zeros((t.size, STATE_DIM))
+    for col in (X, Y, VX, VY, AX, AY):
+        out[:, col] = np.interp(t, t_knots, knots[:, col])
+    out[:, HEADING] = wrap_angle(np.interp(t, t_knots, np.unwrap(knots[:, HEADING])))
+    return out
+
+
 @dataclass
 class ScoringScene:
     """One scored sample: the metric cache of NAVSIM for our world (everything in the world frame)."""
@@ -233,7 +343,7 @@ class ScoringScene:
     map: ScoringMap
     centerline: np.ndarray  # (K, 2)
     speed_limit_mps: float
-    history: np.ndarray | None = None  # (14, 11) logged ego states t = -1.5 .. -0.2 s, for HC
+    history: np.ndarray | None = None  # (14, 11) ego states t = -1.5 .. -0.2 s for HC (`interpolated_history`)
     prev_state: np.ndarray | None = None  # (11,) logged ego state 0.5 s earlier, to simulate the previous plan
     expert_poses: np.ndarray | None = None  # (8, 3) logged future in the ego frame (human filter, calibration)
     synthetic: bool = False  # stage-2 scenes: no human filter
@@ -320,7 +430,7 @@ def scene_from_log(log: EpisodeLog, step: int) -> ScoringScene:
     agents = remove_overlapping(_agents_window(log, step), state0, ego)
     history = None
     if step >= HISTORY_STEPS:
-        history = np.stack([log_state(r) for r in log.ego[step - HISTORY_STEPS : step - 1]])
+        history = interpolated_history(np.stack([log_state(r) for r in log.ego[step - HISTORY_STEPS : step + 1]]))
     prev = log_state(log.ego[step - EXPERT_STRIDE]) if step >= EXPERT_STRIDE else None
     expert = None
     last = step + 8 * EXPERT_STRIDE

@@ -21,6 +21,7 @@ from scoring.scene import (
     HISTORY_STEPS,
     ScoringScene,
     first_appearance_stopped,
+    interpolated_history,
     remove_overlapping,
     route_centerline,
     scene_from_log,
@@ -113,12 +114,10 @@ def two_stage_score(log: EpisodeLog, step: int, planner: Planner,
             st_now = _perturbed(sim[STAGE_STEPS], lat, sf)
             st_prev = _perturbed(sim[STAGE_STEPS - 5], lat, sf)
             shift = st_now[:2] - sim[STAGE_STEPS, :2]
-            hist = sim[STAGE_STEPS - HISTORY_STEPS : STAGE_STEPS - 1].copy()
+            hist = interpolated_history(sim[STAGE_STEPS - HISTORY_STEPS : STAGE_STEPS + 1])
             hist[:, :2] += shift
-            hist_prev = sim[STAGE_STEPS - 5 - HISTORY_STEPS : STAGE_STEPS - 6].copy() if STAGE_STEPS - 5 - \
-                HISTORY_STEPS >= 0 else None
-            if hist_prev is not None:
-                hist_prev[:, :2] += shift
+            hist_prev = interpolated_history(sim[STAGE_STEPS - 5 - HISTORY_STEPS : STAGE_STEPS - 4])
+            hist_prev[:, :2] += shift
             sc_now = synthetic_scene(base_now, st_now, hist, st_prev)
             sc_prev = synthetic_scene(base_prev, st_prev, hist_prev, None)
             p_prev = np.asarray(planner(sc_prev), np.float64)
