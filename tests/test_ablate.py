@@ -41,6 +41,10 @@ def test_horizon_short(tmp_path: Path, ck: Path) -> None:
     assert r["rows"]["linear@0"]["goal_err_m"] == r["rows"]["dac@0"]["goal_err_m"]
     assert all(Path(x).is_file() for x in r["plots"])
     assert "L-KE PDMS" in md and "DAC-KE PDMS" in md and "n=2" in md
+    r2, _ = _ablate(tmp_path, "horizon", "--checkpoint-dir", str(ck), "--seeds", "200000:200001", "--scenarios",
+                    "highway", "--duration", "9", "--samples-per-episode", "1", "--horizons", "0,2", "--plan-source",
+                    "log", name="log.json")
+    assert r2["plan_source"] == "log" and r2["rows"]["dac@0"]["pdms"] == r["rows"]["dac@0"]["pdms"]
 
 
 def test_planners_share_samples(tmp_path: Path, ck: Path) -> None:

@@ -225,6 +225,7 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
         scene = frames.scene(step)
         pose_t = frames.pose(step)
         truth = _goal_truth(log, step)
+        motion = prev if job.get("plan_source", "planner") == "planner" else _logged_plan(log, step - STRIDE)
         for ext in job["extensions"]:
             for n in horizons:
                 src = step - STRIDE * n
@@ -234,7 +235,7 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
                 cache.update_guidance(GuidanceSample(
                     frame_id=src // STRIDE, stamp_s=src * dt, ego_pose=frames.pose(src), mu=g["mu"], b=g["b"],
                     vocab_id=g["vocab_id"], dac_scores=np.asarray(g["dac_scores"], np.float32)))
-                cache.update_plan(prev, frames.pose(step - STRIDE))
+                cache.update_plan(motion, frames.pose(step - STRIDE))
                 q = cache.query(step // STRIDE, step * dt, pose_t)
                 key = f"{ext}@{n}"
                 out["modes"][q.mode] = out["modes"].get(q.mode, 0) + 1
@@ -249,6 +250,14 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
         res = score_trajectory(scene, poses, previous_poses=prev)
         out["by"]["none"].append({"step": step, **res.as_dict()})
     return out
+
+
+def _logged_plan(log: Any, step: int) -> np.ndarray:
+    """The logged ego poses 0.5 ... 4 s after `step`, in ego frame `step` (a privileged, smooth 'plan')."""
+    from world.dataset import poses_in_frame
+
+    ego = log.ego[:, :3]
+    return poses_in_frame(ego[step + STRIDE * np.arange(1, 9)], ego[step])
 
 
 def _goal_truth(log: Any, step: int) -> np.ndarray:
@@ -493,8 +502,8 @@ def table_horizon(args: argparse.Namespace) -> dict[str, Any]:
     """Table VI analog: PDMS vs the age n of the extended goal, L-KE vs DAC-KE (open loop)."""
     horizons = [int(x) for x in args.horizons.split(",")]
     exts = ["linear", "dac"]
-    jobs = [{**j, **_open_common(args), "planner": args.planner, "horizons": horizons, "extensions": exts}
-            for j in _source_jobs(args)]
+    jobs = [{**j, **_open_common(args), "planner": args.planner, "horizons": horizons, "extensions": exts,
+             "plan_source": args.plan_source} for j in _source_jobs(args)]
     results = _run(_horizon_job, jobs, args.workers, "horizon open")
     kept = [r for r in results if not r.get("dropped")]
     rows: dict[str, Any] = {}
@@ -511,6 +520,7 @@ def table_horizon(args: argparse.Namespace) -> dict[str, Any]:
     paired = {f"dac-linear@{n}": _paired(rows[f"dac@{n}"]["sample_pdms"], rows[f"linear@{n}"]["sample_pdms"])
               for n in horizons if n > 0}
     return {"table": "horizon", "protocol": "open", "planner": args.planner, "horizons": horizons, "rows": rows,
+            "plan_source": args.plan_source,
             "modes": modes, "paired": paired, **_meta(args, results)}
 
 
@@ -698,7 +708,8 @@ def plot_report(report: dict[str, Any], plot_dir: str | Path) -> list[str]:
         fig.suptitle(f"Table VI analog, open loop, n={report['rows'][f'dac@{hs[0]}']['n']} samples per point",
                      fontsize=9)
         fig.tight_layout()
-        path = out / "horizon_pdms.png"
+        path = out / ("horizon_pdms.png" if report.get("plan_source", "planner") == "planner"
+                      else f"horizon_pdms_{report['plan_source']}.png")
         fig.savefig(path)
         plt.close(fig)
         written.append(str(path))
@@ -814,6 +825,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner", default="mimir", help="extension/horizon: the guided planner")
     parser.add_argument("--planners", default=",".join(ALL_PLANNERS), help="planners/goals: comma list")
     parser.add_argument("--horizons", default=",".join(str(n) for n in HORIZONS))
+    parser.add_argument("--plan-source", choices=("planner", "log"), default="planner",
+                        help="horizon: the latest plan the cache extrapolates from: the planner's plan of frame "
+                        "t-1 (default) or the logged ego motion after t-1 (privileged diagnostic)")
     parser.add_argument("--max-samples", type=int, default=None, help="goals: at most N samples, spread")
     parser.add_argument("--plot-dir", default=None, help="goals/planners/horizon: write PNG plots here")
     parser.add_argument("--bev-examples", type=int, default=4)
