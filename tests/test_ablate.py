@@ -33,7 +33,7 @@ def test_horizon_short(tmp_path: Path, ck: Path) -> None:
                     "highway", "--duration", "9", "--samples-per-episode", "1", "--horizons", "0,1,2", "--plot-dir",
                     str(tmp_path / "plots"), progress=True)
     assert r["horizons"] == [0, 1, 2]
-    assert set(r["rows"]) == {"linear@0", "linear@1", "linear@2", "dac@0", "dac@1", "dac@2", "none"}
+    assert set(r["rows"]) == {"linear@0", "linear@1", "linear@2", "dac@0", "dac@1", "dac@2", "none", "oracle"}
     assert all(row["n"] == 1 for row in r["rows"].values())
     assert r["modes"]["fresh"] == 2 and r["modes"].get("linear", 0) == 2  # n = 0 is fresh for both extensions
     # n = 0 is the same fresh goal for both extensions: same plan, same score

@@ -197,7 +197,7 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
     from training.evaluate import get_planner
 
     horizons = [int(n) for n in job["horizons"]]
-    keys = [f"{ext}@{n}" for ext in job["extensions"] for n in horizons] + ["none"]
+    keys = [f"{ext}@{n}" for ext in job["extensions"] for n in horizons] + ["none", "oracle"]
     out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"],
                            "records": [], "by": {k: [] for k in keys}, "goal_err": {k: [] for k in keys},
                            "counters": {}, "modes": {}, "score_s": 0.0}
@@ -249,6 +249,11 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
         poses = _plan_safe(out["counters"], lambda s=step: pl.plan(frames.sample(s), None, None))
         res = score_trajectory(scene, poses, previous_poses=prev)
         out["by"]["none"].append({"step": step, **res.as_dict()})
+        # oracle: the logged 4 s position as mu with the fresh b (does the planner follow a right goal?)
+        g0 = guide(step)
+        poses = _plan_safe(out["counters"], lambda s=step, b=g0["b"], m=truth: pl.plan(frames.sample(s), None, (m, b)))
+        res = score_trajectory(scene, poses, previous_poses=prev)
+        out["by"]["oracle"].append({"step": step, **res.as_dict()})
     return out
 
 
@@ -507,7 +512,7 @@ def table_horizon(args: argparse.Namespace) -> dict[str, Any]:
     results = _run(_horizon_job, jobs, args.workers, "horizon open")
     kept = [r for r in results if not r.get("dropped")]
     rows: dict[str, Any] = {}
-    for key in [f"{e}@{n}" for e in exts for n in horizons] + ["none"]:
+    for key in [f"{e}@{n}" for e in exts for n in horizons] + ["none", "oracle"]:
         recs = [x for r in kept for x in r["by"][key]]
         rows[key] = _row(recs)
         errs = [e for r in kept for e in r["goal_err"].get(key, [])]
@@ -782,7 +787,10 @@ def markdown(report: dict[str, Any]) -> str:
                                                       for n in hs) + " |")
         nr = report["rows"]["none"]
         n_s = report["rows"][f"dac@{hs[0]}"]["n"]
-        lines.append(f"\nGoal-free plan on the same samples: PDMS {_f(nr['pdms'])}. Samples per cell: {n_s}.")
+        orc = report["rows"].get("oracle", {}).get("pdms")
+        lines.append(f"\nSame samples: goal-free plan PDMS {_f(nr['pdms'])}; oracle goal (logged 4 s position, "
+                     f"fresh b) PDMS {_f(orc)}. Samples per cell: {n_s}; goal from the "
+                     f"{report.get('plan_source', 'planner')} motion.")
         for k, d in report.get("paired", {}).items():
             if d:
                 lines.append(f"\nPDMS {k}: {d['mean']:+.4f} ± {_f(d['ci95'], 4)} (n={d['n']}, wins {d['wins']}, "
