@@ -24,34 +24,12 @@ from typing import Any
 import numpy as np
 
 from runtime.node import Node
-from runtime.transport import LocalNetwork
+from runtime.transport import LocalNetwork, free_base_port
 from schemas.messages import Guidance, Message, SensorFrame
 from schemas.presets import get_preset
 
 REPO = Path(__file__).resolve().parents[1]
 TOPIC_OF = {"guidance": "guidance", "sensor_frame": "sensors/frame", "sensor_frame_paper": "sensors/frame"}
-
-
-def free_base_port(span: int = 4) -> int:
-    """A base port whose `span` consecutive loopback ports are free right now."""
-    import random
-    import socket
-
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        try:
-            socks = []
-            for p in range(base, base + span):
-                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return base
-    raise RuntimeError("no free loopback port range")
 
 
 def transport_messages(preset: str = "tiny", vocab_size: int = 8192) -> dict[str, Message]:

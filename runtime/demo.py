@@ -13,7 +13,6 @@ import dataclasses
 import hashlib
 import json
 import shlex
-import socket
 import sys
 import threading
 import time
@@ -23,32 +22,11 @@ from typing import Any
 
 from runtime.cli import CliError
 from runtime.stats import format_stats_table
+from runtime.transport import free_base_port
 from schemas.messages import Episode, ModuleStats
 
 DEFAULT_SCENARIOS = "highway,exit,roundabout,intersection"
 WORLD_UNIT = "mimir-world.service"
-
-
-def free_base_port(span: int = 4) -> int:
-    """The first of `span` consecutive free loopback ports (bind-tested)."""
-    import random
-
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randint(20000, 60000)
-        try:
-            socks = []
-            for p in range(base, base + span):
-                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise CliError("no free loopback port range for the stack")
 
 
 def file_sha(path: Path) -> str:

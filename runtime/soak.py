@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.launcher import DEFAULT_UNITS_DIR, Supervisor, resolve_profile, units_for_profile
+from runtime.transport import free_base_port
 
 UNITS = ("mimir-recorder.service", "mimir-slow-guidance.service", "mimir-fast-planner.service")
 
@@ -37,22 +38,6 @@ def vm_rss_kb(pid: int) -> int | None:
     return None
 
 
-def _free_base_port(span: int = 4) -> int:
-    import random
-    import socket
-
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        try:
-            for p in range(base, base + span):
-                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                    s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-    raise RuntimeError("no free loopback port range")
-
-
 def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, progress: bool = True) -> dict[str, Any]:
     """Run the stack for `minutes`; returns RSS per process at start/end, restarts, plan counts and modes."""
     from runtime.node import Node
@@ -64,7 +49,7 @@ def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, prog
         raise ValueError("minutes and rate must be > 0")
     run_dir = Path(run_dir or tempfile.mkdtemp(prefix="mimir-soak-"))
     run_dir.mkdir(parents=True, exist_ok=True)
-    port = _free_base_port()
+    port = free_base_port()
     profile = run_dir / "soak.toml"
     profile.write_text(
         f"units = {json.dumps(list(UNITS))}\n"

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import os
+import random
+import socket
 from dataclasses import dataclass
 
 import zenoh
@@ -85,3 +87,24 @@ def open_session(network: LocalNetwork, node: str | None) -> zenoh.Session:
             if os.path.exists(path):
                 os.unlink(path)
     return zenoh.open(network.config(node))
+
+
+def free_base_port(span: int = len(NODE_INDEX)) -> int:
+    """A base port whose `span` consecutive loopback ports are free right now (bind-tested), so that several
+    stacks (demos, tests, benchmarks) can share one machine."""
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randint(20000, 60000)
+        socks: list[socket.socket] = []
+        try:
+            for port in range(base, base + span):
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free range of loopback ports found")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import random
 import signal
 import socket
 import subprocess
@@ -12,24 +11,9 @@ import sys
 import time
 from pathlib import Path
 
+from runtime.transport import free_base_port  # noqa: F401 - re-exported for the tests
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_base_port(span: int = 4) -> int:
-    """A base port whose `span` consecutive loopback ports are free right now."""
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        ok = True
-        for p in range(base, base + span):
-            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free port range")
 
 
 def start(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
