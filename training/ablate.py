@@ -593,7 +593,8 @@ def table_goals(args: argparse.Namespace) -> dict[str, Any]:
         report["rows"][name] = row
         if args.plot_dir and name == args.planners.split(",")[-1].strip():
             report["plot"] = _plot_b_vs_err(b_mean, e, Path(args.plot_dir) / "goal_b_vs_error.png", name, rho)
-            report["bev"] = _bev_examples(reader, meta, b_mean, e, Path(args.plot_dir), args.bev_examples)
+            report["bev"] = _bev_examples(reader, meta, b_mean, e, Path(args.plot_dir), args.bev_examples,
+                                          lambda smp, o, pl=pl: pl.plan(smp, None, (o["mu"], o["b"])))
     return report
 
 
@@ -628,25 +629,38 @@ def _plot_b_vs_err(b: np.ndarray, e: np.ndarray, path: Path, name: str, rho: flo
     return str(path)
 
 
-def _bev_examples(reader: Any, meta: list, b: np.ndarray, e: np.ndarray, out_dir: Path, k: int) -> list[str]:
-    """BEV pictures (runtime.viz.draw_frame) of the samples with a wrong goal and a high b, and of the
-    wrong goals with the lowest b (confidently wrong)."""
+def _bev_examples(reader: Any, meta: list, b: np.ndarray, e: np.ndarray, out_dir: Path, k: int,
+                  plan_fn: Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]) -> list[dict[str, Any]]:
+    """BEV pictures (runtime.viz.draw_frame) of the samples with a wrong goal (top 10% error) and a high b,
+    and of wrong goals with the lowest b (confidently wrong); the plan drawn is the planner's with that goal."""
     from runtime.viz import VizFrame, draw_frame
     from schemas.messages import Guidance, Plan, Truth
 
     if k <= 0:
         return []
     wrong = e >= np.quantile(e, 0.9)
-    picks = [("uncertain", i) for i in np.argsort(-b) if wrong[i]][:k]
-    picks += [("confident", i) for i in np.argsort(b) if wrong[i]][: max(1, k // 2)]
+    def distinct(order: np.ndarray, n: int) -> list[int]:  # at most one picture per episode
+        seen: set[int] = set()
+        out: list[int] = []
+        for i in order:
+            if wrong[i] and meta[i][1] not in seen and len(out) < n:
+                seen.add(meta[i][1])
+                out.append(int(i))
+        return out
+
+    picks = [("uncertain", i) for i in distinct(np.argsort(-b), k)]
+    picks += [("confident", i) for i in distinct(np.argsort(b), max(1, k // 2))]
     written = []
     for tag, i in picks:
         _ix, episode, step, out = meta[i]
         log = reader.log(episode)
+        agents = np.asarray(log.agents[step], np.float64)
+        present = np.all(np.isfinite(agents), axis=1)
         truth = Truth(stamp_ns=0, frame_id=step, ego_state=np.asarray(log.ego[step], np.float64),
-                      agent_ids=np.asarray(log.agent_ids, np.int64),
-                      agents=np.asarray(log.agents[step], np.float64), scenario=log.scenario)
-        traj = np.asarray(reader[int(_ix)]["trajectory"], np.float32)
+                      agent_ids=np.asarray(log.agent_ids, np.int64)[present], agents=agents[present],
+                      scenario=log.scenario)
+        s = reader[int(_ix)]
+        traj = np.asarray(plan_fn({k: s[k] for k in ("camera", "lidar_bev", "ego_status")}, out), np.float32)
         plan = Plan(stamp_ns=0, frame_id=step // STRIDE, poses=traj, guidance_frame=step // STRIDE,
                     guidance_mode="fresh", mu=np.asarray(out["mu"], np.float32), b=np.asarray(out["b"], np.float32),
                     candidate_scores=np.zeros(1, np.float32))
@@ -659,7 +673,9 @@ def _bev_examples(reader: Any, meta: list, b: np.ndarray, e: np.ndarray, out_dir
         path = out_dir / f"bev_goal_{tag}_{log.scenario}_{log.seed}_s{step}.png"
         draw_frame(frame, log.geometry, path, (-16.0, 64.0, -32.0, 32.0))
         written.append({"path": str(path), "tag": tag, "scenario": log.scenario, "seed": int(log.seed),
-                        "step": step, "err_m": float(e[i]), "b": [float(v) for v in out["b"]]})
+                        "step": step, "err_m": float(e[i]), "b": [float(v) for v in out["b"]],
+                        "truth_xy": [float(v) for v in s["trajectory"][-1, :2]],
+                        "mu": [float(v) for v in out["mu"]], "raw_goal": [float(v) for v in out["raw_goal"]]})
     return written
 
 
