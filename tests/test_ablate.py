@@ -84,6 +84,18 @@ def test_extension_and_components_closed(tmp_path: Path, ck: Path) -> None:
     assert "M3" in md2
 
 
+@pytest.mark.slow
+def test_components_two_stage_one_group(tmp_path: Path, ck: Path) -> None:
+    r, md = _ablate(tmp_path, "components", "--checkpoint-dir", str(ck), "--seeds", "200000:200001", "--scenarios",
+                    "highway", "--duration", "11", "--protocols", "two-stage", "--two-stage-episodes", "1",
+                    "--cache-dir", str(tmp_path / "c"))
+    for m in ("M0", "M1", "M2", "M3"):
+        ts = r["rows"][m]["two_stage"]
+        assert ts["n"] == 1 and 0 <= ts["epdms"] <= 1
+    assert len(list((tmp_path / "c").glob("ts_*.json"))) == 4
+    assert "two-stage" in md
+
+
 def test_timed_cache_switches_b_next(ck: Path) -> None:
     from runtime.goal_cache import GuidanceSample
 

@@ -327,6 +327,22 @@ def _closed_variant_job(job: dict[str, Any]) -> dict[str, Any]:
     return res
 
 
+def _two_stage_cached_job(job: dict[str, Any]) -> dict[str, Any]:
+    """training.evaluate's two-stage episode job, cached under job["cache_dir"] like the closed-loop ones."""
+    from training import evaluate
+
+    path = Path(job["cache_dir"]) / f"ts_{_job_key(job)}.json" if job.get("cache_dir") else None
+    if path is not None and path.is_file():
+        res = json.loads(path.read_text())
+        res["index"] = job["index"]
+        return res
+    res = evaluate._two_stage_job(job)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(evaluate._jsonable(res)))
+    return res
+
+
 def _closed_jobs(args: argparse.Namespace, planner: str, every_k: int, extension: str,
                  use_b_next: bool) -> list[dict[str, Any]]:
     from world.dataset import plan_episodes
@@ -433,7 +449,16 @@ def table_planners(args: argparse.Namespace, planners: tuple[str, ...] | None = 
         rows[p]["plan_s"] = sum(r["plan_s"].get(p, 0.0) for r in results if not r.get("dropped"))
         rows[p]["episode_epdms"] = [_mean_records(r["by"][p]).get("epdms") for r in results
                                     if not r.get("dropped")]
-    return {"table": "planners", "protocol": "open", "rows": rows, **_meta(args, results)}
+    merged = getattr(args, "merge_from", None) if planners is None else None
+    if merged:  # rows of planners scored earlier on the same samples (same source, seeds and sample count)
+        old = json.loads(Path(merged).read_text())
+        if old.get("table") != "planners" or old.get("data") != args.data or old.get("seeds") != args.seeds:
+            raise ValueError(f"{merged} is not a planners report over the same --data/--seeds")
+        for p, r in old["rows"].items():
+            rows.setdefault(p, r)
+        order = {p: i for i, p in enumerate(ALL_PLANNERS)}
+        rows = dict(sorted(rows.items(), key=lambda kv: order.get(kv[0], len(order))))
+    return {"table": "planners", "protocol": "open", "rows": rows, "merged_from": merged, **_meta(args, results)}
 
 
 def table_components(args: argparse.Namespace) -> dict[str, Any]:
@@ -459,11 +484,12 @@ def table_components(args: argparse.Namespace) -> dict[str, Any]:
     if "two-stage" in protocols:
         for m, p, _d in COMPONENTS:
             jobs = [{"planner": p, "checkpoint_dir": args.checkpoint_dir, "device": "cpu", "preset": "tiny",
-                     "split": args.split, "duration_s": 20.0, "density": 1.0,
+                     "split": args.split, "duration_s": float(args.duration), "density": 1.0,
                      "max_samples": int(args.two_stage_groups), "two_stage_stride": 20, "every_k": 1,
-                     "extension": "dac", **j}
+                     "extension": "dac", "stamp": _checkpoint_stamp(p, args.checkpoint_dir),
+                     "cache_dir": args.cache_dir, **j}
                     for j in _source_jobs(_with(args, episodes=args.two_stage_episodes))]
-            results = _run(evaluate._two_stage_job, jobs, args.workers, f"{p} two-stage")
+            results = _run(_two_stage_cached_job, jobs, args.workers, f"{p} two-stage")
             s = evaluate.summarize("two-stage", p, results)
             report["rows"][m]["two_stage"] = {
                 "n": s["n"], "episodes": s["episodes"], "epdms": s["epdms"], "pdms": s["pdms"],
@@ -848,6 +874,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--protocols", default="open,two-stage,closed", help="components: which protocols")
     parser.add_argument("--planner", default="mimir", help="extension/horizon: the guided planner")
     parser.add_argument("--planners", default=",".join(ALL_PLANNERS), help="planners/goals: comma list")
+    parser.add_argument("--merge-from", default=None, help="planners: keep the rows of this earlier planners "
+                        "report (same samples) for planners not given in --planners")
     parser.add_argument("--horizons", default=",".join(str(n) for n in HORIZONS))
     parser.add_argument("--plan-source", choices=("planner", "log"), default="planner",
                         help="horizon: the latest plan the cache extrapolates from: the planner's plan of frame "
