@@ -14,7 +14,7 @@ import numpy as np
 
 from scoring import metrics as m
 from scoring.scene import ScoringScene
-from scoring.tracker import SIM_STEPS, reference_from_plan, simulate
+from scoring.tracker import SIM_STEPS, center_to_rear_axle, reference_from_center_plan, simulate
 
 PLAN_INTERVAL_S = 0.5
 TTC_LAST_STEP_V1 = SIM_STEPS
@@ -89,10 +89,15 @@ def _as_batch(poses_list: list[np.ndarray] | np.ndarray) -> np.ndarray:
 
 def simulate_plans(scene: ScoringScene, poses: np.ndarray, interval_s: float = PLAN_INTERVAL_S,
                    initial_state: np.ndarray | None = None) -> np.ndarray:
-    """(B, N, 3) ego-frame plans -> (B, 41, 11) simulated world states (LQR + bicycle)."""
+    """(B, N, 3) ego-frame plans -> (B, 41, 11) simulated world states (LQR + bicycle).
+
+    Plans and `initial_state` (default the scene's) are box-centre poses, as everywhere in the scene; the
+    tracker runs at the rear axle, so the returned states are REAR-AXLE states (`box_corners` and the metrics
+    take them as such; `scoring.tracker.rear_axle_to_center` converts them back).
+    """
     state0 = scene.initial_state if initial_state is None else initial_state
-    ref = reference_from_plan(state0[:3], _as_batch(poses), interval_s)
-    return simulate(state0, ref, scene.ego)
+    ref = reference_from_center_plan(state0[:3], _as_batch(poses), interval_s, scene.ego)
+    return simulate(center_to_rear_axle(state0, scene.ego), ref, scene.ego)
 
 
 def raw_metrics(scene: ScoringScene, states: np.ndarray, with_history: bool = True) -> RawMetrics:

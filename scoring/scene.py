@@ -28,6 +28,8 @@ from scoring.tracker import (
     Y,
     absolute_to_relative,
     box_corners,
+    center_to_rear_axle,
+    highway_ego,
     wrap_angle,
 )
 from world.types import EpisodeLog, Lane, RoadGeometry
@@ -335,7 +337,7 @@ def interpolated_history(rows: np.ndarray) -> np.ndarray:
 class ScoringScene:
     """One scored sample: the metric cache of NAVSIM for our world (everything in the world frame)."""
 
-    initial_state: np.ndarray  # (11,)
+    initial_state: np.ndarray  # (11,) box-centre state (simulate_plans converts it to the rear axle)
     ego: EgoParams
     agents: np.ndarray  # (FUTURE_FRAMES, N, 6) AGENT_FIELDS, NaN where absent, t = 0 .. 5 s
     agent_ids: np.ndarray  # (N,)
@@ -387,12 +389,15 @@ def _agents_window(log: EpisodeLog, step: int) -> np.ndarray:
 
 
 def remove_overlapping(agents: np.ndarray, ego_state: np.ndarray, ego: EgoParams) -> np.ndarray:
-    """Non-reactive policy: an agent overlapping the ego at t = 0 is removed from every frame."""
+    """Non-reactive policy: an agent overlapping the ego at t = 0 is removed from every frame.
+
+    `ego_state` is the scene's box-centre state (its footprint is the box around it).
+    """
     from scoring.metrics import boxes_overlap
 
     if agents.shape[1] == 0:
         return agents
-    ego_c = box_corners(ego_state[None, None], ego)  # (1, 1, 4, 2)
+    ego_c = box_corners(center_to_rear_axle(np.asarray(ego_state)[None, None], ego), ego)  # (1, 1, 4, 2)
     ag_c = agent_corners(agents[:1])  # (1, N, 4, 2)
     hit = boxes_overlap(ego_c[:, :, None], ag_c[None])[0, 0]  # (N,)
     agents = agents.copy()
@@ -423,7 +428,7 @@ def scene_from_log(log: EpisodeLog, step: int) -> ScoringScene:
     """The scoring scene of `log` at 10 Hz step `step` (the ego frame of that step is the plan's frame)."""
     if not 0 <= step < log.n_steps:
         raise ValueError(f"step {step} outside the log's 0..{log.n_steps - 1}")
-    ego = EgoParams(length_m=float(log.ego_length_m), width_m=float(log.ego_width_m))
+    ego = highway_ego(float(log.ego_length_m), float(log.ego_width_m))
     state0 = log_state(log.ego[step])
     smap = map_for(log.geometry, list(log.route_lanes))
     path, limit = route_centerline_path(smap, state0[:3])

@@ -5,8 +5,13 @@ integrated by a kinematic bicycle, exactly as NAVSIM does, so a physically impos
 what the tracker makes of it. Everything is batched over proposals (leading axis B).
 
 State layout (11 columns, NAVSIM's StateIndex): x, y, heading, vx, vy, ax, ay, steering, steering_rate,
-yaw_rate, yaw_accel. Our world's pose is the highway-env box centre, so the reference point is the centre
-(`EgoParams.rear_axle_to_center_m = 0`); the wheel base keeps NAVSIM's Pacifica value.
+yaw_rate, yaw_accel. The tracker's reference point is the REAR AXLE, as in NAVSIM. Our world's poses (logs,
+plans, scene states) are the highway-env box centre, which moves at a side-slip angle off its heading;
+highway-env's kinematics (beta = arctan(tan(delta)/2), heading rate v sin(beta)/(L/2)) make the rear axle
+r = p - (L/2)(cos h, sin h) move exactly along its heading with yaw rate v_r tan(delta)/L: NAVSIM's kinematic
+bicycle with a rear-axle reference and wheel base L = 5 m (`EgoParams` defaults). Centre poses are converted
+to rear-axle poses at the tracker's boundary (`center_to_rear_axle`, `reference_from_center_plan`), and the
+footprint back (`box_corners`: box centre = rear axle + `rear_axle_to_center_m` along the heading).
 """
 
 from __future__ import annotations
@@ -42,12 +47,40 @@ SCALAR_MAX_BATCH = 16  # up to this many proposals, track each in Python floats 
 
 @dataclass(frozen=True)
 class EgoParams:
-    """Ego box and wheel base. NAVSIM uses the Pacifica (5.176 x 2.297, rear-axle reference, 1.461 m offset)."""
+    """Ego box, wheel base and rear-axle offset of the tracked reference point.
+
+    NAVSIM uses the Pacifica (5.176 x 2.297, wheel base 3.089, rear axle 1.461 m behind the centre); our
+    highway-env ego is a 5 x 2 box whose kinematics are exactly a bicycle with the axles at its ends: wheel
+    base 5.0, rear axle 2.5 m behind the centre (see the module docstring).
+    """
 
     length_m: float = 5.0
     width_m: float = 2.0
-    wheel_base_m: float = 3.089
-    rear_axle_to_center_m: float = 0.0
+    wheel_base_m: float = 5.0
+    rear_axle_to_center_m: float = 2.5
+
+
+def highway_ego(length_m: float = 5.0, width_m: float = 2.0) -> EgoParams:
+    """EgoParams of a highway-env vehicle of this size: axles at the box ends (wheel base = length)."""
+    return EgoParams(length_m=length_m, width_m=width_m, wheel_base_m=length_m, rear_axle_to_center_m=length_m / 2)
+
+
+def center_to_rear_axle(poses: np.ndarray, ego: EgoParams) -> np.ndarray:
+    """(..., >=3) box-centre poses or states -> the same at the rear axle (x, y shifted back along the heading)."""
+    out = np.array(poses, dtype=np.float64, copy=True)
+    d = ego.rear_axle_to_center_m
+    out[..., X] -= d * np.cos(out[..., HEADING])
+    out[..., Y] -= d * np.sin(out[..., HEADING])
+    return out
+
+
+def rear_axle_to_center(poses: np.ndarray, ego: EgoParams) -> np.ndarray:
+    """Inverse of `center_to_rear_axle`: rear-axle poses or states -> box-centre ones."""
+    out = np.array(poses, dtype=np.float64, copy=True)
+    d = ego.rear_axle_to_center_m
+    out[..., X] += d * np.cos(out[..., HEADING])
+    out[..., Y] += d * np.sin(out[..., HEADING])
+    return out
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -100,6 +133,22 @@ def reference_from_plan(origin: np.ndarray, rel_poses: np.ndarray, interval_s: f
     return out
 
 
+def reference_from_center_plan(origin: np.ndarray, rel_poses: np.ndarray, interval_s: float = 0.5,
+                               ego: EgoParams = EgoParams()) -> np.ndarray:
+    """`reference_from_plan` for box-centre poses: centre origin and (B, N, 3) centre poses in its ego frame ->
+    (B, 41, 3) world REAR-AXLE reference (converted before the interpolation, as NAVSIM interpolates rear axles).
+    """
+    rel_poses = np.asarray(rel_poses, dtype=np.float64)
+    if rel_poses.ndim != 3 or rel_poses.shape[-1] != 3 or rel_poses.shape[1] < 1:
+        raise ValueError(f"plan poses must have shape (B, N, 3) with N >= 1, got {rel_poses.shape}")
+    if not np.all(np.isfinite(rel_poses)):
+        raise ValueError("plan poses must be finite")
+    origin = np.asarray(origin, dtype=np.float64)[:3]
+    origin_r = center_to_rear_axle(origin, ego)
+    glob_r = center_to_rear_axle(relative_to_absolute(origin, rel_poses), ego)
+    return reference_from_plan(origin_r, absolute_to_relative(origin_r, glob_r), interval_s)
+
+
 @lru_cache(maxsize=4)
 def _profile_mats(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Constant pieces of the profile fits for M displacements: basis (M, M), velocity solver, curvature reg."""
@@ -145,6 +194,8 @@ def _fit_profiles(ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def simulate(initial_state: np.ndarray, reference: np.ndarray, ego: EgoParams = EgoParams()) -> np.ndarray:
     """Track (B, 41, 3) world references from an (11,) or (B, 11) initial state: returns (B, 41, 11) states.
+
+    Everything here is at the rear axle (reference, initial state, returned states); see `center_to_rear_axle`.
 
     The loop works on per-column (B,) arrays with every per-step reference quantity precomputed, since the
     per-call overhead of numpy, not arithmetic, dominates for the usual B of 1 to 30.
@@ -310,7 +361,7 @@ def _bicycle_step(s: np.ndarray, accel_cmd: np.ndarray, steer_rate_cmd: np.ndarr
 
 
 def box_corners(states: np.ndarray, ego: EgoParams) -> np.ndarray:
-    """(..., >=3) poses -> (..., 4, 2) corners FL, RL, RR, FR of the ego box."""
+    """(..., >=3) rear-axle poses (tracker states) -> (..., 4, 2) corners FL, RL, RR, FR of the ego box."""
     h = states[..., HEADING]
     c, s = np.cos(h), np.sin(h)
     cx = states[..., X] + ego.rear_axle_to_center_m * c

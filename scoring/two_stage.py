@@ -26,7 +26,16 @@ from scoring.scene import (
     route_centerline,
     scene_from_log,
 )
-from scoring.tracker import AY, STEER, STEER_RATE, VX, YAW_ACCEL, YAW_RATE, relative_to_absolute
+from scoring.tracker import (
+    AY,
+    STEER,
+    STEER_RATE,
+    VX,
+    YAW_ACCEL,
+    YAW_RATE,
+    rear_axle_to_center,
+    relative_to_absolute,
+)
 from world.types import EpisodeLog
 
 Planner = Callable[[ScoringScene], np.ndarray]
@@ -106,7 +115,7 @@ def two_stage_score(log: EpisodeLog, step: int, planner: Planner,
     s1_now = score_trajectory(now, plan_now, previous_poses=plan_prev)
     s1_prev = _with_ec(score_trajectory(prev, plan_prev), s1_now.ec)
     # stage-1 outcome of the current frame's plan: its simulated states at 3.5 s and 4.0 s
-    sim = simulate_plans(now, plan_now[None])[0]
+    sim = rear_axle_to_center(simulate_plans(now, plan_now[None])[0], now.ego)  # scenes hold box-centre states
     base_now, base_prev = scene_from_log(log, step + STAGE_STEPS), scene_from_log(log, step + STAGE_STEPS - 5)
     s2_now, s2_prev, starts_now, starts_prev = [], [], [], []
     for lat in lateral_offsets:

@@ -9,7 +9,7 @@ import pytest
 from scoring.pdms import score_many, score_trajectory, simulate_plans
 from scoring.reference import constant_velocity_plan, reference_plan, stop_plan
 from scoring.scene import scene_from_log
-from scoring.tracker import VX, reference_from_plan, simulate
+from scoring.tracker import VX, reference_from_center_plan, reference_from_plan, simulate
 from tests.test_scoring_world import curved_log, straight_log
 
 T = 0.5 * np.arange(1, 9)
@@ -30,8 +30,8 @@ def test_tracker_follows_a_straight_line() -> None:
 
 def test_tracker_follows_the_curve_closely() -> None:
     scene = scene_from_log(curved_log(), 30)
-    states = simulate_plans(scene, scene.expert_poses[None])
-    ref = reference_from_plan(scene.pose, scene.expert_poses[None])
+    states = simulate_plans(scene, scene.expert_poses[None])  # rear-axle states
+    ref = reference_from_center_plan(scene.pose, scene.expert_poses[None], 0.5, scene.ego)  # rear-axle reference
     assert np.linalg.norm(states[0, :, :2] - ref[0, :, :2], axis=1).max() < 1.0
 
 

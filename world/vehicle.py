@@ -7,6 +7,11 @@ highway-env vehicle: the tracker is the controller, the world is the vehicle.
 With no fresh plan the vehicle keeps following the last one, shifted by its age; past its end the reference
 holds the last pose, so the tracker brakes to a stop along the last plan. With no plan at all it brakes in
 its lane (a reference that stays where it is).
+
+The vehicle's pose is the highway-env box centre, which slips sideways off its heading; its rear axle moves
+exactly along the heading as NAVSIM's kinematic bicycle with wheel base 5 m (scoring.tracker). So the state,
+the plan and the reference are converted to the rear axle, the tracker runs with the scorer's `EGO`, and
+the steering angle it commands is the one highway-env applies.
 """
 
 from __future__ import annotations
@@ -23,15 +28,22 @@ from scoring.tracker import (
     YAW_RATE,
     X,
     Y,
-    reference_from_plan,
+    center_to_rear_axle,
+    highway_ego,
+    reference_from_center_plan,
     simulate,
 )
+from world.types import EGO_LENGTH_M, EGO_WIDTH_M
 
 PLAN_DT_S = 0.5
+EGO = highway_ego(EGO_LENGTH_M, EGO_WIDTH_M)  # the scorer's model of the same vehicle (scene_from_log)
 
 
 def tracker_state(ego_row: np.ndarray) -> np.ndarray:
-    """world.types.EGO_FIELDS row -> the tracker's 11-column state."""
+    """world.types.EGO_FIELDS row (box centre) -> the tracker's 11-column state at the rear axle.
+
+    The rear axle's speed is the centre's times cos(beta), beta = arctan(tan(steer) * lr / L) the side slip.
+    """
     s = np.zeros(STATE_DIM)
     s[X], s[Y], s[HEADING], s[VX], s[AX], s[YAW_RATE], s[STEER] = (
         ego_row[0],
@@ -42,7 +54,9 @@ def tracker_state(ego_row: np.ndarray) -> np.ndarray:
         ego_row[5],
         ego_row[6],
     )
-    return s
+    beta = np.arctan(np.tan(s[STEER]) * EGO.rear_axle_to_center_m / EGO.wheel_base_m)
+    s[VX] *= float(np.cos(beta))
+    return center_to_rear_axle(s, EGO)
 
 
 class PlanFollower:
@@ -58,7 +72,8 @@ class PlanFollower:
         poses = np.asarray(poses_ego, dtype=np.float64).reshape(8, 3)
         if not np.isfinite(poses).all():
             raise ValueError("plan poses must be finite")
-        self._reference = reference_from_plan(np.asarray(pose_at_plan, dtype=np.float64), poses[None], PLAN_DT_S)[0]
+        origin = np.asarray(pose_at_plan, dtype=np.float64)
+        self._reference = reference_from_center_plan(origin, poses[None], PLAN_DT_S, EGO)[0]  # rear axle
         self._t_plan = float(t_plan_s)
         self.plans_used += 1
 
@@ -79,5 +94,5 @@ class PlanFollower:
             offset = int(round((t_now_s - self._t_plan) / SIM_DT_S))
             idx = np.clip(np.arange(n_ref) + max(0, offset), 0, n_ref - 1)
             ref = self._reference[idx]
-        nxt = simulate(state, ref[None])[0, 1]
+        nxt = simulate(state, ref[None], EGO)[0, 1]
         return float(nxt[AX]), float(nxt[STEER])
