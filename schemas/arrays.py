@@ -112,4 +112,5 @@ def _all_finite(arr: np.ndarray) -> bool:
         return bool(np.isfinite(arr).all())
     if arr.dtype == np.float16:
         return int((arr.view(np.uint16) & 0x7C00).max()) != 0x7C00
-    return bool(np.isfinite(arr.sum())) or bool(np.isfinite(arr).all())
+    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf in the sum is exactly what we look for
+        return bool(np.isfinite(arr.sum())) or bool(np.isfinite(arr).all())
