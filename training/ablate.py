@@ -52,6 +52,7 @@ EXTENSIONS = (("Gamma0", 1, "dac", False, "guidance every frame"),
 HORIZONS = (0, 3, 5, 10, 20)
 ALL_PLANNERS = ("cv", "mlp", "transfuser", "diffusiondrive", "goalflow", "mimir-gauss", "mimir", "expert",
                 "pdm-closed")
+ORDERING = ("mimir", "diffusiondrive", "transfuser", "mlp", "cv")  # the paper's claimed order
 STRIDE = 5  # 10 Hz log steps per 2 Hz frame
 SUB_METRICS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")
 
@@ -449,6 +450,8 @@ def table_planners(args: argparse.Namespace, planners: tuple[str, ...] | None = 
         rows[p]["plan_s"] = sum(r["plan_s"].get(p, 0.0) for r in results if not r.get("dropped"))
         rows[p]["episode_epdms"] = [_mean_records(r["by"][p]).get("epdms") for r in results
                                     if not r.get("dropped")]
+        rows[p]["sample_pdms"] = [x.get("pdms") for x in recs]
+        rows[p]["sample_epdms"] = [x.get("epdms") for x in recs]
     merged = getattr(args, "merge_from", None) if planners is None else None
     if merged:  # rows of planners scored earlier on the same samples (same source, seeds and sample count)
         old = json.loads(Path(merged).read_text())
@@ -458,7 +461,11 @@ def table_planners(args: argparse.Namespace, planners: tuple[str, ...] | None = 
             rows.setdefault(p, r)
         order = {p: i for i, p in enumerate(ALL_PLANNERS)}
         rows = dict(sorted(rows.items(), key=lambda kv: order.get(kv[0], len(order))))
-    return {"table": "planners", "protocol": "open", "rows": rows, "merged_from": merged, **_meta(args, results)}
+    chain = [p for p in ORDERING if p in rows]
+    paired = {f"{a}-{b}": {k: _paired(rows[a].get(f"sample_{k}", []), rows[b].get(f"sample_{k}", []))
+                           for k in ("pdms", "epdms")} for a, b in zip(chain, chain[1:], strict=False)}
+    return {"table": "planners", "protocol": "open", "rows": rows, "merged_from": merged, "paired": paired,
+            **_meta(args, results)}
 
 
 def table_components(args: argparse.Namespace) -> dict[str, Any]:
@@ -784,6 +791,11 @@ def markdown(report: dict[str, Any]) -> str:
         for p, r in report["rows"].items():
             lines.append(f"| {p} | {r['n']} | {_f(r['pdms'])} | {_f(r['epdms'])} ± {_f(r['epdms_ci95'])} | "
                          + " | ".join(_metric_cols(r["metrics"])) + " |")
+        for k, d in report.get("paired", {}).items():
+            if d and d.get("pdms"):
+                a, e = d["pdms"], d["epdms"]
+                lines.append(f"\npaired {k}: PDMS {a['mean']:+.4f} ± {_f(a['ci95'], 4)}, EPDMS {e['mean']:+.4f} ± "
+                             f"{_f(e['ci95'], 4)} (n={a['n']}; PDMS wins {a['wins']}, losses {a['losses']})")
     elif t == "components":
         lines.append("| model | planner | open PDMS | open EPDMS | two-stage EPDMS | closed EPDMS | closed EC | "
                      "route compl. | collisions/km |")
