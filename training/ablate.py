@@ -725,7 +725,7 @@ def plot_report(report: dict[str, Any], plot_dir: str | Path) -> list[str]:
     if report["table"] == "planners":
         rows = report["rows"]
         keys = ["pdms", "epdms", *SUB_METRICS]
-        fig, ax = plt.subplots(figsize=(12, 4.2), dpi=110)
+        fig, ax = plt.subplots(figsize=(12, 4.6), dpi=110)
         width = 0.8 / max(len(rows), 1)
         for j, (name, r) in enumerate(rows.items()):
             vals = [r.get(k) if k in ("pdms", "epdms") else r["metrics"].get(k) for k in keys]
@@ -736,7 +736,7 @@ def plot_report(report: dict[str, Any], plot_dir: str | Path) -> list[str]:
         ax.set_ylabel("score")
         where = report.get("data") or f"{report.get('split')} {report.get('seeds') or ''}"
         ax.set_title(f"open loop, {where}: PDMS, EPDMS and sub-metrics per planner", fontsize=9)
-        ax.legend(fontsize=7, ncol=5, loc="lower left")
+        ax.legend(fontsize=7, ncol=9, loc="upper center", bbox_to_anchor=(0.5, -0.08), frameon=False)
         fig.tight_layout()
         tag = Path(str(report.get("data") or report.get("split"))).name
         path = out / f"planners_submetrics_{tag}.png"
@@ -797,14 +797,15 @@ def markdown(report: dict[str, Any]) -> str:
                 lines.append(f"\npaired {k}: PDMS {a['mean']:+.4f} ± {_f(a['ci95'], 4)}, EPDMS {e['mean']:+.4f} ± "
                              f"{_f(e['ci95'], 4)} (n={a['n']}; PDMS wins {a['wins']}, losses {a['losses']})")
     elif t == "components":
-        lines.append("| model | planner | open PDMS | open EPDMS | two-stage EPDMS | closed EPDMS | closed EC | "
-                     "route compl. | collisions/km |")
-        lines.append("|---" * 9 + "|")
+        lines.append("| model | planner | open PDMS | open EPDMS | two-stage EPDMS | closed PDMS | closed EPDMS | "
+                     "closed EC | route compl. | collisions/km |")
+        lines.append("|---" * 10 + "|")
         for m, r in report["rows"].items():
             o, ts, c = r.get("open", {}), r.get("two_stage", {}), r.get("closed", {})
             lines.append(f"| {m} {r['description']} | {r['planner']} | {_f(o.get('pdms'))} | "
                          f"{_f(o.get('epdms'))} ± {_f(o.get('epdms_ci95'))} (n={o.get('n', '-')}) | "
                          f"{_f(ts.get('epdms'))} ± {_f(ts.get('epdms_ci95'))} (n={ts.get('n', '-')}) | "
+                         f"{_f(c.get('pdms'))} | "
                          f"{_f(c.get('epdms'))} ± {_f(c.get('epdms_ci95'))} (n={c.get('n', '-')}, "
                          f"{c.get('episodes', '-')} ep) | {_f(c.get('metrics', {}).get('ec'))} | "
                          f"{_f(c.get('route_completion'))} | {_f(c.get('collisions_per_km'), 2)} |")
