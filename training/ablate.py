@@ -369,7 +369,18 @@ def _checkpoint_stamp(planner: str, checkpoint_dir: str | None) -> str:
     for p in checkpoint_paths(planner, checkpoint_dir):
         st = p.stat()
         parts.append(f"{p.name}:{st.st_size}:{int(st.st_mtime)}")
-    return ",".join(parts)
+    return ",".join(parts) + "|" + _code_stamp()
+
+
+def _code_stamp() -> str:
+    """Hash of the scorer's and the world's source files: a changed scorer or vehicle invalidates the cache."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha1()
+    for folder in ("scoring", "world"):
+        for f in sorted((root / folder).glob("*.py")):
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
 
 
 # ------------------------------------------------------------------------------------------------ summaries
