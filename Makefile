@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
-.PHONY: demo test lint install clean checkpoint refresh-replay
+.PHONY: demo test lint install clean checkpoint refresh-replay baselines
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -45,3 +45,17 @@ refresh-replay: $(STAMP)
 	rm -rf runs/replay-refresh
 	$(BIN)/mimir demo --episodes 1 --duration 6 --scenarios roundabout --pictures 0 --out runs/replay-refresh
 	cp runs/replay-refresh/*/session.mcap tests/data/replay_session.mcap
+
+# The baselines of docs/results.md (M0 DiffusionDrive, M1 GoalFlow-like, M2 Gaussian guidance, MLP, TransFuser),
+# trained into runs/train-tiny/ next to the shipped M3 pair with its vocabulary, and the test-split dataset the
+# tables use. Needs data/train and data/train2 (`make checkpoint` makes them). About 70 min on 2 cores.
+BASE_ARGS := --preset tiny --data data/train,data/train2 --out runs/train-tiny --seed 0 --threads 1
+baselines: $(STAMP)
+	mkdir -p runs/train-tiny
+	for f in guidance.pt planner.pt vocabulary.npz; do cp -n checkpoints/tiny/$$f runs/train-tiny/; done
+	$(BIN)/mimir world dataset --out data/test --split test --episodes 64 --workers 2 --overwrite
+	$(BIN)/mimir train baseline diffusiondrive $(BASE_ARGS) --epochs 2
+	$(BIN)/mimir train baseline goalflow $(BASE_ARGS) --epochs 2
+	$(BIN)/mimir train baseline mimir-gaussian $(BASE_ARGS) --epochs 2
+	$(BIN)/mimir train baseline mlp $(BASE_ARGS) --epochs 3
+	$(BIN)/mimir train baseline transfuser $(BASE_ARGS) --epochs 2
