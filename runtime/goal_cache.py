@@ -30,7 +30,10 @@ GOAL_MODES: tuple[str, ...] = get_args(GoalMode)
 REJECT_REASONS = ("stale_or_duplicate", "vocab_mismatch", "invalid")
 # Why a query served `none`, and the fallbacks taken inside an extension; all counted in `stats()`.
 NONE_REASONS = ("no_guidance", "frame_before_guidance", "too_old_frames", "too_old_s", "time_backwards")
-EVENTS = ("dac_no_compliant", "dac_no_scores", "mlp_no_next", "plan_invalid")
+EVENTS = ("dac_no_compliant", "dac_no_scores", "mlp_no_next", "plan_invalid", "plan_clamped")
+# Physical bounds on the plan-end motion used by L-KE (NAVSIM's comfort bound on braking is 4.05 m/s^2).
+MAX_PLAN_SPEED_MPS = 40.0
+MAX_PLAN_ACCEL_MPS2 = 4.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +71,12 @@ class GoalQuery:
     age_s: float
     vocab_index: int = -1  # vocabulary point chosen by DAC-KE, -1 when the (linear) point was kept
     detail: str = ""  # why `none`, or which fallback was taken
+
+
+def _clamp_norm(v: np.ndarray, limit: float) -> tuple[np.ndarray, bool]:
+    """v scaled down to norm `limit` if longer (direction kept), and whether it was."""
+    n = float(math.hypot(v[0], v[1]))
+    return (v * (limit / n), True) if n > limit else (v, False)
 
 
 def _vec(value: object, size: int, name: str, positive: bool = False) -> np.ndarray:
@@ -209,6 +218,13 @@ class GoalCache:
         v_end = (p8 - p7) / pose_dt_s
         v_prev = (p7 - p6) / pose_dt_s
         acc = (v_end - v_prev) / pose_dt_s
+        # A learned plan's last poses are noisy: their second difference can claim tens of m/s^2, which
+        # the constant-acceleration formula turns into a goal tens of metres off after 1.5 s. Clamp both to
+        # what a car does (direction kept) and count it.
+        v_end, clamped_v = _clamp_norm(v_end, MAX_PLAN_SPEED_MPS)
+        acc, clamped_a = _clamp_norm(acc, MAX_PLAN_ACCEL_MPS2)
+        if clamped_v or clamped_a:
+            self._events["plan_clamped"] += 1
         c, s = math.cos(pose[2]), math.sin(pose[2])
         self._v0 = (c * v_end[0] - s * v_end[1], s * v_end[0] + c * v_end[1])
         self._acc = (c * acc[0] - s * acc[1], s * acc[0] + c * acc[1])

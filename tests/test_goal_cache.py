@@ -388,3 +388,20 @@ def test_counters_track_modes_served() -> None:
         cache.query(k + 1, (k + 1) * DT, np.zeros(3))
     modes = cache.stats()["modes"]
     assert modes["fresh"] == 4 and modes["dac"] == 4 and modes["none"] == 0
+
+
+def test_noisy_plan_end_is_clamped_to_physical_motion() -> None:
+    """A zig-zagging plan end (second difference of ~100 m/s^2) must not throw the L-KE goal tens of metres."""
+    from runtime.goal_cache import MAX_PLAN_ACCEL_MPS2, MAX_PLAN_SPEED_MPS
+
+    cache = GoalCache(VOCAB, VOCAB_ID, extension="linear", max_age_frames=3)
+    pose = np.zeros(3)
+    cache.update_guidance(sample(0, pose=pose, mu=(30.0, 0.0)))
+    plan = straight_plan(10.0)
+    plan[-1, 1] += 12.0  # the last pose jumps 12 m sideways
+    cache.update_plan(plan, pose)
+    dt = 1.5
+    q = cache.query(3, dt, pose)
+    moved = float(np.hypot(*(world_goal(q, pose) - np.array([30.0, 0.0]))))
+    assert moved <= MAX_PLAN_SPEED_MPS * dt + 0.5 * MAX_PLAN_ACCEL_MPS2 * dt**2 + 1e-9
+    assert cache.stats()["events"]["plan_clamped"] == 1
