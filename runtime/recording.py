@@ -657,7 +657,7 @@ def bench_crash_recovery(
     The child pauses (does not close) so the kill point is exact: everything in finished chunks must come
     back, the open chunk is the expected loss.
     """
-    import selectors
+    import queue
     import signal
     import subprocess
     import sys
@@ -671,16 +671,23 @@ def bench_crash_recovery(
     env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=root, env=env)
     durable = written = -1
-    try:
+    lines: queue.Queue[str] = queue.Queue()
+
+    def pump() -> None:  # a thread, not select(): select misses lines already in the text buffer
         assert proc.stdout is not None
-        sel = selectors.DefaultSelector()
-        sel.register(proc.stdout, selectors.EVENT_READ)
+        for text_line in proc.stdout:
+            lines.put(text_line)
+        lines.put("")  # EOF
+
+    threading.Thread(target=pump, daemon=True).start()
+    try:
         deadline = time.monotonic() + timeout_s
         while True:
             left = deadline - time.monotonic()
-            if left <= 0 or not sel.select(timeout=left):
-                raise TimeoutError(f"crash child gave no 'paused' line within {timeout_s} s")
-            line_text = proc.stdout.readline()
+            try:
+                line_text = lines.get(timeout=max(0.0, left))
+            except queue.Empty:
+                raise TimeoutError(f"crash child gave no 'paused' line within {timeout_s} s") from None
             if not line_text:
                 raise RuntimeError(f"crash child exited early with code {proc.wait(timeout=5)}")
             if line_text.startswith("paused"):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import selectors
 import signal
 import subprocess
 import sys
@@ -34,9 +33,10 @@ def test_sigkill_paused_child_recovers_exactly_the_flushed_messages(tmp_path: Pa
         list(iter_messages(result["crashed_path"]))
 
 
-def _read_line(proc: subprocess.Popen[str], sel: selectors.BaseSelector, deadline: float) -> str:
-    left = deadline - time.monotonic()
-    if left <= 0 or not sel.select(timeout=left):
+def _read_line(proc: subprocess.Popen[str], deadline: float) -> str:
+    """The child's next line (it writes without pause until killed; pytest-timeout bounds a hang). No select():
+    it would miss lines already sitting in the text buffer."""
+    if time.monotonic() > deadline:
         raise TimeoutError("child did not report in time")
     return proc.stdout.readline() if proc.stdout else ""
 
@@ -51,11 +51,9 @@ def test_sigkill_while_writing(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     durable = 0
     try:
-        sel = selectors.DefaultSelector()
-        sel.register(proc.stdout, selectors.EVENT_READ)
         deadline = time.monotonic() + 30
         while durable < 1500:
-            line = _read_line(proc, sel, deadline)
+            line = _read_line(proc, deadline)
             assert line.startswith("durable"), f"unexpected child output {line!r}"
             durable = int(line.split()[1])
         os.kill(proc.pid, signal.SIGKILL)
