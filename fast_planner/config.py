@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
-from perception.encoder import PerceptionConfig
+from perception.encoder import PerceptionBackedConfig, PerceptionConfig
 from schemas.presets import Preset
 
 GUIDANCE_KINDS = ("uncertainty", "deterministic", "none")  # Mimir (M2/M3), GoalFlow-like (M1), DiffusionDrive (M0)
 
 
 @dataclass
-class PlannerConfig:
+class PlannerConfig(PerceptionBackedConfig):
     perception: PerceptionConfig
     n_anchors: int = 20
     horizon: int = 8
@@ -54,13 +54,3 @@ class PlannerConfig:
         cfg.update(overrides)
         return cls(**cfg)
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["perception"] = self.perception.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> PlannerConfig:
-        d = dict(d)
-        d["perception"] = PerceptionConfig.from_dict(d["perception"])
-        return cls(**d)

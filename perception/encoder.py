@@ -71,6 +71,23 @@ class PerceptionConfig:
         return asdict(self)
 
 
+class PerceptionBackedConfig:
+    """Serialisation shared by every network config that nests a PerceptionConfig (checkpoints store dicts)."""
+
+    perception: PerceptionConfig
+
+    def to_dict(self) -> dict:
+        d = asdict(self)  # type: ignore[call-overload]
+        d["perception"] = self.perception.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict):  # noqa: ANN206 - returns cls
+        d = dict(d)
+        d["perception"] = PerceptionConfig.from_dict(d["perception"])
+        return cls(**d)
+
+
 @dataclass
 class PerceptionOutput:
     bev: torch.Tensor  # (B, bev_channels, h, w), same extent as the BEV raster

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
-from perception.encoder import PerceptionConfig
+from perception.encoder import PerceptionBackedConfig, PerceptionConfig
 from schemas.presets import Preset
 
 DISTRIBUTIONS = ("laplace", "gaussian")
 
 
 @dataclass
-class GuidanceConfig:
+class GuidanceConfig(PerceptionBackedConfig):
     perception: PerceptionConfig
     vocab_size: int
     scorer_dim: int
@@ -48,13 +48,3 @@ class GuidanceConfig:
         cfg.update(overrides)
         return cls(**cfg)  # type: ignore[arg-type]
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["perception"] = self.perception.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> GuidanceConfig:
-        d = dict(d)
-        d["perception"] = PerceptionConfig.from_dict(d["perception"])
-        return cls(**d)

@@ -22,7 +22,13 @@ from torch import nn
 
 from perception.blocks import MLP
 from perception.checkpoint import read_checkpoint
-from perception.encoder import PerceptionConfig, PerceptionEncoder, check_input_shapes, prepare_inputs
+from perception.encoder import (
+    PerceptionBackedConfig,
+    PerceptionConfig,
+    PerceptionEncoder,
+    check_input_shapes,
+    prepare_inputs,
+)
 from perception.losses import agent_losses, bev_semantic_loss
 from schemas.presets import Preset
 
@@ -56,7 +62,7 @@ class MLPBaselineConfig:
 
 
 @dataclass
-class TransFuserConfig:
+class TransFuserConfig(PerceptionBackedConfig):
     perception: PerceptionConfig
     horizon: int = 8
     w_traj: float = 10.0
@@ -70,16 +76,6 @@ class TransFuserConfig:
         cfg.update(overrides)
         return cls(**cfg)
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["perception"] = self.perception.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TransFuserConfig:
-        d = dict(d)
-        d["perception"] = PerceptionConfig.from_dict(d["perception"])
-        return cls(**d)
 
 
 def _poses(raw: torch.Tensor, horizon: int) -> torch.Tensor:
