@@ -124,12 +124,18 @@ def _open_job(job: dict[str, Any]) -> dict[str, Any]:
         for k, s in enumerate(arrays["step"]):
             samples[int(s)] = {f: arrays[f][k] for f in ("camera", "lidar_bev", "ego_status")}
     plans: dict[int, np.ndarray] = {}
+    scenes: dict[int, Any] = {}
+
+    def scene_at(step: int) -> Any:  # one ScoringScene per step: the planner and the scorer share it
+        if step not in scenes:
+            scenes[step] = scene_from_log(log, step)
+        return scenes[step]
 
     def plan_at(step: int) -> np.ndarray | None:
         if step not in plans:
             if planner.uses_sample and step not in samples:
                 return None
-            scene = scene_from_log(log, step) if planner.uses_scene else None
+            scene = scene_at(step) if planner.uses_scene else None
             t0 = time.perf_counter()
             plans[step] = _safe_plan(out["counters"], planner.plan_frame, samples.get(step), scene)
             out["plan_s"] += time.perf_counter() - t0
@@ -139,7 +145,7 @@ def _open_job(job: dict[str, Any]) -> dict[str, Any]:
         prev = plan_at(step - 5) if step - 5 >= 0 else None
         poses = plan_at(step)
         t0 = time.perf_counter()
-        res = score_trajectory(scene_from_log(log, step), poses, previous_poses=prev)
+        res = score_trajectory(scene_at(step), poses, previous_poses=prev)
         out["score_s"] += time.perf_counter() - t0
         out["records"].append({"step": step, **res.as_dict()})
     out["episode_name"] = f"{log.scenario}_{log.seed}"
