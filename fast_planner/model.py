@@ -29,7 +29,7 @@ from perception.blocks import (
     single_key_attention,
     timestep_embed,
 )
-from perception.checkpoint import read_checkpoint
+from perception.checkpoint import load_weights, read_checkpoint
 from perception.encoder import PerceptionEncoder, PerceptionOutput, check_input_shapes, prepare_inputs
 from perception.sampling import sample_bev
 
@@ -356,10 +356,7 @@ def load_planner(path: str | Path, preset: str | None = None, vocab_id: str | No
     ckpt = read_checkpoint(path, PLANNER_KIND, preset=preset, vocab_id=vocab_id)
     cfg = PlannerConfig.from_dict(ckpt["config"])
     net = PlannerNet(cfg, ckpt["anchors"], ckpt["vocab_id"])
-    try:
-        net.load_state_dict(ckpt["state_dict"])
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: weights do not match the stored config ({str(exc).splitlines()[0]})") from None
+    load_weights(net, ckpt, path)
     if ckpt.get("vocabulary") is None:
         raise ValueError(f"{path} carries no goal vocabulary (the goal cache needs it for DAC-KE)")
     net.vocabulary = np.asarray(ckpt["vocabulary"], dtype=np.float32)[:, :2]  # the goal cache's (K, 2) points

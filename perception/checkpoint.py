@@ -50,6 +50,14 @@ def read_checkpoint(path: str | Path, kind: str, preset: str | None = None,
     return ckpt
 
 
+def load_weights(net: torch.nn.Module, ckpt: dict[str, Any], path: str | Path) -> None:
+    """Load a checkpoint's weights into `net`; a shape/name mismatch is one ValueError line, not a traceback."""
+    try:
+        net.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as exc:
+        raise ValueError(f"{path}: weights do not match the stored config ({str(exc).splitlines()[0]})") from None
+
+
 def checkpoint_payload(kind: str, preset: str, config: dict, model: torch.nn.Module, vocab_id: str,
                        vocabulary: np.ndarray | None, anchors: np.ndarray | None,
                        manifest_hash: str | None, **extra: Any) -> dict[str, Any]:

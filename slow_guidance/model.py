@@ -18,7 +18,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from perception.blocks import MLP, WeightCache, inference_fast_path, sine_embed, single_key_attention
-from perception.checkpoint import read_checkpoint
+from perception.checkpoint import load_weights, read_checkpoint
 from perception.encoder import PerceptionEncoder, PerceptionOutput, check_input_shapes, prepare_inputs
 from perception.sampling import sample_bev
 from slow_guidance.config import GuidanceConfig
@@ -208,9 +208,6 @@ def load_guidance(path: str | Path, preset: str | None = None, vocab_id: str | N
     ckpt = read_checkpoint(path, GUIDANCE_KIND, preset=preset, vocab_id=vocab_id)
     cfg = GuidanceConfig.from_dict(ckpt["config"])
     net = GuidanceNet(cfg, ckpt["vocabulary"], ckpt["vocab_id"])
-    try:
-        net.load_state_dict(ckpt["state_dict"])
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: weights do not match the stored config ({str(exc).splitlines()[0]})") from None
+    load_weights(net, ckpt, path)
     net.perception.channels_last_()  # inference speed only: same weights
     return net.to(device).eval()

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from perception.blocks import MLP
-from perception.checkpoint import read_checkpoint
+from perception.checkpoint import load_weights, read_checkpoint
 from perception.encoder import (
     PerceptionBackedConfig,
     PerceptionConfig,
@@ -201,8 +201,5 @@ def load_baseline(path: str | Path, name: str, preset: str | None = None,
         net: MLPBaseline | TransFuserBaseline = MLPBaseline(MLPBaselineConfig.from_dict(ckpt["config"]))
     else:
         net = TransFuserBaseline(TransFuserConfig.from_dict(ckpt["config"]))
-    try:
-        net.load_state_dict(ckpt["state_dict"])
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: weights do not match the stored config ({str(exc).splitlines()[0]})") from None
+    load_weights(net, ckpt, path)
     return BaselinePlanner(net.to(device), str(ckpt["preset"]))
