@@ -137,6 +137,9 @@ class Node:
         self._closed = True
         self.shutdown.set()
         try:
+            if self._stats_pub is not None:  # a last snapshot: a short-lived node's final counts are not lost
+                self._stats_pub.put(self.stats.snapshot())
+                time.sleep(0.05)  # let it leave before the session closes
             if self._token is not None:
                 self._token.undeclare()
             self.session.close()
@@ -200,6 +203,7 @@ class Node:
             try:
                 assert self._stats_pub is not None
                 self._stats_pub.put(self.stats.snapshot())
+                time.sleep(0.05)  # let it leave before the session closes
             except zenoh.ZError:
                 return
             except Exception:
