@@ -29,7 +29,7 @@ from scoring.tracker import (
     absolute_to_relative,
     box_corners,
     center_to_rear_axle,
-    highway_ego,
+    ego_params,
     wrap_angle,
 )
 from world.types import EpisodeLog, Lane, RoadGeometry
@@ -428,7 +428,7 @@ def scene_from_log(log: EpisodeLog, step: int) -> ScoringScene:
     """The scoring scene of `log` at 10 Hz step `step` (the ego frame of that step is the plan's frame)."""
     if not 0 <= step < log.n_steps:
         raise ValueError(f"step {step} outside the log's 0..{log.n_steps - 1}")
-    ego = highway_ego(float(log.ego_length_m), float(log.ego_width_m))
+    ego = ego_params(float(log.ego_length_m), float(log.ego_width_m))
     state0 = log_state(log.ego[step])
     smap = map_for(log.geometry, list(log.route_lanes))
     path, limit = route_centerline_path(smap, state0[:3])

@@ -6,12 +6,13 @@ what the tracker makes of it. Everything is batched over proposals (leading axis
 
 State layout (11 columns, NAVSIM's StateIndex): x, y, heading, vx, vy, ax, ay, steering, steering_rate,
 yaw_rate, yaw_accel. The tracker's reference point is the REAR AXLE, as in NAVSIM. Our world's poses (logs,
-plans, scene states) are the highway-env box centre, which moves at a side-slip angle off its heading;
-highway-env's kinematics (beta = arctan(tan(delta)/2), heading rate v sin(beta)/(L/2)) make the rear axle
-r = p - (L/2)(cos h, sin h) move exactly along its heading with yaw rate v_r tan(delta)/L: NAVSIM's kinematic
-bicycle with a rear-axle reference and wheel base L = 5 m (`EgoParams` defaults). Centre poses are converted
-to rear-axle poses at the tracker's boundary (`center_to_rear_axle`, `reference_from_center_plan`), and the
-footprint back (`box_corners`: box centre = rear axle + `rear_axle_to_center_m` along the heading).
+plans, scene states) are the box centre, which moves at a side-slip angle off its heading; the world moves
+the ego as a kinematic bicycle whose rear axle sits `rear_axle_to_center_m` behind the centre (beta =
+arctan(tan(delta) lr / L), heading rate v sin(beta) / lr), so its rear axle r = p - lr (cos h, sin h) moves
+exactly along its heading with yaw rate v_r tan(delta) / L: NAVSIM's kinematic bicycle with NAVSIM's wheel
+base 3.089 m (`EgoParams` defaults). Centre poses are converted to rear-axle poses at the tracker's boundary
+(`center_to_rear_axle`, `reference_from_center_plan`), and the footprint back (`box_corners`: box centre =
+rear axle + `rear_axle_to_center_m` along the heading).
 """
 
 from __future__ import annotations
@@ -45,24 +46,28 @@ STEERING_TIME_CONSTANT = 0.05
 SCALAR_MAX_BATCH = 16  # up to this many proposals, track each in Python floats (faster than numpy calls)
 
 
+# NAVSIM's Pacifica axle geometry; the embedded world's ego drives with it too (world/expert.py ExpertVehicle.step)
+WHEEL_BASE_M = 3.089
+REAR_AXLE_TO_CENTER_M = 1.461
+
+
 @dataclass(frozen=True)
 class EgoParams:
     """Ego box, wheel base and rear-axle offset of the tracked reference point.
 
     NAVSIM uses the Pacifica (5.176 x 2.297, wheel base 3.089, rear axle 1.461 m behind the centre); our
-    highway-env ego is a 5 x 2 box whose kinematics are exactly a bicycle with the axles at its ends: wheel
-    base 5.0, rear axle 2.5 m behind the centre (see the module docstring).
+    ego is a 5 x 2 box with the Pacifica's axles (the world integrates the same bicycle).
     """
 
     length_m: float = 5.0
     width_m: float = 2.0
-    wheel_base_m: float = 5.0
-    rear_axle_to_center_m: float = 2.5
+    wheel_base_m: float = WHEEL_BASE_M
+    rear_axle_to_center_m: float = REAR_AXLE_TO_CENTER_M
 
 
-def highway_ego(length_m: float = 5.0, width_m: float = 2.0) -> EgoParams:
-    """EgoParams of a highway-env vehicle of this size: axles at the box ends (wheel base = length)."""
-    return EgoParams(length_m=length_m, width_m=width_m, wheel_base_m=length_m, rear_axle_to_center_m=length_m / 2)
+def ego_params(length_m: float = 5.0, width_m: float = 2.0) -> EgoParams:
+    """EgoParams of a world ego with this box: NAVSIM's wheel base and rear-axle offset."""
+    return EgoParams(length_m=length_m, width_m=width_m)
 
 
 def center_to_rear_axle(poses: np.ndarray, ego: EgoParams) -> np.ndarray:

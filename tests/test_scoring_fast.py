@@ -3,8 +3,9 @@
 `GOLDEN` holds PDMS, EPDMS and raw progress of fixed synthetic scenes, computed with the scorer before its
 vectorised rewrite (shapely projections, per-pair SAT, numpy-only tracker): any change beyond float noise
 in the polyline projection, the collision prefilter, the tracker or the caching shows up here.
-The curve and swerve entries were recomputed when the tracker moved to the rear-axle reference with the
-highway-env wheel base (5 m; before: box-centre reference, 3.089 m), a deliberate change of the model.
+The entries were recomputed at two deliberate changes of the model: the rear-axle reference with the
+highway-env wheel base (5 m; before: box-centre reference, 3.089 m), and the world ego's move to NAVSIM's
+axles (wheel base 3.089 m, rear axle 1.461 m behind the centre).
 """
 
 from __future__ import annotations
@@ -25,30 +26,30 @@ from tests.test_scoring_world import curved_log, curved_road, straight_log, stra
 
 T = 0.5 * np.arange(1, 9)
 GOLDEN = {
-    "straight_lead/ref": (1.0, 0.875, 58.630016),
-    "straight_lead/cv": (0.0, 1.0, 80.0),
+    "straight_lead/ref": (1, 0.875, 58.630016),
+    "straight_lead/cv": (0, 1, 80.000000),
     "straight_lead/stop": (0.572453426, 0.55434007, 21.882156),
-    "straight_lead/expert": (0.0, 1.0, 80.0),
-    "straight_lead/swerve": (0.0, 0.0, 65.218711),
+    "straight_lead/expert": (0, 1, 80.000000),
+    "straight_lead/swerve": (0, 0, 65.211619),
     "straight_lead/reverse": (0.481188642, 0.242945741, 9.062901),
     "straight_free/ref": (0.999714997, 0.874786248, 88.111578),
-    "straight_free/cv": (0.961382779, 0.971037084, 80.0),
+    "straight_free/cv": (0.961382779, 0.971037084, 80.000000),
     "straight_free/stop": (0.52007338, 0.515055035, 21.882156),
-    "straight_free/expert": (0.961382779, 0.971037084, 80.0),
-    "straight_free/swerve": (0.0, 0.0, 65.218711),
+    "straight_free/expert": (0.961382779, 0.971037084, 80.000000),
+    "straight_free/swerve": (0, 0, 65.211619),
     "straight_free/reverse": (0.459494475, 0.234810428, 9.062901),
-    "curve/ref": (0.999402944, 0.874552208, 56.73787),
-    "curve/cv": (0.0, 0.0, 46.169697),
-    "curve/stop": (0.512971351, 0.509728513, 13.132713),
-    "curve/expert": (0.936034933, 0.9520262, 48.096609),
-    "curve/swerve": (0.0, 0.0, 54.876968),
-    "curve/reverse": (0.42070013, 0.220262549, 0.550028),
-    "curve_late/ref": (0.999469907, 0.99960243, 56.560025),
-    "curve_late/cv": (0.0, 0.0, 43.431239),
-    "curve_late/stop": (0.0, 0.0, 13.032382),
-    "curve_late/expert": (0.93730841, 0.827981308, 48.111223),
-    "curve_late/swerve": (0.0, 0.0, 51.435459),
-    "curve_late/reverse": (0.420713587, 0.220267595, 0.550045),
+    "curve/ref": (0.999416134, 0.8745621, 56.644548),
+    "curve/cv": (0, 0, 46.169697),
+    "curve/stop": (0.513133071, 0.509849803, 13.132713),
+    "curve/expert": (0.936195979, 0.952146984, 48.037902),
+    "curve/swerve": (0, 0, 54.891604),
+    "curve/reverse": (0.420706904, 0.220265089, 0.550028),
+    "curve_late/ref": (0.999471494, 0.999603621, 56.432222),
+    "curve_late/cv": (0, 0, 43.431239),
+    "curve_late/stop": (0, 0, 13.032382),
+    "curve_late/expert": (0.937453167, 0.828089875, 48.021957),
+    "curve_late/swerve": (0, 0, 51.455214),
+    "curve_late/reverse": (0.420722768, 0.220271038, 0.550045),
 }
 
 

@@ -45,3 +45,41 @@ def test_roundabout_is_regulated_and_names_one_exit() -> None:
             sim.step()
             assert not sim.crashed and not sim.off_road
         assert seen <= {name, "straight"} and name in seen
+
+
+def test_world_ego_moves_as_the_scorers_bicycle() -> None:
+    """One world step from a logged state equals one kinematic-bicycle step of the scorer (rear axle, 3.089 m)."""
+    from scoring.tracker import HEADING, SIM_DT_S, X, Y, center_to_rear_axle
+    from world.vehicle import EGO, tracker_state
+
+    log = rollout_episode("racetrack", 100001, "val", duration_s=8.0)
+    assert log is not None
+    steers = np.abs(log.ego[:, 6])
+    assert steers.max() > 0.05  # the check needs curves
+    worst_lat, worst_yaw = 0.0, 0.0
+    for t in range(5, log.n_steps - 1):
+        row = log.ego[t].copy()
+        row[6] = log.ego[t + 1, 6]  # the steering applied during step t -> t + 1 (sets the rear axle's speed)
+        s = tracker_state(row)
+        h = s[HEADING]
+        pred_xy = s[[X, Y]] + s[3] * SIM_DT_S * np.array([np.cos(h), np.sin(h)])
+        pred_h = h + s[3] * np.tan(row[6]) / EGO.wheel_base_m * SIM_DT_S
+        nxt = center_to_rear_axle(np.r_[log.ego[t + 1, :3], np.zeros(8)], EGO)
+        d = nxt[[X, Y]] - pred_xy
+        worst_lat = max(worst_lat, abs(float(-np.sin(h) * d[0] + np.cos(h) * d[1])))
+        worst_yaw = max(worst_yaw, abs(float(np.angle(np.exp(1j * (nxt[HEADING] - pred_h))))))
+    # the centre's Euler step moves the rear axle along its heading up to a second-order term (lr dh^2 / 2)
+    assert worst_lat < 1e-4 and worst_yaw < 1e-9
+
+
+def test_roundabout_route_has_smooth_connectors_and_stays_in_lane_margin() -> None:
+    """highway-env's ring entries end metres from the ring lane: the route bridges them smoothly (curvature
+    well under the 0.12 1/m of the raw kink) and the expert drives them without leaving the road."""
+    sim = WorldSim("roundabout", 200001)
+    assert len(sim.path.seams) == len(sim.path.lanes) - 1
+    assert np.abs(sim.path.curvature).max() < 0.08
+    steps = np.linalg.norm(np.diff(sim.path.xy, axis=0), axis=1)
+    assert np.all(steps > 0) and np.all(steps <= 1.0 + 1e-9)
+    for _ in range(150):
+        sim.step()
+        assert not sim.crashed and not sim.off_road

@@ -8,8 +8,10 @@ over for an exit. This subclass adds (1) a curvature speed profile along the rou
 a lateral-acceleration budget for corrections and lane changes, (3) rate limits on steering and acceleration
 (jerk) and a smooth stop, (4) yielding at crossings (gap acceptance against the other vehicles' predicted
 routes, respecting lane priorities), (5) mandatory lane changes toward the lanes that continue along the
-route, and (6) speed >= 0. The same vehicle can be driven externally (`external_control`), in which case
-only (6) applies.
+route, (6) speed >= 0 and (7) NAVSIM's axle geometry instead of highway-env's axles at the box ends (`step`).
+On a route lane it steers along the route path (world.geometry.route_path: smooth connectors where lanes do
+not meet), a little inside on curves. The same vehicle can be driven externally (`external_control`), in
+which case only (6) and (7) apply.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from scoring.tracker import REAR_AXLE_TO_CENTER_M, WHEEL_BASE_M
 from world.geometry import RoutePath
 
 DT = 0.1
@@ -33,6 +36,8 @@ class ExpertVehicle(IDMVehicle):
     COMFORT_ACC_MAX = 1.5
     COMFORT_ACC_MIN = -3.0
     BRAKE_MAX = 4.0
+    WHEEL_BASE = WHEEL_BASE_M  # kinematics (step): NAVSIM's axles, the scorer's bicycle
+    REAR_TO_CENTER = REAR_AXLE_TO_CENTER_M
     JERK_MAX = 3.0  # |jerk| cap on every change of acceleration ...
     JERK_EMERGENCY = 6.0  # ... except a braking onset when IDM asks for more than BRAKE_EMERGENCY
     BRAKE_EMERGENCY = 3.5
@@ -50,6 +55,8 @@ class ExpertVehicle(IDMVehicle):
     DECEL_CURVE = 1.2
     K_SPEED = 1.0  # 1/s: gain of the curve-speed tracking
     MIN_CURVE_SPEED = 3.0
+    CURVE_CUT_GAIN_M2 = 8.0  # inward offset on route curves = gain x curvature (0.33 m at R = 24 m) ...
+    CURVE_CUT_MAX_M = 0.4  # ... at most this
     ROUTE_END_MARGIN_M = 6.0
     # junctions: yield to anyone who reaches a crossing point of our route before we have cleared it
     CONFLICT_RADIUS_M = 3.0
@@ -247,12 +254,9 @@ class ExpertVehicle(IDMVehicle):
 
     @property
     def _seams(self) -> list[float]:
-        """Arc lengths of the route's lane seams (cached)."""
-        if getattr(self, "_seam_cache", None) is None:
-            assert self.path is not None
-            lengths = [self.road.network.get_lane(i).length for i in self.path.lanes]
-            self._seam_cache = list(np.cumsum(lengths)[:-1])
-        return self._seam_cache
+        """Arc lengths of the route's lane seams (where a connector starts, if the lanes do not meet)."""
+        assert self.path is not None
+        return [float(b) for b in self.path.seams]
 
     def predict_trajectory_constant_speed(self, times: np.ndarray) -> tuple[list[np.ndarray], list[float]]:
         """Constant-speed positions along our RoutePath (RegulatedRoad's conflict test asks every vehicle).
@@ -286,25 +290,61 @@ class ExpertVehicle(IDMVehicle):
         curve needs (the feed-forward uses the curvature slightly ahead), and the feedback's lateral
         acceleration is capped so that lane changes and corrections stay comfortable.
         """
-        lane = self.road.network.get_lane(target_lane_index)
-        s, r = lane.local_coordinates(self.position)
-        s = max(float(s), 0.0)  # before a lane's start, not its (circular) extrapolation backwards
-        s_ahead = s + self.speed * self.TAU_PURSUIT
-        kappa = float(utils.wrap_to_pi(lane.heading_at(s_ahead + 1.0) - lane.heading_at(s_ahead - 1.0))) / 2.0
+        changing = target_lane_index[:2] == self.lane_index[:2] and target_lane_index != self.lane_index
+        ref = None if changing else self._route_reference(target_lane_index)
+        if ref is None:
+            lane = self.road.network.get_lane(target_lane_index)
+            s, r = lane.local_coordinates(self.position)
+            s = max(float(s), 0.0)  # before a lane's start, not its (circular) extrapolation backwards
+            s_ahead = s + self.speed * self.TAU_PURSUIT
+            kappa = float(utils.wrap_to_pi(lane.heading_at(s_ahead + 1.0) - lane.heading_at(s_ahead - 1.0))) / 2.0
+            lane_heading = float(lane.heading_at(s))
+        else:
+            lane_heading, r, kappa = ref
         speed = max(float(self.speed), 1.0)
         # body heading that makes the course follow the lane: minus the steady slip the curve needs
-        slip_ss = float(np.arcsin(np.clip(self.LENGTH / 2 * kappa, -1, 1)))
+        slip_ss = float(np.arcsin(np.clip(self.REAR_TO_CENTER * kappa, -1, 1)))
         course_cmd = np.arcsin(np.clip(-self.KP_LATERAL * r / speed, -1, 1))
-        heading_ref = lane.heading_at(s) - slip_ss + float(np.clip(course_cmd, -np.pi / 6, np.pi / 6))
+        heading_ref = lane_heading - slip_ss + float(np.clip(course_cmd, -np.pi / 6, np.pi / 6))
         feedback = self.KP_HEADING * float(utils.wrap_to_pi(heading_ref - self.heading))
         # budget: tight for a lane change (same road), looser for keeping, none at a badly joined lane seam
-        changing = target_lane_index[:2] == self.lane_index[:2] and target_lane_index != self.lane_index
-        error = abs(float(utils.wrap_to_pi(lane.heading_at(s) - self.heading)))
+        error = abs(float(utils.wrap_to_pi(lane_heading - self.heading)))
         budget = self.A_LAT_CORRECTION if changing else (self.A_LAT_KEEP if error < 0.3 else 10.0)
         cap = budget / speed
         heading_rate = self.speed * kappa + float(np.clip(feedback, -cap, cap))
-        slip = np.arcsin(np.clip(self.LENGTH / 2 / speed * heading_rate, -1, 1))
-        return float(np.clip(np.arctan(2 * np.tan(slip)), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+        slip = np.arcsin(np.clip(self.REAR_TO_CENTER / speed * heading_rate, -1, 1))
+        steer = np.arctan(self.WHEEL_BASE / self.REAR_TO_CENTER * np.tan(slip))
+        return float(np.clip(steer, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+
+    def _route_reference(self, target_lane_index: LaneIndex) -> tuple[float, float, float] | None:
+        """(heading, lateral offset, curvature ahead) on the route path, when the ego keeps a route lane.
+
+        The route path differs from the lanes only at connectors (lanes that do not meet); following it
+        there is what makes the roundabout entry and exit smooth. Off the route (another lane of a
+        multi-lane road) the lane itself is the reference."""
+        if self.path is None or target_lane_index not in self._route_lanes:
+            return None
+        k = self.path.project(self.position, self.path_index)
+        base = self.path.xy[k]
+        h = float(self.path.heading[k])
+        d = np.asarray(self.position, dtype=np.float64) - base
+        along = float(d[0] * np.cos(h) + d[1] * np.sin(h))
+        r = float(-d[0] * np.sin(h) + d[1] * np.cos(h))
+        if abs(r) > 2.0 or abs(along) > 1.5:
+            return None  # not near the route here (the projection found another part of it)
+        s_ahead = float(self.path.s[k]) + self.speed * self.TAU_PURSUIT
+        j = min(int(np.searchsorted(self.path.s, s_ahead)), len(self.path.s) - 1)
+        kappa = float(self.path.curvature[j])
+        # drivers cut curves a little: aim inside the centreline (positive r is toward the centre of a kappa > 0 turn)
+        cut = float(np.sign(kappa)) * min(self.CURVE_CUT_MAX_M, self.CURVE_CUT_GAIN_M2 * abs(kappa))
+        return h, r - cut, kappa
+
+    @property
+    def _route_lanes(self) -> set[LaneIndex]:
+        assert self.path is not None
+        if getattr(self, "_route_lane_set", None) is None:
+            self._route_lane_set = set(self.path.lanes)
+        return self._route_lane_set
 
     def _smooth(self, acc: float, steer: float) -> tuple[float, float]:
         acc = float(np.clip(acc, -self.BRAKE_MAX, self.ACC_MAX))
@@ -314,8 +354,8 @@ class ExpertVehicle(IDMVehicle):
         # stop smoothly: braking fades out as the speed goes to zero (|a| <= sqrt(2 J v)), no step at standstill
         if acc < 0:
             acc = max(acc, -float(np.sqrt(2 * self.JERK_MAX * max(float(self.speed), 0.0))))
-        # yaw acc ~ v / (L/2) * d(beta)/dt and beta ~ steer / 2, so the wheel rate limit falls with speed
-        rate = float(np.clip(self.YAW_ACC_MAX * self.LENGTH / max(self.speed, 1.0), 0.2, 1.5))
+        # yaw rate = v tan(steer) / L, so yaw acc ~ v / L * d(steer)/dt: the wheel rate limit falls with speed
+        rate = float(np.clip(self.YAW_ACC_MAX * self.WHEEL_BASE / max(self.speed, 1.0), 0.2, 1.5))
         steer = float(np.clip(steer, self._prev_steer - rate * DT, self._prev_steer + rate * DT))
         return acc, steer
 
@@ -348,11 +388,28 @@ class ExpertVehicle(IDMVehicle):
         Vehicle.act(self, {"acceleration": acc, "steering": steer})
 
     def step(self, dt: float) -> None:
+        """highway-env's bicycle with NAVSIM's axles instead of axles at the box ends, and no reversing.
+
+        highway-env moves the box centre at beta = arctan(tan(delta) / 2) with heading rate v sin(beta) / (L/2):
+        a 5 m wheel base for a 5 m car, so sluggish that NAVSIM's LQR (tuned for 3.089 m) lags every curve.
+        The same equations with the rear axle `REAR_TO_CENTER` behind the centre and `WHEEL_BASE` between
+        the axles are NAVSIM's rear-axle kinematic bicycle (scoring.tracker), exactly.
+        """
+        self.timer += dt  # IDMVehicle.step's decision timer (lane-change cadence)
         # a stopped car with a braking command would reverse in the bicycle model: stop exactly instead
         if self.speed + self.action["acceleration"] * dt < 0:
             self.action["acceleration"] = -self.speed / dt
-        super().step(dt)
-        self.speed = max(0.0, float(self.speed))
+        self.clip_actions()
+        delta = float(self.action["steering"])
+        beta = float(np.arctan(self.REAR_TO_CENTER / self.WHEEL_BASE * np.tan(delta)))
+        self.position += self.speed * np.array([np.cos(self.heading + beta), np.sin(self.heading + beta)]) * dt
+        if self.impact is not None:
+            self.position += self.impact
+            self.crashed = True
+            self.impact = None
+        self.heading += self.speed * np.sin(beta) / self.REAR_TO_CENTER * dt
+        self.speed = max(0.0, float(self.speed + self.action["acceleration"] * dt))
+        self.on_state_update()
 
     # ---- lateral --------------------------------------------------------------------------------------
     def change_lane_policy(self) -> None:

@@ -23,6 +23,9 @@ SEAM_CLOSING_M = 2.0  # radius of the morphological closing that fills junction 
 DEAD_END_EXTENSION_M = 10.0  # open road ends (map edge) are prolonged so a car there is still on the road
 SUCCESSOR_TOL_M = 1.0  # a lane continues into another if its end is this close to the other's start
 JUNCTION_REACH_M = 10.0  # how far along the lanes meeting at a split/join node the junction filler reaches
+CONNECT_GAP_M = 0.3  # consecutive route lanes further apart than this (or at an angle) get a smooth connector
+CONNECT_ANGLE_RAD = 0.05
+CONNECTOR_REACH_M = 8.0  # how much of each lane the connector replaces
 _DEFAULT_SPEED_LIMIT = 30.0
 
 _GEOMETRY_CACHE: dict[str, RoadGeometry] = {}
@@ -221,6 +224,7 @@ class RoutePath:
     s: np.ndarray  # (M,) arc length from the route start
     heading: np.ndarray  # (M,) sim frame, unwrapped
     curvature: np.ndarray  # (M,) 1/m, smoothed, sim sign
+    seams: np.ndarray  # (len(lanes) - 1,) arc length where each lane hands over to the next (connector start)
 
     def project(self, xy: np.ndarray, hint: int = 0, window: int = 400) -> int:
         """Index of the nearest route point, searched forward from `hint` (routes may loop or fold)."""
@@ -244,29 +248,78 @@ def _densify(xy: np.ndarray, heading: np.ndarray, step: float = SAMPLE_STEP_M) -
     return np.vstack(out_xy), np.concatenate(out_h)
 
 
+def _connector(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, step: float = SAMPLE_STEP_M
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Hermite curve from pose (p0, h0) to (p1, h1), tangent length = chord: points and headings.
+
+    Excludes both end points (they belong to the lanes on either side)."""
+    chord = float(np.linalg.norm(p1 - p0))
+    t0 = chord * np.array([np.cos(h0), np.sin(h0)])
+    t1 = chord * np.array([np.cos(h1), np.sin(h1)])
+    n = max(2, int(np.ceil(chord / step)))
+    u = (np.arange(1, n) / n)[:, None]
+    pos = ((2 * u**3 - 3 * u**2 + 1) * p0 + (u**3 - 2 * u**2 + u) * t0
+           + (-2 * u**3 + 3 * u**2) * p1 + (u**3 - u**2) * t1)
+    vel = ((6 * u**2 - 6 * u) * p0 + (3 * u**2 - 4 * u + 1) * t0
+           + (-6 * u**2 + 6 * u) * p1 + (3 * u**2 - 2 * u) * t1)
+    return pos, np.arctan2(vel[:, 1], vel[:, 0])
+
+
 def route_path(net: RoadNetwork, lanes: list[LaneIndex]) -> RoutePath:
-    """Concatenate the route lanes' centrelines into one RoutePath (duplicate seam points removed)."""
+    """Concatenate the route lanes' centrelines into one RoutePath.
+
+    Where consecutive lanes do not meet (highway-env's roundabout entries and exits end metres from the
+    ring lane they feed, at an angle of ~0.8 rad), the last / first CONNECTOR_REACH_M of the two lanes are
+    replaced by a smooth cubic connector: the line a driver takes, inside the junction filler of the
+    drivable area. Without it the route has a kink of curvature ~0.12 1/m there, the expert steers through
+    it at walking pace and no tracker can follow its swing.
+    """
     if not lanes:
         raise ValueError("route_path needs at least one lane")
+    objs = [net.get_lane(i) for i in lanes]
+    cut_end = [0.0] * len(objs)  # metres trimmed from each lane's end / start for a connector
+    cut_start = [0.0] * len(objs)
+    for i in range(len(objs) - 1):
+        a, b = objs[i], objs[i + 1]
+        gap = float(np.linalg.norm(a.position(a.length, 0.0) - b.position(0.0, 0.0)))
+        jump = abs(float(np.angle(np.exp(1j * (b.heading_at(0.0) - a.heading_at(a.length))))))
+        if gap > CONNECT_GAP_M or jump > CONNECT_ANGLE_RAD:
+            cut_end[i] = min(CONNECTOR_REACH_M, 0.4 * a.length)
+            cut_start[i + 1] = min(CONNECTOR_REACH_M, 0.4 * b.length)
     pts: list[np.ndarray] = []
     heads: list[np.ndarray] = []
-    for index in lanes:
-        lane = net.get_lane(index)
-        st = _stations(lane.length)
+    seam_points: list[int] = []  # index (into the concatenation) where lane i + 1 takes over
+    n_pts = 0
+    for i, lane in enumerate(objs):
+        s_lo, s_hi = cut_start[i], lane.length - cut_end[i]
+        st = s_lo + _stations(s_hi - s_lo)
         p = np.array([lane.position(float(s), 0.0) for s in st])
         h = np.array([lane.heading_at(float(s)) for s in st])
-        if pts:
-            p, h = p[1:], h[1:]
+        if i > 0:
+            if cut_start[i] > 0.0:
+                prev = objs[i - 1]
+                s_end = prev.length - cut_end[i - 1]
+                cp, ch = _connector(prev.position(s_end, 0.0), prev.heading_at(s_end), p[0], h[0])
+                seam_points.append(n_pts - 1)  # the connector starts where the previous lane was cut
+                p, h = np.vstack([cp, p]), np.concatenate([ch, h])
+            else:
+                seam_points.append(n_pts - 1)
+                p, h = p[1:], h[1:]
         pts.append(p)
         heads.append(h)
-    xy, heading = _densify(np.vstack(pts), np.unwrap(np.concatenate(heads)))
+        n_pts += len(p)
+    xy_raw = np.vstack(pts)
+    heading_raw = np.unwrap(np.concatenate(heads))
+    s_raw = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy_raw, axis=0), axis=1))])
+    xy, heading = _densify(xy_raw, heading_raw)
     seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     ds = np.maximum(np.gradient(s), 1e-3)
     kappa = np.gradient(heading) / ds
     kernel = np.ones(7) / 7.0
     kappa = np.convolve(np.pad(kappa, 3, mode="edge"), kernel, mode="valid")
-    return RoutePath(lanes=list(lanes), xy=xy, s=s, heading=heading, curvature=kappa)
+    seams = s_raw[np.asarray(seam_points, dtype=int)] if seam_points else np.zeros(0)
+    return RoutePath(lanes=list(lanes), xy=xy, s=s, heading=heading, curvature=kappa, seams=seams)
 
 
 TURN_CURVATURE = 0.004  # 1/m: route points bending more than this (R < 250 m) belong to a turn

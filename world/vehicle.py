@@ -8,10 +8,10 @@ With no fresh plan the vehicle keeps following the last one, shifted by its age;
 holds the last pose, so the tracker brakes to a stop along the last plan. With no plan at all it brakes in
 its lane (a reference that stays where it is).
 
-The vehicle's pose is the highway-env box centre, which slips sideways off its heading; its rear axle moves
-exactly along the heading as NAVSIM's kinematic bicycle with wheel base 5 m (scoring.tracker). So the state,
-the plan and the reference are converted to the rear axle, the tracker runs with the scorer's `EGO`, and
-the steering angle it commands is the one highway-env applies.
+The vehicle's pose is the box centre, which slips sideways off its heading; its rear axle moves exactly along
+the heading as NAVSIM's kinematic bicycle with NAVSIM's wheel base (scoring.tracker, ExpertVehicle.step). So
+the state, the plan and the reference are converted to the rear axle, the tracker runs with the scorer's
+`EGO`, and the steering angle it commands is the one the world applies.
 """
 
 from __future__ import annotations
@@ -29,14 +29,14 @@ from scoring.tracker import (
     X,
     Y,
     center_to_rear_axle,
-    highway_ego,
+    ego_params,
     reference_from_center_plan,
     simulate,
 )
 from world.types import EGO_LENGTH_M, EGO_WIDTH_M
 
 PLAN_DT_S = 0.5
-EGO = highway_ego(EGO_LENGTH_M, EGO_WIDTH_M)  # the scorer's model of the same vehicle (scene_from_log)
+EGO = ego_params(EGO_LENGTH_M, EGO_WIDTH_M)  # the scorer's model of the same vehicle (scene_from_log)
 
 
 def tracker_state(ego_row: np.ndarray) -> np.ndarray:
