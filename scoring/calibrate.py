@@ -30,7 +30,9 @@ SAMPLE_EVERY = 20  # one scene every 2 s of log
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="test", help="seed split (default test)")
     parser.add_argument("--episodes", type=int, default=4, help="episodes per scenario (default 4)")
-    parser.add_argument("--scenarios", default="", help="comma-separated scenarios (default all)")
+    parser.add_argument("--seeds", default="", help="seed range A:B instead of the split's first seeds; any seeds, "
+                        "also outside every split (the first --episodes of them are used)")
+    parser.add_argument("--scenarios", default="all", help="comma-separated scenarios (default all)")
     parser.add_argument("--duration", type=float, default=12.0, help="episode length in seconds (default 12)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--json", dest="json_path", default="", help="write the raw table as JSON here")
@@ -85,19 +87,20 @@ def markdown(summary: dict[str, dict[str, dict[str, float]]]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from world.splits import SCENARIOS, seed_range
+    from world.splits import SPLITS, parse_scenarios, parse_seeds, seed_range
 
+    if args.split not in SPLITS:
+        raise ValueError(f"unknown split {args.split!r}; choose one of {', '.join(SPLITS)}")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.duration < 6.0:
         raise ValueError(f"--duration must be >= 6 s (1.5 s history + 4 s future), got {args.duration}")
-    scenarios = [s for s in args.scenarios.split(",") if s] or list(SCENARIOS)
-    unknown = [s for s in scenarios if s not in SCENARIOS]
-    if unknown:
-        raise ValueError(f"unknown scenarios {unknown}; choose from {', '.join(SCENARIOS)}")
-    seeds = seed_range(args.split)
+    scenarios = parse_scenarios(args.scenarios)
+    seeds = parse_seeds(args.seeds) if args.seeds else seed_range(args.split)
+    if args.episodes > len(seeds):
+        raise ValueError(f"--episodes {args.episodes} needs {args.episodes} seeds but --seeds has {len(seeds)}")
     jobs = [(s, seeds[i], args.split, args.duration) for s in scenarios for i in range(args.episodes)]
     rows: list[dict[str, object]] = []
     t0 = time.perf_counter()

@@ -63,6 +63,7 @@ class ExpertVehicle(IDMVehicle):
     CONFLICT_HORIZON_S = 5.0
     CONFLICT_LOOKAHEAD_M = 45.0
     YIELD_GAP_S = 1.5
+    CLEAR_ACCEL = 1.0  # m/s^2 assumed when judging whether we clear a crossing point in time
     STOP_MARGIN_M = 3.0
     STOP_LINE_REACH_M = 15.0
     YIELD_DECEL_MAX = 3.0  # never brake harder than this to give way (commit instead)
@@ -225,7 +226,7 @@ class ExpertVehicle(IDMVehicle):
             d_conflict = float(s_ahead[int(np.argmax(hit[t_idx]))]) - self.LENGTH / 2
             t_other = float(times[t_idx])
             clear = max(d_conflict + 2 * self.CONFLICT_RADIUS_M + self.LENGTH, 0.0)
-            a = 1.0  # we would clear it accelerating gently from the current speed
+            a = self.CLEAR_ACCEL  # we would clear it accelerating gently from the current speed
             t_clear = (-self.speed + np.sqrt(self.speed**2 + 2 * a * clear)) / a
             if t_other > t_clear + self.YIELD_GAP_S:
                 continue

@@ -9,6 +9,7 @@ deterministic and geometry depends only on the layout.
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections import Counter
 from pathlib import Path
@@ -177,3 +178,29 @@ def benchmark_rollouts(scenarios: tuple[str, ...], seeds: range, split: str = "v
             row.update(expert_comfort_stats(kept))
         out[name] = row
     return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--split", default="val", help="split the seeds belong to (default val)")
+    parser.add_argument("--seeds", default="100000:100010", help="seed range A:B (default 100000:100010)")
+    parser.add_argument("--scenarios", default="all", help="comma list of scenarios (default all)")
+    parser.add_argument("--duration", type=float, default=20.0, help="episode length in seconds (default 20)")
+    parser.add_argument("--json", dest="json_path", default="", help="write the table as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    """`mimir world expert`: per scenario, dropped episodes by reason and the expert's comfort (p99 / max)."""
+    from world.splits import parse_scenarios, parse_seeds
+
+    table = benchmark_rollouts(parse_scenarios(args.scenarios), parse_seeds(args.seeds), args.split, args.duration)
+    cols = ["kept", "drop_rate", "p99_abs_lat_acc", "p99_abs_yaw_rate", "p99_abs_jerk", "p01_lon_acc", "p99_lon_acc",
+            "min_speed", "kept_steps_per_s"]
+    print("| scenario | " + " | ".join(cols) + " | dropped |")
+    print("|---|" + "---|" * (len(cols) + 1))
+    for name, row in table.items():
+        drops = ", ".join(f"{k[len('dropped_'):]} {int(v)}" for k, v in row.items() if k.startswith("dropped_"))
+        vals = " | ".join(f"{row[c]:.2f}" if c in row else "-" for c in cols)
+        print(f"| {name} | {vals} | {drops or '-'} |")
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(table, indent=1))
+    return 0
