@@ -317,6 +317,21 @@ class ExpertVehicle(IDMVehicle):
         steer = np.arctan(self.WHEEL_BASE / self.REAR_TO_CENTER * np.tan(slip))
         return float(np.clip(steer, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
 
+    def follow_road(self) -> None:
+        """highway-env's lane hand-over, but onto the next road's lane we are physically in.
+
+        highway-env picks the next road's lane closest to the end of the current lane's centreline; where a
+        ramp ends between two lanes that can be the farther one, which starts a lane change nobody checked
+        (a crash into traffic from behind on a merge). Here the lane nearest the car is taken, and lane
+        changes are left to `change_lane_policy`, with its safety check."""
+        before = self.target_lane_index
+        super().follow_road()
+        after = self.target_lane_index
+        if after[:2] != before[:2]:
+            lanes = self.road.network.graph[after[0]][after[1]]
+            nearest = min(range(len(lanes)), key=lambda i: lanes[i].distance(self.position))
+            self.target_lane_index = (after[0], after[1], nearest)
+
     def _route_reference(self, target_lane_index: LaneIndex) -> tuple[float, float, float] | None:
         """(heading, lateral offset, curvature ahead) on the route path, when the ego keeps a route lane.
 
@@ -452,6 +467,23 @@ class ExpertVehicle(IDMVehicle):
         i1 = int(np.searchsorted(self.path.s, self.path.s[i0] + max(30.0, self.speed * horizon_s)))
         return bool(np.any(np.abs(self.path.curvature[i0:i1 + 1]) > self.NO_CHANGE_CURVATURE))
 
+    def _clear_behind(self, lane_index: LaneIndex, reach_m: float = 60.0, min_ttc_s: float = 3.0) -> bool:
+        """Nobody behind us in that lane (or in the road before it, which neighbour_vehicles does not see)
+        is closer than a car length + 3 m or closing in under `min_ttc_s`."""
+        lane = self.road.network.get_lane(lane_index)
+        s_me = float(lane.local_coordinates(self.position)[0])
+        for other in self.road.vehicles:
+            if other is self:
+                continue
+            s, r = (float(c) for c in lane.local_coordinates(other.position))
+            if not (s_me - reach_m < s <= s_me) or abs(r) > lane.width_at(s) / 2 + 0.5:
+                continue
+            gap = s_me - s - self.LENGTH
+            closing = float(other.speed) - float(self.speed)
+            if gap < self.LENGTH + 3.0 or (closing > 0 and gap / closing < min_ttc_s):
+                return False
+        return True
+
     def _lane_exists(self, index: LaneIndex) -> bool:
         lanes = self.road.network.graph.get(index[0], {}).get(index[1], [])
         return 0 <= index[2] < len(lanes)
@@ -459,6 +491,8 @@ class ExpertVehicle(IDMVehicle):
     def _safe_to_enter(self, lane_index: LaneIndex) -> bool:
         """MOBIL's safety criterion only (no incentive): nobody has to brake hard, including us."""
         if not self.road.network.get_lane(lane_index).is_reachable_from(self.position):
+            return False
+        if not self._clear_behind(lane_index):
             return False
         new_front, new_rear = self.road.neighbour_vehicles(self, lane_index)
         if new_rear is not None:
