@@ -302,6 +302,10 @@ class ExpertVehicle(IDMVehicle):
             lane_heading = float(lane.heading_at(s))
         else:
             lane_heading, r, kappa = ref
+        if not changing:
+            # drivers cut curves a little: aim inside the centreline (positive r is toward the centre of a
+            # kappa > 0 turn, on lanes and on the route path alike)
+            r -= float(np.sign(kappa)) * min(self.CURVE_CUT_MAX_M, self.CURVE_CUT_GAIN_M2 * abs(kappa))
         speed = max(float(self.speed), 1.0)
         # body heading that makes the course follow the lane: minus the steady slip the curve needs
         slip_ss = float(np.arcsin(np.clip(self.REAR_TO_CENTER * kappa, -1, 1)))
@@ -350,10 +354,7 @@ class ExpertVehicle(IDMVehicle):
             return None  # not near the route here (the projection found another part of it)
         s_ahead = float(self.path.s[k]) + self.speed * self.TAU_PURSUIT
         j = min(int(np.searchsorted(self.path.s, s_ahead)), len(self.path.s) - 1)
-        kappa = float(self.path.curvature[j])
-        # drivers cut curves a little: aim inside the centreline (positive r is toward the centre of a kappa > 0 turn)
-        cut = float(np.sign(kappa)) * min(self.CURVE_CUT_MAX_M, self.CURVE_CUT_GAIN_M2 * abs(kappa))
-        return h, r - cut, kappa
+        return h, r, float(self.path.curvature[j])
 
     @property
     def _route_lanes(self) -> set[LaneIndex]:
