@@ -10,8 +10,8 @@ a lateral-acceleration budget for corrections and lane changes, (3) rate limits 
 routes, respecting lane priorities), (5) mandatory lane changes toward the lanes that continue along the
 route, (6) speed >= 0 and (7) NAVSIM's axle geometry instead of highway-env's axles at the box ends (`step`).
 On a route lane it steers along the route path (world.geometry.route_path: smooth connectors where lanes do
-not meet), a little inside on curves. The same vehicle can be driven externally (`external_control`), in
-which case only (6) and (7) apply.
+not meet); on any lane it keeps it aims a little inside on curves. The same vehicle can be driven
+externally (`external_control`), in which case only (6) and (7) apply.
 """
 
 from __future__ import annotations
@@ -31,13 +31,14 @@ DT = 0.1
 class ExpertVehicle(IDMVehicle):
     """Comfortable route-following IDM/MOBIL ego (sim frame inside; the sim converts to NAVSIM)."""
 
+    # kinematics (step): NAVSIM's axles, the scorer's bicycle
+    WHEEL_BASE = WHEEL_BASE_M
+    REAR_TO_CENTER = REAR_AXLE_TO_CENTER_M
     # longitudinal (IDM) -- inside the NAVSIM comfort bounds lon acc in [-4.05, 2.40], |jerk| < 4.13
     ACC_MAX = 2.0
     COMFORT_ACC_MAX = 1.5
     COMFORT_ACC_MIN = -3.0
     BRAKE_MAX = 4.0
-    WHEEL_BASE = WHEEL_BASE_M  # kinematics (step): NAVSIM's axles, the scorer's bicycle
-    REAR_TO_CENTER = REAR_AXLE_TO_CENTER_M
     JERK_MAX = 3.0  # |jerk| cap on every change of acceleration ...
     JERK_EMERGENCY = 6.0  # ... except a braking onset when IDM asks for more than BRAKE_EMERGENCY
     BRAKE_EMERGENCY = 3.5
@@ -55,7 +56,7 @@ class ExpertVehicle(IDMVehicle):
     DECEL_CURVE = 1.2
     K_SPEED = 1.0  # 1/s: gain of the curve-speed tracking
     MIN_CURVE_SPEED = 3.0
-    CURVE_CUT_GAIN_M2 = 8.0  # inward offset on route curves = gain x curvature (0.33 m at R = 24 m) ...
+    CURVE_CUT_GAIN_M2 = 8.0  # inward offset on curves (any lane kept) = gain x curvature (0.33 m at R = 24 m) ...
     CURVE_CUT_MAX_M = 0.4  # ... at most this
     ROUTE_END_MARGIN_M = 6.0
     # junctions: yield to anyone who reaches a crossing point of our route before we have cleared it
@@ -410,7 +411,8 @@ class ExpertVehicle(IDMVehicle):
         highway-env moves the box centre at beta = arctan(tan(delta) / 2) with heading rate v sin(beta) / (L/2):
         a 5 m wheel base for a 5 m car, so sluggish that NAVSIM's LQR (tuned for 3.089 m) lags every curve.
         The same equations with the rear axle `REAR_TO_CENTER` behind the centre and `WHEEL_BASE` between
-        the axles are NAVSIM's rear-axle kinematic bicycle (scoring.tracker), exactly.
+        the axles are NAVSIM's rear-axle kinematic bicycle (scoring.tracker); this Euler step of the centre and
+        the tracker's Euler step of the rear axle agree to second order (2e-5 m per 0.1 s step in curves).
         """
         self.timer += dt  # IDMVehicle.step's decision timer (lane-change cadence)
         # a stopped car with a braking command would reverse in the bicycle model: stop exactly instead
