@@ -184,11 +184,38 @@ def watch(supervisor: Any, monitor: Monitor, args: argparse.Namespace, t0: float
             return False
 
 
+def recorded_stats(path: Path) -> dict[str, ModuleStats]:
+    """The last ModuleStats of each node in a recording (the recorder hears nodes the demo may have missed).
+
+    The demo's monitor only connects out, with zenoh's retry back-off; a node that starts late and lives a few
+    seconds (the world in a short lockstep run) can be gone before the monitor reaches it, while every node
+    connects to the already listening recorder itself."""
+    from runtime.recording import iter_messages
+    from schemas.codec import MessageError, decode
+
+    out: dict[str, ModuleStats] = {}
+    try:
+        for topic, _log, _pub, payload in iter_messages(path):
+            if "/stats/" not in topic:
+                continue
+            try:
+                msg = decode(payload, ModuleStats)
+            except MessageError:
+                continue
+            out[msg.node] = msg
+    except (FileNotFoundError, ValueError, OSError):
+        return {}
+    return out
+
+
 def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleStats], episodes: list[Episode],
                  wall_s: float) -> dict[str, Any]:
     from runtime.recording import summary
     from runtime.viz import render_recording
 
+    for node, s in recorded_stats(out / "session.mcap").items():
+        if node not in latest or s.frames_processed > latest[node].frames_processed:
+            latest = {**latest, node: s}  # a later snapshot than the live one, or the only one
     results = []
     path = out / "episodes.jsonl"
     if path.is_file():

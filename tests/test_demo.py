@@ -49,3 +49,15 @@ def test_demo_drives_records_and_reports(tmp_path: Path) -> None:
     for topic, per_episode in ids.items():
         for ep, frames in per_episode.items():
             assert frames == list(range(len(frames))), (topic, ep, frames)
+
+
+def test_report_falls_back_to_the_recorded_stats(tmp_path: Path) -> None:
+    """A node the monitor never reached (short-lived, started late) still gets its row from the recording."""
+    from runtime.demo import recorded_stats
+
+    stats = recorded_stats(REPO / "tests" / "data" / "replay_session.mcap")
+    assert {"world", "fast_planner", "slow_guidance", "recorder"} <= set(stats)
+    assert stats["world"].frames_processed > 0
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(b"not an mcap file")
+    assert recorded_stats(broken) == {} and recorded_stats(tmp_path / "missing.mcap") == {}
