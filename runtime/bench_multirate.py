@@ -29,9 +29,7 @@ both sides), on $MIMIR_BENCH_DEVICE; or the deterministic stand-ins of tests/ (`
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -43,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from runtime.bench_transport import REPO, free_base_port
+from runtime.launcher import stop_process_groups
 from runtime.node import Node
 from runtime.transport import LocalNetwork
 from schemas.messages import Guidance, ModuleStats, Plan, SensorFrame
@@ -182,18 +181,7 @@ class Stack:
                 raise RuntimeError(f"bench: a service exited with {p.returncode}: {tail.strip()[-600:]}")
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        for p in self.procs:
-            try:
-                p.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(timeout=5.0)
+        stop_process_groups(self.procs, timeout_s)
         self.procs.clear()
 
     def __enter__(self) -> Stack:

@@ -95,6 +95,23 @@ _TIME_UNITS = {
 _TIME_TOKEN = re.compile(r"\s*([0-9]*\.?[0-9]+)\s*([a-zµ]*)", re.IGNORECASE)
 
 
+def stop_process_groups(procs: Sequence[subprocess.Popen], timeout_s: float = 5.0) -> None:
+    """SIGTERM every process group (processes started with start_new_session), then SIGKILL what is
+    left after `timeout_s`; reap all. For tools and tests that start services without the Supervisor."""
+    for p in procs:
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=5.0)
+
+
 def parse_timespan(text: str) -> float:
     """systemd.time(7) span -> seconds: "5", "500ms", "1min 30s", "infinity" (math.inf)."""
     value = text.strip()

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+from runtime.launcher import stop_process_groups
 from runtime.transport import free_base_port  # noqa: F401 - re-exported for the tests
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,18 +28,7 @@ def mimir(*args: str) -> list[str]:
 
 def stop(procs: list[subprocess.Popen], timeout_s: float = 5.0) -> None:
     """SIGTERM every process group, then SIGKILL what is left; reap all."""
-    for p in procs:
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)
-    deadline = time.monotonic() + timeout_s
-    for p in procs:
-        try:
-            p.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout=5.0)
+    stop_process_groups(procs, timeout_s)
 
 
 def alive(pid: int) -> bool:
