@@ -8,6 +8,17 @@ from perception.encoder import PerceptionBackedConfig, PerceptionConfig
 from schemas.presets import Preset
 
 GUIDANCE_KINDS = ("uncertainty", "deterministic", "none")  # Mimir (M2/M3), GoalFlow-like (M1), DiffusionDrive (M0)
+NOISE_KINDS = ("iid", "smooth")
+OUTPUT_REFS = ("noisy", "clean")
+
+# What a config dict written before these fields existed meant (the first shipped planner): old checkpoints
+# load with the behaviour they were trained with, so they stay scorable next to the new ones.
+LEGACY_DEFAULTS: dict[str, object] = {
+    "traj_x_range": (-16.0, 112.0), "traj_y_range": (-32.0, 32.0), "pose_embed_scale_m": 100.0,
+    "goal_embed_scale_m": 100.0, "output_ref": "noisy", "noise": "iid", "goal_per_anchor": False,
+    "goal_gate": False, "ref_jitter_m": 0.0, "w_traj": 1.0, "goal_b_median": None,
+    "guidance_goal_share": 0.0,
+}
 
 
 @dataclass
@@ -26,13 +37,28 @@ class PlannerConfig(PerceptionBackedConfig):
     infer_steps: int = 2
     beta_start: float = 1e-4
     beta_end: float = 0.02
-    traj_x_range: tuple[float, float] = (-16.0, 112.0)  # diffusion normalisation of x, y to [-1, 1]
-    traj_y_range: tuple[float, float] = (-32.0, 32.0)
+    traj_x_range: tuple[float, float] = (-4.0, 124.0)  # diffusion normalisation of x, y to [-1, 1]
+    traj_y_range: tuple[float, float] = (-24.0, 24.0)  # (t = 8 noise: about 2.0 m std in x, 0.8 m in y)
+    # The decoder's view of poses and goals: sine embeddings whose shortest wavelength is this many metres
+    # (1.0 = DiffusionDrive's 2*pi per metre; the first planner used 100 m and could not see its noise).
+    pose_embed_scale_m: float = 1.0
+    goal_embed_scale_m: float = 1.0
+    output_ref: str = "clean"  # trajectories = reference + offset: "clean" (the pre-noise reference) or "noisy"
+    noise: str = "smooth"  # diffusion noise per pose: "iid" or "smooth" (an offset plus a drift along the plan)
+    goal_per_anchor: bool = True  # goal features relative to each anchor's end (else one vector for all anchors)
+    goal_gate: bool = True  # each layer may pull its poses toward mu by a learned, b-dependent fraction
+    ref_jitter_m: float = 1.5  # training: half the references are moved by a smooth offset of this std
     goal_noise_b_range: tuple[float, float] = (0.3, 8.0)  # training guidance: mu = gt + Laplace(b), b log-uniform
-    # loss weights (DiffusionDrive: cls 10, reg 8 per layer)
+    # Training guidance b: with this median (x, y) per axis, log-normal (sigma 0.6) on 70% of the samples,
+    # the rest log-uniform in goal_noise_b_range (so b keeps its meaning up to "no idea"). None: all log-uniform.
+    goal_b_median: tuple[float, float] | None = (1.0, 0.5)
+    # Share of training samples planned with the trained guidance network's own (mu, b) on that sample (Mimir's
+    # recipe; `mimir train planner --goals guidance.pt`), the rest with the synthetic goals above.
+    guidance_goal_share: float = 0.0
+    # loss weights (DiffusionDrive: cls 10, reg 8 per layer, trajectory x 12)
     w_cls: float = 10.0
     w_reg: float = 8.0
-    w_traj: float = 1.0
+    w_traj: float = 4.0
     w_bev: float = 10.0
     w_agent_cls: float = 10.0
     w_agent_box: float = 1.0
@@ -45,6 +71,14 @@ class PlannerConfig(PerceptionBackedConfig):
         self.traj_x_range = tuple(self.traj_x_range)  # type: ignore[assignment]
         self.traj_y_range = tuple(self.traj_y_range)  # type: ignore[assignment]
         self.goal_noise_b_range = tuple(self.goal_noise_b_range)  # type: ignore[assignment]
+        if self.goal_b_median is not None:
+            self.goal_b_median = tuple(self.goal_b_median)  # type: ignore[assignment]
+        if self.noise not in NOISE_KINDS or self.output_ref not in OUTPUT_REFS:
+            raise ValueError(f"noise must be one of {NOISE_KINDS} and output_ref one of {OUTPUT_REFS}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PlannerConfig:
+        return super().from_dict({**LEGACY_DEFAULTS, **d})
 
     @classmethod
     def from_preset(cls, preset: Preset, **overrides: object) -> PlannerConfig:

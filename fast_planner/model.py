@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -82,8 +83,31 @@ class GuidanceInjection(nn.Module):
         return q + self.drop(self.out(g_feat))[:, None] * has_goal.view(-1, 1, 1)
 
 
+def diffusion_noise(shape: tuple[int, ...], kind: str, generator: torch.Generator | None) -> torch.Tensor:
+    """Standard-normal noise per pose, (..., T, 2): "iid" per pose, or "smooth": an offset plus a drift that grows
+    along the plan, z0 + z1 * tau with tau = (i + 1) / T, rescaled to unit variance per pose. Smooth noise moves a
+    whole plan sideways or bends it, but never makes it zig-zag."""
+    if kind == "iid":
+        return torch.randn(shape, generator=generator, device="cpu")
+    horizon = shape[-2]
+    z = torch.randn((2, *shape[:-2], 1, shape[-1]), generator=generator, device="cpu")
+    tau = (torch.arange(horizon, dtype=torch.float32) + 1) / horizon
+    tau = tau.view(*([1] * (len(shape) - 2)), horizon, 1)
+    return (z[0] + z[1] * tau) / torch.sqrt(1 + tau**2)
+
+
+def b_features(b: torch.Tensor, w: int) -> torch.Tensor:
+    """b as the network sees it: a sine embedding on a 10 m scale plus log(b), (B, 2) -> (B, w + 2)."""
+    return torch.cat((sine_embed(b, w // 2, scale_m=B_EMBED_SCALE_M), torch.log(b.clamp(min=1e-3))), dim=-1)
+
+
 class DecoderLayer(nn.Module):
-    """One cascade layer; returns refined query, class logits (B,A) and trajectories (B,A,T,3)."""
+    """One cascade layer; returns refined query, class logits (B,A) and trajectories (B,A,T,3).
+
+    Each layer is given the trajectories it refines (`base`: the clean references, or the noisy poses with
+    output_ref="noisy", then the previous layer's output) and returns base + offset, plus, with goal_gate, a
+    fraction gate(q) of the way from each plan's end to mu at every pose: a goal shift then moves the plan by
+    what the network learned to trust of it (the gate sees b through the query)."""
 
     def __init__(self, cfg: PlannerConfig) -> None:
         super().__init__()
@@ -107,16 +131,37 @@ class DecoderLayer(nn.Module):
         self.cls_head = nn.Sequential(nn.Linear(w, w), nn.ReLU(inplace=True), nn.LayerNorm(w), nn.Linear(w, 1))
         nn.init.constant_(self.cls_head[-1].bias, -4.595)  # prior 0.01, as DiffusionDrive
         self.reg_head = MLP([w, w, w, cfg.horizon * 3])
+        self.gate_head = None
+        if cfg.goal_gate and cfg.guidance != "none":
+            self.gate_head = nn.Linear(w, cfg.horizon * 2)
+            nn.init.zeros_(self.gate_head.weight)
+            nn.init.constant_(self.gate_head.bias, -2.0)  # starts by trusting the goal little (gate 0.12)
 
-    def forward(self, q: torch.Tensor, xy: torch.Tensor, per: PerceptionOutput, t_emb: torch.Tensor,
-                g_feat: torch.Tensor | None, has_goal: torch.Tensor | None
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _bev_points(self, q: torch.Tensor, xy: torch.Tensor, bev: torch.Tensor, train: bool) -> torch.Tensor:
         b, a, t, _ = xy.shape
         pc = self.cfg.perception
-        feats = F.relu(self.bev_value(sample_bev(per.bev, xy.reshape(b, a * t, 2), pc.bev_x_range,
+        feats = F.relu(self.bev_value(sample_bev(bev, xy.reshape(b, a * t, 2), pc.bev_x_range,
                                                  pc.bev_y_range))).view(b, a, t, -1)
         wts = torch.softmax(self.point_weights(q), dim=-1)[..., None]
-        q = self.norm0(q + self.drop(self.bev_out((feats * wts).sum(2))))
+        out = self.bev_out((feats * wts).sum(2))
+        return self.norm0(q + (self.drop(out) if train else out))
+
+    def _heads(self, q: torch.Tensor, base: torch.Tensor, goal: tuple | None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        b, a, t, _ = base.shape
+        logits = self.cls_head(q).squeeze(-1)
+        reg = self.reg_head(q).view(b, a, t, 3)
+        xy = base + reg[..., :2]
+        if self.gate_head is not None and goal is not None:
+            mu, has_goal = goal
+            gate = torch.sigmoid(self.gate_head(q)).view(b, a, t, 2)
+            xy = xy + gate * (mu[:, None, None, :] - base[:, :, -1:, :]) * has_goal.view(-1, 1, 1, 1)
+        return logits, torch.cat((xy, torch.pi * torch.tanh(reg[..., 2:])), dim=-1)
+
+    def forward(self, q: torch.Tensor, xy: torch.Tensor, per: PerceptionOutput, t_emb: torch.Tensor,
+                g_feat: torch.Tensor | None, has_goal: torch.Tensor | None, goal: tuple | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q = self._bev_points(q, xy, per.bev, train=True)
         if self.inject is not None and g_feat is not None:
             q = self.inject(q, g_feat, has_goal)
         q = self.norm1(q + self.drop(self.agent_attn(q, per.agent_queries, per.agent_queries, need_weights=False)[0]))
@@ -124,9 +169,7 @@ class DecoderLayer(nn.Module):
         q = self.norm3(q + self.ffn(q))
         scale, shift = self.film(t_emb)[:, None].chunk(2, dim=-1)
         q = q * (1 + scale) + shift
-        logits = self.cls_head(q).squeeze(-1)
-        reg = self.reg_head(q).view(b, a, t, 3)
-        traj = torch.cat((xy + reg[..., :2], torch.pi * torch.tanh(reg[..., 2:])), dim=-1)
+        logits, traj = self._heads(q, xy, goal)
         return q, logits, traj
 
     def infer_context(self, per: PerceptionOutput, g_feat: torch.Tensor | None,
@@ -142,15 +185,10 @@ class DecoderLayer(nn.Module):
         return k, v, ego, inj
 
     def forward_infer(self, q: torch.Tensor, xy: torch.Tensor, bev: torch.Tensor,
-                      scale_shift: tuple[torch.Tensor, torch.Tensor], ctx: tuple
+                      scale_shift: tuple[torch.Tensor, torch.Tensor], ctx: tuple, goal: tuple | None = None
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """`forward` in eval mode without autograd, with the step-invariant terms of `infer_context`."""
-        b, a, t, _ = xy.shape
-        pc = self.cfg.perception
-        feats = F.relu(self.bev_value(sample_bev(bev, xy.reshape(b, a * t, 2), pc.bev_x_range,
-                                                 pc.bev_y_range))).view(b, a, t, -1)
-        wts = torch.softmax(self.point_weights(q), dim=-1)[..., None]
-        q = self.norm0(q + self.bev_out((feats * wts).sum(2)))
+        q = self._bev_points(q, xy, bev, train=False)
         k, v, ego, inj = ctx
         if inj is not None:
             q = q + inj
@@ -159,14 +197,22 @@ class DecoderLayer(nn.Module):
         q = self.norm3(q + self.ffn(q))
         scale, shift = scale_shift
         q = q * (1 + scale) + shift
-        logits = self.cls_head(q).squeeze(-1)
-        reg = self.reg_head(q).view(b, a, t, 3)
-        traj = torch.cat((xy + reg[..., :2], torch.pi * torch.tanh(reg[..., 2:])), dim=-1)
+        logits, traj = self._heads(q, xy, goal)
         return q, logits, traj
 
 
+class Guidance(NamedTuple):
+    """What one inference's goal contributes: the goal (mu, b, has_goal) and the terms computed from it once."""
+
+    mu: torch.Tensor
+    b: torch.Tensor
+    has_goal: torch.Tensor
+    goal_q: torch.Tensor | None  # (B, w): the one-vector goal embedding (goal_per_anchor False)
+    g_feat: torch.Tensor  # (B, w): F_guidance, the BEV at mu scaled by the confidence in b
+
+
 class PlannerNet(nn.Module):
-    """Perception + anchor queries (+ (mu, b) embedding) + truncated-diffusion cascade decoder."""
+    """Perception + anchor queries (+ goal features) + truncated-diffusion cascade decoder."""
 
     def __init__(self, cfg: PlannerConfig, anchors: np.ndarray, vocab_id: str | None = None) -> None:
         super().__init__()
@@ -184,11 +230,14 @@ class PlannerNet(nn.Module):
         self.perception = PerceptionEncoder(cfg.perception)
         w = cfg.perception.width
         self.point_dim = max(8, w // 8) // 2 * 2  # sine dims per coordinate of each anchor point
-        self.anchor_encoder = nn.Sequential(nn.Linear(cfg.horizon * 2 * self.point_dim, w), nn.ReLU(inplace=True),
-                                            nn.LayerNorm(w), nn.Linear(w, w))
+        n_pose_embeds = 2 if cfg.output_ref == "clean" else 1  # (reference, noise) or the noisy poses alone
+        self.anchor_encoder = nn.Sequential(nn.Linear(cfg.horizon * 2 * self.point_dim * n_pose_embeds, w),
+                                            nn.ReLU(inplace=True), nn.LayerNorm(w), nn.Linear(w, w))
         self.time_mlp = nn.Sequential(nn.Linear(w, 4 * w), nn.Mish(), nn.Linear(4 * w, w))
-        self.goal_encoder = (MLP([2 * w, w, w], layer_norm=True)
-                             if cfg.guidance != "none" else None)
+        self.goal_encoder = None
+        if cfg.guidance != "none":
+            goal_in = 3 * w + 2 if cfg.goal_per_anchor else 2 * w
+            self.goal_encoder = MLP([goal_in, w, w], layer_norm=True)
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.decoder_layers))
         self._cache = WeightCache()  # inference: timestep FiLM terms and normalised anchors
 
@@ -203,63 +252,98 @@ class PlannerNet(nn.Module):
         return self.perception(inputs["camera"], inputs["lidar"], inputs["ego_status"], with_aux=with_aux)
 
     def guidance_terms(self, per: PerceptionOutput, mu: torch.Tensor | None, b: torch.Tensor | None,
-                       has_goal: torch.Tensor | None
-                       ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
-        """(anchor-query goal embedding, F_guidance, has_goal) or Nones for goal-free planning."""
+                       has_goal: torch.Tensor | None) -> Guidance | None:
+        """The goal's terms, or None for goal-free planning."""
         if self.goal_encoder is None or mu is None:
-            return None, None, None
+            return None
         bsz = mu.shape[0]
         if has_goal is None:
             has_goal = torch.ones(bsz, device=mu.device)
         has_goal = has_goal.float()
         if b is None or self.cfg.guidance == "deterministic":
             b = torch.zeros_like(mu)
-        w = self.cfg.perception.width
-        emb = torch.cat((sine_embed(mu, w // 2), sine_embed(b, w // 2, scale_m=B_EMBED_SCALE_M)), dim=-1)
-        goal_q = self.goal_encoder(emb) * has_goal[:, None]
+        goal_q = None
+        if not self.cfg.goal_per_anchor:
+            w = self.cfg.perception.width
+            emb = torch.cat((sine_embed(mu, w // 2, scale_m=self.cfg.goal_embed_scale_m),
+                             sine_embed(b, w // 2, scale_m=B_EMBED_SCALE_M)), dim=-1)
+            goal_q = self.goal_encoder(emb) * has_goal[:, None]
         g_feat = self.layers[0].inject.guidance_feature(per.bev, mu, b)
-        return goal_q, g_feat, has_goal
+        return Guidance(mu, b, has_goal, goal_q, g_feat)
 
-    def decode(self, per: PerceptionOutput, noisy_xy: torch.Tensor, t: torch.Tensor,
-               guidance: tuple) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """noisy_xy (B,A,T,2) metres, t (B,) -> per layer (logits (B,A), trajectories (B,A,T,3))."""
+    def queries(self, noisy_xy: torch.Tensor, ref_xy: torch.Tensor, guidance: Guidance | None) -> torch.Tensor:
+        """Anchor queries (B, A, w): the reference poses and their noise (or the noisy poses alone), plus the goal
+        as seen from each reference's end."""
         b, a = noisy_xy.shape[:2]
-        goal_q, g_feat, has_goal = guidance
-        q = self.anchor_encoder(sine_embed(noisy_xy, self.point_dim).reshape(b, a, -1))
-        if goal_q is not None:
-            q = q + goal_q[:, None]
+        scale = self.cfg.pose_embed_scale_m
+        if self.cfg.output_ref == "clean":
+            pose = torch.cat((sine_embed(ref_xy, self.point_dim, scale_m=scale),
+                              sine_embed(noisy_xy - ref_xy, self.point_dim, scale_m=scale)), dim=-1)
+        else:
+            pose = sine_embed(noisy_xy, self.point_dim, scale_m=scale)
+        q = self.anchor_encoder(pose.reshape(b, a, -1))
+        if guidance is None:
+            return q
+        if guidance.goal_q is not None:
+            return q + guidance.goal_q[:, None]
+        w, scale = self.cfg.perception.width, self.cfg.goal_embed_scale_m
+        delta = guidance.mu[:, None] - ref_xy[:, :, -1]  # (B, A, 2): where the goal is from each plan's end
+        shared = torch.cat((sine_embed(guidance.mu, w // 2, scale_m=scale), b_features(guidance.b, w)), dim=-1)
+        emb = torch.cat((sine_embed(delta, w // 2, scale_m=scale), shared[:, None].expand(-1, a, -1)), dim=-1)
+        return q + self.goal_encoder(emb) * guidance.has_goal.view(-1, 1, 1)
+
+    def _goal(self, guidance: Guidance | None) -> tuple | None:
+        return None if guidance is None else (guidance.mu, guidance.has_goal)
+
+    def decode(self, per: PerceptionOutput, noisy_xy: torch.Tensor, ref_xy: torch.Tensor, t: torch.Tensor,
+               guidance: Guidance | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """noisy_xy, ref_xy (B,A,T,2) metres, t (B,) -> per layer (logits (B,A), trajectories (B,A,T,3))."""
+        q = self.queries(noisy_xy, ref_xy, guidance)
         t_emb = self.time_mlp(timestep_embed(t, self.cfg.perception.width))
-        xy = noisy_xy
+        xy = ref_xy if self.cfg.output_ref == "clean" else noisy_xy
+        g_feat = None if guidance is None else guidance.g_feat
+        has_goal = None if guidance is None else guidance.has_goal
         outs = []
         for layer in self.layers:
-            q, logits, traj = layer(q, xy, per, t_emb, g_feat, has_goal)
+            q, logits, traj = layer(q, xy, per, t_emb, g_feat, has_goal, self._goal(guidance))
             outs.append((logits, traj))
             xy = traj[..., :2].detach()
         return outs
 
+    def _noised(self, ref_xy: torch.Tensor, t: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        """ref (B,A,T,2) metres noised to timestep t in normalised space (clamped to [-1, 1]), back in metres."""
+        x0 = self.normalize(ref_xy)
+        noise = diffusion_noise(tuple(x0.shape), self.cfg.noise, generator).to(x0.device)
+        return self.denormalize(self.schedule.add_noise(x0, noise, t).clamp(-1, 1))
+
     def forward_train(self, inputs: dict[str, torch.Tensor], mu: torch.Tensor | None, b: torch.Tensor | None,
                       has_goal: torch.Tensor | None, generator: torch.Generator | None = None) -> dict:
-        """Noise the anchors to t ~ U[0, train_t_max) and decode; returns layer outputs and perception."""
+        """Noise the anchors (half of them first moved by a smooth reference jitter) to t ~ U[0, train_t_max) and
+        decode; returns layer outputs and perception."""
         per = self.encode(inputs)
         bsz = inputs["ego_status"].shape[0]
         dev = self.anchors.device
         t = torch.randint(0, self.cfg.train_t_max, (bsz,), generator=generator, device="cpu").to(dev)
-        x0 = self.normalize(self.anchors)[None].expand(bsz, -1, -1, -1)
-        noise = torch.randn(x0.shape, generator=generator, device="cpu").to(dev)
-        noisy = self.denormalize(self.schedule.add_noise(x0, noise, t).clamp(-1, 1))
-        return {"layers": self.decode(per, noisy, t, self.guidance_terms(per, mu, b, has_goal)), "perception": per}
+        ref = self.anchors[None].expand(bsz, -1, -1, -1)
+        if self.cfg.ref_jitter_m > 0 and self.cfg.output_ref == "clean":
+            jitter = diffusion_noise(tuple(ref.shape), "smooth", generator).to(dev) * self.cfg.ref_jitter_m
+            keep = (torch.rand(bsz, generator=generator) < 0.5).to(dev).view(-1, 1, 1, 1)
+            ref = ref + jitter * keep
+        noisy = self._noised(ref, t, generator)
+        guidance = self.guidance_terms(per, mu, b, has_goal)
+        return {"layers": self.decode(per, noisy, ref, t, guidance), "perception": per}
 
     def sample(self, per: PerceptionOutput, mu: torch.Tensor | None, b: torch.Tensor | None,
                has_goal: torch.Tensor | None = None, generator: torch.Generator | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Truncated DDIM: anchors noised to trunc_t, infer_steps steps down to t = 0. -> (logits, trajectories)."""
-        guidance = self.guidance_terms(per, mu, b, has_goal)
-        return self._sample_with(per, guidance, generator)
+        return self._sample_with(per, self.guidance_terms(per, mu, b, has_goal), generator)
 
     @torch.inference_mode()
     def infer(self, sample: dict[str, np.ndarray], mu: np.ndarray | None = None,
               b: np.ndarray | None = None, seed: int = 0) -> dict:
-        """Single-sample inference for the service; mu None = goal-free planning (mode none)."""
+        """Single-sample inference for the service; mu None = goal-free planning (mode none). The noise seed is
+        fixed (0) by default, so the same inputs give the same plan in every frame and on every replay."""
         was_training = self.training
         if was_training:  # eval()/train() walk every submodule: only when needed (~3 ms on the tiny preset)
             self.eval()
@@ -302,51 +386,54 @@ class PlannerNet(nn.Module):
         sources = [*self.time_mlp.parameters(), *(p for layer in self.layers for p in layer.film.parameters())]
         return self._cache.get(("film", t), sources, compute)
 
-    def _sample_fast(self, per: PerceptionOutput, guidance: tuple, generator: torch.Generator
+    def _steps(self) -> list[int]:
+        return torch.linspace(self.cfg.trunc_t, 0, self.cfg.infer_steps).round().long().tolist()
+
+    def _next_step(self, traj: torch.Tensor, x_t: torch.Tensor, t: int, t_prev: int
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """DDIM from the layer output at t to t_prev: (noisy poses, their clean reference) in metres."""
+        x0_hat = self.normalize(traj[..., :2]).clamp(-1, 1)
+        x_prev = self.schedule.step(x0_hat, self.normalize(x_t), t, t_prev)
+        return self.denormalize(x_prev), traj[..., :2]
+
+    def _sample_fast(self, per: PerceptionOutput, guidance: Guidance | None, generator: torch.Generator
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """`_sample_with` for eval mode without autograd: step-invariant terms computed once per inference,
         timestep terms once per weights; the same arithmetic otherwise."""
         bsz = per.bev.shape[0]
         dev = self.anchors.device
-        steps = torch.linspace(self.cfg.trunc_t, 0, self.cfg.infer_steps).round().long().tolist()
-        x0 = self._cache.get("x0", [self.anchors, self.norm_lo, self.norm_hi],
-                             lambda: self.normalize(self.anchors)[None])
-        x0 = x0.expand(bsz, -1, -1, -1)
-        noise = torch.randn(x0.shape, generator=generator, device="cpu").to(dev)
-        x_t = self.schedule.add_noise(x0, noise, torch.full((bsz,), steps[0], device=dev)).clamp(-1, 1)
-        goal_q, g_feat, has_goal = guidance
+        steps = self._steps()
+        ref = self.anchors[None].expand(bsz, -1, -1, -1)
+        noisy = self._noised(ref, torch.full((bsz,), steps[0], device=dev), generator)
+        g_feat = None if guidance is None else guidance.g_feat
+        has_goal = None if guidance is None else guidance.has_goal
         ctxs = [layer.infer_context(per, g_feat, has_goal) for layer in self.layers]
+        goal = self._goal(guidance)
         logits = traj = None
-        a = x0.shape[1]
         for i, t in enumerate(steps):
-            xy = self.denormalize(x_t)
-            q = self.anchor_encoder(sine_embed(xy, self.point_dim).reshape(bsz, a, -1))
-            if goal_q is not None:
-                q = q + goal_q[:, None]
+            q = self.queries(noisy, ref, guidance)
+            xy = ref if self.cfg.output_ref == "clean" else noisy
             for layer, ctx, film in zip(self.layers, ctxs, self._film_terms(t), strict=True):
-                q, logits, traj = layer.forward_infer(q, xy, per.bev, film, ctx)
+                q, logits, traj = layer.forward_infer(q, xy, per.bev, film, ctx, goal)
                 xy = traj[..., :2]
             if i + 1 < len(steps):
-                x0_hat = self.normalize(traj[..., :2]).clamp(-1, 1)
-                x_t = self.schedule.step(x0_hat, x_t, t, steps[i + 1])
+                noisy, ref = self._next_step(traj, noisy, t, steps[i + 1])
         return logits, traj
 
-    def _sample_with(self, per: PerceptionOutput, guidance: tuple, generator: torch.Generator
+    def _sample_with(self, per: PerceptionOutput, guidance: Guidance | None, generator: torch.Generator
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         if inference_fast_path(self):
             return self._sample_fast(per, guidance, generator)
         bsz = per.bev.shape[0]
         dev = self.anchors.device
-        steps = torch.linspace(self.cfg.trunc_t, 0, self.cfg.infer_steps).round().long().tolist()
-        x0 = self.normalize(self.anchors)[None].expand(bsz, -1, -1, -1)
-        noise = torch.randn(x0.shape, generator=generator, device="cpu").to(dev)
-        x_t = self.schedule.add_noise(x0, noise, torch.full((bsz,), steps[0], device=dev)).clamp(-1, 1)
+        steps = self._steps()
+        ref = self.anchors[None].expand(bsz, -1, -1, -1)
+        noisy = self._noised(ref, torch.full((bsz,), steps[0], device=dev), generator)
         logits = traj = None
         for i, t in enumerate(steps):
-            logits, traj = self.decode(per, self.denormalize(x_t), torch.full((bsz,), t, device=dev), guidance)[-1]
+            logits, traj = self.decode(per, noisy, ref, torch.full((bsz,), t, device=dev), guidance)[-1]
             if i + 1 < len(steps):
-                x0_hat = self.normalize(traj[..., :2]).clamp(-1, 1)
-                x_t = self.schedule.step(x0_hat, x_t, t, steps[i + 1])
+                noisy, ref = self._next_step(traj, noisy, t, steps[i + 1])
         return logits, traj
 
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from fast_planner.config import PlannerConfig
+from fast_planner.config import LEGACY_DEFAULTS, PlannerConfig
 from fast_planner.loss import planner_loss
-from fast_planner.model import PlannerNet, load_planner
+from fast_planner.model import PlannerNet, diffusion_noise, load_planner
 from perception.encoder import prepare_inputs
 from perception.sampling import ego_xy_to_grid, sample_bev
 from schemas.presets import get_preset
@@ -164,3 +164,50 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path, data, vocab) -> None:
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read"):
         load_guidance(tmp_path / "junk.pt")
+
+
+def test_smooth_diffusion_noise_does_not_zigzag() -> None:
+    gen = torch.Generator().manual_seed(0)
+    iid = diffusion_noise((512, 20, 8, 2), "iid", gen)
+    smooth = diffusion_noise((512, 20, 8, 2), "smooth", gen)
+    assert abs(float(smooth.std()) - 1.0) < 0.05  # unit variance per pose, as the DDIM schedule assumes
+    second = lambda z: (z[..., 2:, :] - 2 * z[..., 1:-1, :] + z[..., :-2, :]).abs().mean()  # noqa: E731
+    assert float(second(smooth)) < 0.1 * float(second(iid))
+
+
+def test_clean_reference_output_is_not_the_input_noise(data, vocab) -> None:
+    """output_ref='clean': the plans are reference + offset, so re-seeding the noise moves them far less than the
+    noise itself; output_ref='noisy' passes the noise through (the first planner's zig-zag)."""
+    sample = {k: v[0] for k, v in data.items()}
+    moved = {}
+    for ref in ("clean", "noisy"):
+        torch.manual_seed(0)
+        cfg = PlannerConfig.from_preset(PRESET, output_ref=ref, noise="iid", trunc_t=50)
+        net = PlannerNet(cfg, vocab.anchors, vocab.vocab_id).eval()
+        a, b = (net.infer(sample, seed=s)["candidates"][..., :2] for s in (1, 2))
+        moved[ref] = float(np.abs(a - b).mean())
+    assert moved["clean"] < 0.25 * moved["noisy"]
+
+
+def test_goal_gate_pulls_the_plan_end_onto_mu(data, vocab) -> None:
+    torch.manual_seed(0)
+    net = PlannerNet(PlannerConfig.from_preset(PRESET, dropout=0.0), vocab.anchors, vocab.vocab_id).eval()
+    with torch.no_grad():
+        for layer in net.layers:  # no offsets, full trust in the goal: every plan must end on mu
+            layer.reg_head.net[-1].weight.zero_()
+            layer.reg_head.net[-1].bias.zero_()
+            layer.gate_head.bias.fill_(30.0)
+    sample = {k: v[0] for k, v in data.items()}
+    for mu in (np.array([30.0, 6.0]), np.array([45.0, -8.0])):
+        cands = net.infer(sample, mu=mu, b=np.array([0.5, 0.5]))["candidates"]
+        np.testing.assert_allclose(cands[:, -1, :2], np.broadcast_to(mu, (20, 2)), atol=1e-3)
+    free = net.infer(sample, mu=None)["candidates"]
+    assert not np.allclose(free[:, -1, :2], 30.0)
+
+
+def test_legacy_planner_config_keeps_its_behaviour() -> None:
+    cfg = PlannerConfig.from_preset(PRESET)
+    old = {k: v for k, v in cfg.to_dict().items() if k not in LEGACY_DEFAULTS}
+    legacy = PlannerConfig.from_dict(old)
+    assert legacy.output_ref == "noisy" and legacy.pose_embed_scale_m == 100.0 and not legacy.goal_gate
+    assert PlannerConfig.from_dict(cfg.to_dict()) == cfg

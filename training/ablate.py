@@ -13,6 +13,8 @@ Tables:
   with it and the plan is scored; n in {0, 3, 5, 10, 20} 2 Hz frames, plus the goal-free plan.
 - `planners`: the open-loop table of every planner row on the same samples (one scoring scene per sample,
   shared by all planners, so the scene's reference/human metrics are computed once).
+- `goal-response` (training.ablate_goal_response): one-path ADE goal-free / oracle goal / guidance goal, and the
+  plan end's shift per metre of goal shift, lateral and longitudinal, at small and large b.
 - `goals`: goal quality of a guidance net on a dataset: L2 error at 4 s of the raw and refined goal, Spearman
   correlation between the predicted b and the actual error, a b-vs-error plot and BEV pictures of confident
   and uncertain wrong goals.
@@ -38,7 +40,7 @@ import numpy as np
 
 from world.splits import SPLITS, parse_scenarios, parse_seeds
 
-TABLES = ("components", "extension", "horizon", "planners", "goals")
+TABLES = ("components", "extension", "horizon", "planners", "goals", "goal-response")
 COMPONENTS = (("M0", "diffusiondrive", "DiffusionDrive (no guidance)"),
               ("M1", "goalflow", "+ goal injection (raw goal)"),
               ("M2", "mimir-gauss", "+ Gaussian uncertainty"),
@@ -930,8 +932,10 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
+    from training.ablate_goal_response import markdown_goal_response, table_goal_response
+
     fn = {"components": table_components, "extension": table_extension, "horizon": table_horizon,
-          "planners": table_planners, "goals": table_goals}[args.table]
+          "planners": table_planners, "goals": table_goals, "goal-response": table_goal_response}[args.table]
     report = fn(args)
     report["wall_s"] = time.perf_counter() - t0
     path = Path(args.json)
@@ -940,7 +944,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot_dir and args.table in ("planners", "horizon"):
         report["plots"] = plot_report(report, args.plot_dir)
         path.write_text(json.dumps(_jsonable(report), indent=1))
-    md = markdown(report)
+    md = markdown_goal_response(report) if args.table == "goal-response" else markdown(report)
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(md)

@@ -60,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vocab-size", type=int, default=None, help="override the preset's vocabulary size")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/<name>_last.pt")
     parser.add_argument("--max-steps", type=int, default=None, help="stop each epoch after N steps (smoke runs)")
+    parser.add_argument("--goals", default=None, help="planner: train on this guidance checkpoint's own (mu, b) "
+                        "for each sample (precomputed once into OUT/<name>_goals.npz), as Mimir does")
+    parser.add_argument("--goal-share", type=float, default=1.0, help="with --goals: share of samples planned "
+                        "with the guidance goal (the rest: synthetic GT + Laplace goals)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -104,16 +108,26 @@ class GuidanceStep(nn.Module):
 
 def synthetic_guidance(gt_goal: torch.Tensor, cfg: PlannerConfig, gen: torch.Generator
                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Planner training guidance: b log-uniform per axis, mu = GT goal + Laplace(0, b) noise, and guidance
-    dropout. The planner thereby learns to trust small-b goals and to plan goal-free."""
+    """Planner training guidance: mu = GT goal + Laplace(0, b) noise with b per axis, and guidance dropout.
+
+    With `goal_b_median` set, 70% of the b are log-normal around the median the trained guidance network
+    predicts (the goals the planner meets at inference), the rest log-uniform over goal_noise_b_range, so b keeps
+    its meaning from "certain" to "no idea". The planner thereby learns how far to trust each goal."""
     n = gt_goal.shape[0]
     lo, hi = math.log(cfg.goal_noise_b_range[0]), math.log(cfg.goal_noise_b_range[1])
     b = torch.exp(lo + (hi - lo) * torch.rand(n, 2, generator=gen))
+    if cfg.goal_b_median is not None:
+        typical = torch.tensor(cfg.goal_b_median).log() + 0.6 * torch.randn(n, 2, generator=gen)
+        use = torch.rand(n, 1, generator=gen) < 0.7
+        b = torch.where(use, typical.exp().clamp(0.1, math.exp(hi)), b)
     u = torch.rand(n, 2, generator=gen) - 0.5
     noise = -b * torch.sign(u) * torch.log1p(-2 * u.abs().clamp(max=0.4999))
     has_goal = (torch.rand(n, generator=gen) >= cfg.guidance_dropout).float()
     dev = gt_goal.device
     return gt_goal + noise.to(dev), b.to(dev), has_goal.to(dev)
+
+
+ORACLE_B_M = 0.5  # b given with the logged 4 s position in the one-path "oracle" validation
 
 
 class PlannerStep(nn.Module):
@@ -128,17 +142,69 @@ class PlannerStep(nn.Module):
         mu, b, has_goal = synthetic_guidance(gt_goal, net.cfg, gen)
         if not self.training:
             has_goal = torch.ones_like(has_goal)
+        elif "goal_mu" in batch and net.cfg.guidance_goal_share > 0:
+            use = (torch.rand(mu.shape[0], generator=gen) < net.cfg.guidance_goal_share).to(mu.device)[:, None]
+            mu = torch.where(use, batch["goal_mu"].float(), mu)
+            b = torch.where(use, batch["goal_b"].float(), b)
         if net.cfg.guidance == "none":
             mu = b = has_goal = None
         out = net.forward_train(inputs, mu, b, has_goal, generator=gen)
         loss, parts = planner_loss(net.cfg, out, batch, net.anchors)
         if not self.training:
-            with torch.no_grad():
-                gt = batch["trajectory"].float()
-                logits, traj = net.sample(out["perception"], None, None, generator=gen)
-                best = traj[torch.arange(gt.shape[0]), logits.argmax(-1)]
-                parts["ade_none_m"] = float(torch.linalg.norm(best[..., :2] - gt[..., :2], dim=-1).mean())
+            guided = (batch["goal_mu"].float(), batch["goal_b"].float()) if "goal_mu" in batch else None
+            parts.update(one_path_ade(net, out["perception"], batch["trajectory"].float(), mu, b, guided))
         return loss, parts
+
+
+@torch.no_grad()
+def one_path_ade(net: PlannerNet, per, gt: torch.Tensor, mu: torch.Tensor | None,  # noqa: ANN001 - PerceptionOutput
+                 b: torch.Tensor | None, guided: tuple[torch.Tensor, torch.Tensor] | None = None
+                 ) -> dict[str, float]:
+    """ADE of the inference path (`sample`, fixed noise seed) goal-free, with the oracle goal (the logged 4 s
+    position, b = ORACLE_B_M), with the synthetic training goal and, when known, the guidance network's goal:
+    one path, so they compare."""
+    def ade(m: torch.Tensor | None, s: torch.Tensor | None) -> float:
+        logits, traj = net.sample(per, m, s, generator=torch.Generator().manual_seed(0))
+        best = traj[torch.arange(gt.shape[0]), logits.argmax(-1)]
+        return float(torch.linalg.norm(best[..., :2] - gt[..., :2], dim=-1).mean())
+
+    parts = {"ade_none_m": ade(None, None)}
+    if net.cfg.guidance != "none":
+        parts["ade_oracle_m"] = ade(gt[:, -1, :2], torch.full_like(gt[:, -1, :2], ORACLE_B_M))
+        parts["ade_goal_m"] = ade(mu, b)
+        if guided is not None:
+            parts["ade_guidance_m"] = ade(*guided)
+    return parts
+
+
+@torch.no_grad()
+def guidance_goals(samples: SampleSet, path: Path, preset: str, vocab_id: str, device: torch.device,
+                   cache: Path, show: bool, batch: int = 64) -> dict[str, np.ndarray]:
+    """The trained guidance network's (mu, b) on every sample, cached by dataset and checkpoint."""
+    import hashlib
+
+    from slow_guidance.model import load_guidance
+
+    key = f"{samples.manifest_hash}-{hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]}"
+    if cache.exists():
+        with np.load(cache) as z:
+            if str(z["key"]) == key:
+                return {"goal_mu": z["goal_mu"], "goal_b": z["goal_b"]}
+    net = load_guidance(path, preset=preset, vocab_id=vocab_id, device=device)
+    mus, bs = [], []
+    bar = _progress((len(samples) + batch - 1) // batch, f"guidance goals from {path}", show)
+    for start in range(0, len(samples), batch):
+        idx = np.arange(start, min(start + batch, len(samples)))
+        out = net(prepare_inputs(samples.batch(idx, device), device), with_aux=False)
+        mus.append(out["mu"].float().cpu().numpy())
+        bs.append(out["b"].float().cpu().numpy())
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    goals = {"goal_mu": np.concatenate(mus).astype(np.float32), "goal_b": np.concatenate(bs).astype(np.float32)}
+    np.savez(cache, key=key, **goals)
+    return goals
 
 
 def _dist_info() -> tuple[int, int]:
@@ -191,9 +257,18 @@ def _train(args: argparse.Namespace, name: str, network: str, overrides: dict, r
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     samples = load_samples(args.data, preset, args.max_samples)
-    train, val = split_by_episode(samples, args.val_fraction, args.seed)
     vocab_size = args.vocab_size or preset.vocab_size
-    voc = _vocabulary(out_dir, train, vocab_size, preset.n_anchors, args.seed, rank, world)
+    voc = _vocabulary(out_dir, split_by_episode(samples, args.val_fraction, args.seed)[0], vocab_size,
+                      preset.n_anchors, args.seed, rank, world)
+    if args.goals:
+        if network != "planner" or overrides.get("guidance") == "none":
+            raise ValueError("--goals applies to a goal-conditioned planner (planner, baseline mimir or goalflow)")
+        if not 0 < args.goal_share <= 1:
+            raise ValueError("--goal-share must be in (0, 1]")
+        overrides["guidance_goal_share"] = args.goal_share
+        samples.arrays.update(guidance_goals(samples, Path(args.goals), preset.name, voc.vocab_id, device,
+                                             out_dir / f"{name}_goals.npz", rank == 0 and not args.no_progress))
+    train, val = split_by_episode(samples, args.val_fraction, args.seed)
     if network == "guidance":
         cfg: GuidanceConfig | PlannerConfig = GuidanceConfig.from_preset(preset, vocab_size=vocab_size, **overrides)
         net: nn.Module = GuidanceNet(cfg, voc.goals, voc.vocab_id)

@@ -1,0 +1,140 @@
+"""`mimir ablate goal-response`: does the planner follow its goal? One sampling path, paired per sample.
+
+For each sample of a dataset and each planner:
+- one-path ADE (the inference path: `EvalPlanner.plan`, fixed noise seed) goal-free, with the oracle goal (the
+  logged 4 s position, b = ORACLE_B) and with the planner's own guidance goal; the oracle / goal-free ratio with a
+  bootstrap 95% interval, and the paired differences;
+- the goal response: the oracle goal is moved sideways by +-LAT_SHIFT_M and forward/back by +-LON_SHIFT_M, and the
+  plan end's shift along that axis per metre of goal shift is measured at each b in RESPONSE_B (the same b on both
+  axes). 1 = the plan ends where the goal moved to, 0 = the goal is ignored.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+ORACLE_B = 0.5
+RESPONSE_B = (0.5, 1.0, 8.0)
+LAT_SHIFT_M = 5.0
+LON_SHIFT_M = 10.0
+GOAL_FREE_ONLY = ("diffusiondrive",)
+
+
+def _ade(poses: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.linalg.norm(poses[:, :2] - truth[:, :2], axis=1).mean())
+
+
+def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray) -> dict[str, Any]:
+    """ADE goal-free / oracle / guidance and the per-metre end shifts of one sample (see the module docstring)."""
+    from training.planners import check_poses
+
+    def plan(goal: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+        return check_poses(pl.plan(sample, None, goal))
+
+    end = np.asarray(truth[-1, :2], np.float64)
+    out: dict[str, Any] = {"ade_none": _ade(plan(None), truth)}
+    if not pl.guided:
+        return out
+    out["ade_oracle"] = _ade(plan((end, np.full(2, ORACLE_B))), truth)
+    g = pl.guide(sample)
+    out["ade_guidance"] = _ade(plan((np.asarray(g["mu"]), np.asarray(g["b"]))), truth)
+    for b in RESPONSE_B:
+        bb = np.full(2, b)
+        base = plan((end, bb))[-1, :2]
+        for axis, name, shift in ((1, "lat", LAT_SHIFT_M), (0, "lon", LON_SHIFT_M)):
+            moved = []
+            for sign in (1.0, -1.0):
+                goal = end.copy()
+                goal[axis] += sign * shift
+                moved.append((plan((goal, bb))[-1, axis] - base[axis]) / (sign * shift))
+            out[f"resp_{name}_b{b:g}"] = float(np.mean(moved))
+    return out
+
+
+def _ratio_ci(num: np.ndarray, den: np.ndarray, seed: int = 0, n_boot: int = 2000) -> tuple[float, float, float]:
+    """mean(num) / mean(den) and its paired bootstrap 95% interval."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(num), (n_boot, len(num)))
+    boots = num[idx].mean(axis=1) / np.maximum(den[idx].mean(axis=1), 1e-9)
+    return float(num.mean() / max(den.mean(), 1e-9)), float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
+
+
+def _mean_ci(v: np.ndarray) -> tuple[float, float]:
+    return float(v.mean()), float(1.96 * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+
+
+def table_goal_response(args: argparse.Namespace) -> dict[str, Any]:
+    from training.ablate import _spread
+    from training.evaluate import get_planner
+    from world.dataset import SampleReader
+
+    if not args.data:
+        raise ValueError("the goal-response table needs --data DIR (a dataset with the logged 4 s trajectory)")
+    reader = SampleReader(args.data)
+    idx = _spread(list(range(len(reader))), args.max_samples or 250)
+    from training.ablate import ALL_PLANNERS
+
+    names = [p.strip() for p in args.planners.split(",") if p.strip()]
+    if names == list(ALL_PLANNERS):  # the --planners default is every row; here only the learned diffusion ones
+        names = ["diffusiondrive", "goalflow", "mimir"]
+    report: dict[str, Any] = {"table": "goal-response", "data": args.data, "checkpoint_dir": args.checkpoint_dir,
+                              "oracle_b": ORACLE_B, "response_b": list(RESPONSE_B), "lat_shift_m": LAT_SHIFT_M,
+                              "lon_shift_m": LON_SHIFT_M, "rows": {}}
+    from tqdm import tqdm
+
+    for name in names:
+        pl = get_planner(name, args.checkpoint_dir)
+        if not pl.uses_sample:
+            raise ValueError(f"planner {name!r} plans from the privileged scene, not from sensors: no goal to follow")
+        recs = []
+        for i in tqdm(idx, desc=f"goal-response {name}", disable=args.no_progress, dynamic_ncols=True):
+            s = reader[i]
+            sample = {k: s[k] for k in ("camera", "lidar_bev", "ego_status")}
+            recs.append(sample_response(pl, sample, np.asarray(s["trajectory"], np.float64)))
+        row: dict[str, Any] = {"n": len(recs), "per_sample": recs}
+        none = np.array([r["ade_none"] for r in recs])
+        row["ade_none_m"] = _mean_ci(none)
+        if pl.guided:
+            for key in ("ade_oracle", "ade_guidance"):
+                v = np.array([r[key] for r in recs])
+                row[f"{key}_m"] = _mean_ci(v)
+                row[f"{key}_minus_none_m"] = _mean_ci(v - none)
+                row[f"{key}_over_none"] = _ratio_ci(v, none)
+            for key in recs[0]:
+                if key.startswith("resp_"):
+                    row[key] = _mean_ci(np.array([r[key] for r in recs]))
+        report["rows"][name] = row
+    return report
+
+
+def _ci(v: tuple[float, float], digits: int = 2) -> str:
+    return f"{v[0]:.{digits}f} ± {v[1]:.{digits}f}"
+
+
+def markdown_goal_response(report: dict[str, Any]) -> str:
+    lines = [f"Goal use on one sampling path ({report['data']}; oracle = logged 4 s position with b = "
+             f"{report['oracle_b']} m; ± = 95% interval; ratio interval by paired bootstrap)", "",
+             "| planner | n | ADE goal-free (m) | ADE oracle (m) | ADE guidance (m) | oracle / goal-free | "
+             "guidance - goal-free (m) |", "|---|---|---|---|---|---|---|"]
+    for name, r in report["rows"].items():
+        if "ade_oracle_m" not in r:
+            lines.append(f"| {name} | {r['n']} | {_ci(r['ade_none_m'])} | - | - | - | - |")
+            continue
+        ratio = r["ade_oracle_over_none"]
+        lines.append(f"| {name} | {r['n']} | {_ci(r['ade_none_m'])} | {_ci(r['ade_oracle_m'])} | "
+                     f"{_ci(r['ade_guidance_m'])} | {ratio[0]:.2f} [{ratio[1]:.2f}, {ratio[2]:.2f}] | "
+                     f"{_ci(r['ade_guidance_minus_none_m'])} |")
+    bs = report["response_b"]
+    lines += ["", f"Goal response: plan-end shift per metre of goal shift (lateral ±{report['lat_shift_m']:g} m, "
+              f"longitudinal ±{report['lon_shift_m']:g} m) at b = " + ", ".join(f"{b:g}" for b in bs) + " m", "",
+              "| planner | " + " | ".join(f"lat b={b:g}" for b in bs) + " | " +
+              " | ".join(f"lon b={b:g}" for b in bs) + " |", "|---|" + "---|" * (2 * len(bs))]
+    for name, r in report["rows"].items():
+        if f"resp_lat_b{bs[0]:g}" not in r:
+            continue
+        cells = [_ci(r[f"resp_{ax}_b{b:g}"]) for ax in ("lat", "lon") for b in bs]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
