@@ -8,7 +8,7 @@ from perception.encoder import PerceptionBackedConfig, PerceptionConfig
 from schemas.presets import Preset
 
 GUIDANCE_KINDS = ("uncertainty", "deterministic", "none")  # Mimir (M2/M3), GoalFlow-like (M1), DiffusionDrive (M0)
-NOISE_KINDS = ("iid", "smooth")
+NOISE_KINDS = ("iid", "smooth", "none")  # "none": decode the references themselves (an inference ablation)
 OUTPUT_REFS = ("noisy", "clean")
 
 # What a config dict written before these fields existed meant (the first shipped planner): old checkpoints

@@ -89,6 +89,8 @@ def diffusion_noise(shape: tuple[int, ...], kind: str, generator: torch.Generato
     whole plan sideways or bends it, but never makes it zig-zag."""
     if kind == "iid":
         return torch.randn(shape, generator=generator, device="cpu")
+    if kind == "none":
+        return torch.zeros(shape)
     horizon = shape[-2]
     z = torch.randn((2, *shape[:-2], 1, shape[-1]), generator=generator, device="cpu")
     tau = (torch.arange(horizon, dtype=torch.float32) + 1) / horizon

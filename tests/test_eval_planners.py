@@ -158,3 +158,14 @@ def test_baseline_step_trains_and_reloads(ckpt_dir: Path, tmp_path: Path) -> Non
     assert model.infer({k: arrays[k][0] for k in ("camera", "lidar_bev", "ego_status")})["poses"].shape == (8, 3)
     with pytest.raises(ValueError, match="holds a 'baseline:mlp' model"):
         load_baseline(ckpt_dir / "baseline_mlp.pt", "transfuser")
+
+
+def test_planner_variant_names() -> None:
+    from training.planners import split_variant
+
+    assert canonical_name("Mimir@noise=none@trunc_t=0") == "mimir@noise=none@trunc_t=0"
+    assert split_variant("mimir@dir=runs/x@seed=frame") == ("mimir", {"dir": "runs/x", "seed": "frame"})
+    with pytest.raises(ValueError, match="bad planner option"):
+        canonical_name("mimir@colour=red")
+    with pytest.raises(ValueError, match="diffusion planners only"):
+        canonical_name("cv@noise=none")

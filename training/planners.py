@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from fast_planner.config import NOISE_KINDS
 from perception.checkpoint import SHIPPED_DIR
 from schemas.presets import PRESETS
 
@@ -64,12 +65,34 @@ def default_checkpoint_dir(preset: str = DEFAULT_PRESET) -> Path:
     return SHIPPED_DIR / preset
 
 
+# Inference variants of a diffusion planner, for ablations: NAME@key=value@key=value, e.g.
+# mimir@noise=none@trunc_t=0 or diffusiondrive@dir=runs/old. Keys: dir (checkpoint dir of this row), trunc_t,
+# steps (DDIM steps), noise (iid, smooth, none), seed (an integer, or "frame": a new seed every call).
+VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed")
+
+
+def split_variant(name: str) -> tuple[str, dict[str, str]]:
+    """'mimir@noise=iid' -> ('mimir', {'noise': 'iid'}); ValueError (one line) for a malformed option."""
+    base, *opts = name.split("@")
+    out = {}
+    for opt in opts:
+        key, sep, value = opt.partition("=")
+        if not sep or key not in VARIANT_KEYS or not value:
+            raise ValueError(f"bad planner option {opt!r} in {name!r}; use key=value with key in "
+                             f"{', '.join(VARIANT_KEYS)}")
+        out[key] = value
+    return base, out
+
+
 def canonical_name(name: str) -> str:
-    """The planner's canonical name; ValueError (one line) for an unknown one."""
-    key = ALIASES.get(name.strip().lower(), name.strip().lower())
+    """The planner's canonical name (with its @options); ValueError (one line) for an unknown one."""
+    base, opts = split_variant(name.strip())
+    key = ALIASES.get(base.lower(), base.lower())
     if key not in PLANNER_NAMES:
         raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(PLANNER_NAMES)}")
-    return key
+    if opts and key not in ("diffusiondrive", "goalflow", "mimir-gauss", "mimir"):
+        raise ValueError(f"planner options ({name!r}) apply to the diffusion planners only")
+    return "@".join([key, *(f"{k}={v}" for k, v in opts.items())])
 
 
 def check_poses(poses: Any) -> np.ndarray:
@@ -174,7 +197,8 @@ class DiffusionPlanner(EvalPlanner):
         self.guidance = guidance if goal_source != "none" else None
         self.goal_source = goal_source
         self.guided = self.guidance is not None
-        self.seed = seed
+        self.seed: int | None = seed  # None: a new noise seed every call (ablation only; the runtime uses 0)
+        self._calls = 0
         self.preset = _preset_of(planner.cfg.perception)
         if self.guidance is not None:
             gp = _preset_of(self.guidance.cfg.perception)
@@ -202,7 +226,28 @@ class DiffusionPlanner(EvalPlanner):
         if goal is not None and self.guidance is not None:
             mu = np.asarray(goal[0], np.float32).reshape(2)
             b = None if self.goal_source == "raw" else np.asarray(goal[1], np.float32).reshape(2)
-        return check_poses(self.planner.infer(sample, mu, b, seed=self.seed)["poses"])
+        self._calls += 1
+        seed = self.seed if self.seed is not None else 1_000_003 * self._calls
+        return check_poses(self.planner.infer(sample, mu, b, seed=seed)["poses"])
+
+    def apply_options(self, opts: dict[str, str]) -> None:
+        """Inference options of a planner variant (see VARIANT_KEYS); the weights stay as trained."""
+        cfg = self.planner.cfg
+        try:
+            if "trunc_t" in opts:
+                cfg.trunc_t = int(opts["trunc_t"])
+            if "steps" in opts:
+                cfg.infer_steps = int(opts["steps"])
+            if "seed" in opts:
+                self.seed = None if opts["seed"] == "frame" else int(opts["seed"])
+        except ValueError as e:
+            raise ValueError(f"planner {self.name!r}: {e}") from None
+        if "noise" in opts:
+            if opts["noise"] not in NOISE_KINDS:
+                raise ValueError(f"planner {self.name!r}: noise must be one of {', '.join(NOISE_KINDS)}")
+            cfg.noise = opts["noise"]
+        if not 0 <= cfg.trunc_t < cfg.num_train_timesteps or cfg.infer_steps < 1:
+            raise ValueError(f"planner {self.name!r}: need 0 <= trunc_t < {cfg.num_train_timesteps} and steps >= 1")
 
 
 def _scene_planner(name: str) -> ScenePlanner:
@@ -215,7 +260,8 @@ def _scene_planner(name: str) -> ScenePlanner:
 def checkpoint_paths(name: str, checkpoint_dir: str | Path | None = None) -> list[Path]:
     """The checkpoint files a planner needs (empty for rule-based ones); FileNotFoundError (one line) if
     one is missing."""
-    name = canonical_name(name)
+    name, opts = split_variant(canonical_name(name))
+    checkpoint_dir = opts.get("dir", checkpoint_dir)
     root = Path(checkpoint_dir) if checkpoint_dir is not None else default_checkpoint_dir()
     paths = []
     for fname, target in _FILES.get(name, []):
@@ -231,7 +277,13 @@ def load_planner_by_name(name: str, checkpoint_dir: str | Path | None = None,
                          device: str = "cpu") -> EvalPlanner:
     """Build the evaluation planner `name` (PLANNER_NAMES); learned ones load their checkpoints from
     `checkpoint_dir` (default checkpoints/tiny/). One-line ValueError / FileNotFoundError on any problem."""
-    name = canonical_name(name)
+    full = canonical_name(name)
+    name, opts = split_variant(full)
+    if opts:
+        pl = load_planner_by_name(name, opts.get("dir", checkpoint_dir), device)
+        pl.name = full
+        pl.apply_options(opts)  # type: ignore[attr-defined]
+        return pl
     if name in SCENE_PLANNERS:
         return _scene_planner(name)
     paths = checkpoint_paths(name, checkpoint_dir)
