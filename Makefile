@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
-.PHONY: demo test lint install clean checkpoint refresh-replay baselines
+.PHONY: demo test lint install clean checkpoint refresh-replay baselines test-data
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -29,16 +29,15 @@ lint: $(STAMP)
 clean:
 	rm -rf $(VENV) runs .pytest_cache
 
-# Reproduce the shipped tiny checkpoint (seed 0): dataset of ~21k train samples, then guidance and planner
-# trained side by side (1 thread each), then copied to checkpoints/tiny/. See docs/results.md for timings.
+# Reproduce the shipped tiny checkpoint (seed 0): dataset of ~25k train samples from 860 expert episodes, then
+# guidance (3 epochs) and planner (2 epochs) trained side by side (1 thread each), then copied to checkpoints/tiny/.
+# See docs/results.md for timings.
 TRAIN_SCENARIOS := highway,merge,exit,roundabout,intersection,racetrack,two-way
 checkpoint: $(STAMP)
 	$(BIN)/mimir world dataset --out data/train --split train --episodes 860 --workers 2 \
 		--scenarios $(TRAIN_SCENARIOS) --overwrite
-	$(BIN)/mimir world dataset --out data/train2 --split train --episodes 140 --seeds 5000:6000 --workers 2 \
-		--scenarios $(TRAIN_SCENARIOS) --overwrite
-	$(BIN)/python -m training.make_checkpoint --data data/train,data/train2 --out runs/train-tiny --seed 0 \
-		--guidance-epochs 3 --planner-epochs 3
+	$(BIN)/python -m training.make_checkpoint --data data/train --out runs/train-tiny --seed 0 \
+		--guidance-epochs 3 --planner-epochs 2
 
 # Re-record the replay regression recording after the shipped checkpoint changed.
 refresh-replay: $(STAMP)
@@ -47,15 +46,23 @@ refresh-replay: $(STAMP)
 	cp runs/replay-refresh/*/session.mcap tests/data/replay_session.mcap
 
 # The baselines of docs/results.md (M0 DiffusionDrive, M1 GoalFlow-like, M2 Gaussian guidance, MLP, TransFuser),
-# trained into runs/train-tiny/ next to the shipped M3 pair with its vocabulary, and the test-split dataset the
-# tables use. Needs data/train and data/train2 (`make checkpoint` makes them). About 70 min on 2 cores.
-BASE_ARGS := --preset tiny --data data/train,data/train2 --out runs/train-tiny --seed 0 --threads 1
+# trained into runs/train-tiny/ next to the shipped M3 pair with its vocabulary, then shipped into checkpoints/tiny/.
+# Every diffusion row and TransFuser get the planner's 2 epochs. Needs data/train (`make checkpoint` makes it).
+BASE_ARGS := --preset tiny --data data/train --out runs/train-tiny --seed 0 --threads 1
+BASELINE_FILES := baseline_diffusiondrive.pt baseline_goalflow.pt baseline_mimir-gaussian.pt baseline_mlp.pt \
+	baseline_transfuser.pt
 baselines: $(STAMP)
 	mkdir -p runs/train-tiny
 	for f in guidance.pt planner.pt vocabulary.npz; do cp -n checkpoints/tiny/$$f runs/train-tiny/; done
-	$(BIN)/mimir world dataset --out data/test --split test --episodes 64 --workers 2 --overwrite
 	$(BIN)/mimir train baseline diffusiondrive $(BASE_ARGS) --epochs 2
 	$(BIN)/mimir train baseline goalflow $(BASE_ARGS) --epochs 2
-	$(BIN)/mimir train baseline mimir-gaussian $(BASE_ARGS) --epochs 2
+	$(BIN)/mimir train baseline mimir-gaussian $(BASE_ARGS) --epochs 3
 	$(BIN)/mimir train baseline mlp $(BASE_ARGS) --epochs 3
 	$(BIN)/mimir train baseline transfuser $(BASE_ARGS) --epochs 2
+	for f in $(BASELINE_FILES); do cp runs/train-tiny/$$f checkpoints/tiny/; done
+
+# The test data of docs/results.md: data/test (64 test-split episodes) and data/test2 (seeds 200064-200191, the
+# samples the targets were checked on).
+test-data: $(STAMP)
+	$(BIN)/mimir world dataset --out data/test --split test --episodes 64 --workers 2 --overwrite
+	$(BIN)/mimir world dataset --out data/test2 --split test --seeds 200064:200192 --workers 2 --overwrite

@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="tiny")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--guidance-epochs", type=int, default=3)
-    p.add_argument("--planner-epochs", type=int, default=4)
+    p.add_argument("--planner-epochs", type=int, default=2)
     p.add_argument("--no-install", action="store_true", help="do not copy into checkpoints/<preset>/")
     args = p.parse_args(argv)
     out = Path(args.out)
