@@ -56,7 +56,7 @@ baselines: $(STAMP)
 	for f in guidance.pt planner.pt vocabulary.npz; do cp -n checkpoints/tiny/$$f runs/train-tiny/; done
 	$(BIN)/mimir train baseline diffusiondrive $(BASE_ARGS) --epochs 2
 	$(BIN)/mimir train baseline goalflow $(BASE_ARGS) --epochs 2
-	$(BIN)/mimir train baseline mimir-gaussian $(BASE_ARGS) --epochs 3
+	$(BIN)/mimir train baseline mimir-gaussian $(BASE_ARGS) --epochs 2
 	$(BIN)/mimir train baseline mlp $(BASE_ARGS) --epochs 3
 	$(BIN)/mimir train baseline transfuser $(BASE_ARGS) --epochs 2
 	for f in $(BASELINE_FILES); do cp runs/train-tiny/$$f checkpoints/tiny/; done

@@ -123,6 +123,27 @@ def test_goals_on_a_tiny_dataset(tmp_path: Path, ck: Path) -> None:
     assert "mimir-gauss" in md
 
 
+def test_goal_response_on_a_tiny_dataset(tmp_path: Path, ck: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from training.ablate_goal_response import RESPONSE_B
+    from world.dataset import write_dataset
+
+    data = tmp_path / "ds"
+    write_dataset(data, "test", [("highway", 200000)], duration_s=8.0, workers=1, progress=False)
+    r, md = _ablate(tmp_path, "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--planners",
+                    "diffusiondrive,mimir", "--max-samples", "3")
+    m, d = r["rows"]["mimir"], r["rows"]["diffusiondrive"]
+    assert m["n"] == d["n"] == 3 and len(m["per_sample"]) == 3
+    assert "ade_oracle_m" in m and "ade_oracle_m" not in d  # M0 has no goal to follow
+    ratio, lo, hi = m["ade_oracle_over_none"]
+    assert lo <= ratio <= hi and ratio > 0
+    for b in RESPONSE_B:
+        assert np.isfinite(m[f"resp_lat_b{b:g}"][0]) and np.isfinite(m[f"resp_lon_b{b:g}"][0])
+    assert "oracle / goal-free" in md and "lat b=0.5" in md
+    rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--planners", "cv",
+                   "--json", str(tmp_path / "cv.json")])
+    assert rc == 2 and "privileged scene" in capsys.readouterr().err
+
+
 def test_markdown_handles_missing_values() -> None:
     rep = {"table": "planners", "rows": {"cv": {"n": 0, "pdms": None, "epdms": None, "epdms_ci95": None,
                                                 "metrics": {}}}}
