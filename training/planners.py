@@ -67,8 +67,10 @@ def default_checkpoint_dir(preset: str = DEFAULT_PRESET) -> Path:
 
 # Inference variants of a diffusion planner, for ablations: NAME@key=value@key=value, e.g.
 # mimir@noise=none@trunc_t=0 or diffusiondrive@dir=runs/old. Keys: dir (checkpoint dir of this row), trunc_t,
-# steps (DDIM steps), noise (iid, smooth, none), seed (an integer, or "frame": a new seed every call).
-VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed")
+# steps (DDIM steps), noise (iid, smooth, none), seed (an integer, or "frame": a new seed every call),
+# goal_weight (W > 0: pick the candidate maximising log score + W * log Laplace(end | mu, b), a goal term in mode
+# selection; GoalFlow picks the candidate nearest its goal).
+VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed", "goal_weight")
 
 
 def split_variant(name: str) -> tuple[str, dict[str, str]]:
@@ -199,6 +201,7 @@ class DiffusionPlanner(EvalPlanner):
         self.guided = self.guidance is not None
         self.seed: int | None = seed  # None: a new noise seed every call (ablation only; the runtime uses 0)
         self._calls = 0
+        self.goal_weight = 0.0
         self.preset = _preset_of(planner.cfg.perception)
         if self.guidance is not None:
             gp = _preset_of(self.guidance.cfg.perception)
@@ -228,7 +231,13 @@ class DiffusionPlanner(EvalPlanner):
             b = None if self.goal_source == "raw" else np.asarray(goal[1], np.float32).reshape(2)
         self._calls += 1
         seed = self.seed if self.seed is not None else 1_000_003 * self._calls
-        return check_poses(self.planner.infer(sample, mu, b, seed=seed)["poses"])
+        out = self.planner.infer(sample, mu, b, seed=seed)
+        if self.goal_weight > 0 and mu is not None:
+            scale = np.maximum(b if b is not None else np.ones(2), 0.1)
+            ll = -(np.abs(out["candidates"][:, -1, :2] - mu) / scale).sum(axis=1)
+            pick = np.log(np.maximum(out["candidate_scores"], 1e-6)) + self.goal_weight * ll
+            return check_poses(out["candidates"][int(np.argmax(pick))])
+        return check_poses(out["poses"])
 
     def apply_options(self, opts: dict[str, str]) -> None:
         """Inference options of a planner variant (see VARIANT_KEYS); the weights stay as trained."""
@@ -240,6 +249,8 @@ class DiffusionPlanner(EvalPlanner):
                 cfg.infer_steps = int(opts["steps"])
             if "seed" in opts:
                 self.seed = None if opts["seed"] == "frame" else int(opts["seed"])
+            if "goal_weight" in opts:
+                self.goal_weight = float(opts["goal_weight"])
         except ValueError as e:
             raise ValueError(f"planner {self.name!r}: {e}") from None
         if "noise" in opts:
