@@ -48,10 +48,11 @@ def test_horizon_short(tmp_path: Path, ck: Path) -> None:
 
 
 def test_planners_share_samples(tmp_path: Path, ck: Path) -> None:
-    r, md = _ablate(tmp_path, "planners", "--checkpoint-dir", str(ck), "--planners", "cv,mimir,expert", "--seeds",
-                    "200000:200001", "--scenarios", "highway", "--duration", "7", "--samples-per-episode", "1",
-                    progress=True)
-    assert list(r["rows"]) == ["cv", "mimir", "expert"]
+    r, md = _ablate(tmp_path, "planners", "--checkpoint-dir", str(ck), "--planners", "cv,mimir,expert,mimir@noise=none",
+                    "--seeds", "200000:200001", "--scenarios", "highway", "--duration", "7", "--samples-per-episode",
+                    "1", "--pairs", "mimir@noise=none~mimir", progress=True)
+    assert list(r["rows"]) == ["cv", "mimir", "expert", "mimir@noise=none"]
+    assert r["paired"]["mimir@noise=none-mimir"]["ec"]["n"] == 1 and "HC" in md
     assert all(row["n"] == 1 and 0 <= row["epdms"] <= 1 for row in r["rows"].values())
     assert r["rows"]["expert"]["pdms"] >= r["rows"]["cv"]["pdms"] - 0.5
     assert "| cv | 1 |" in md

@@ -465,6 +465,8 @@ def table_planners(args: argparse.Namespace, planners: tuple[str, ...] | None = 
                                     if not r.get("dropped")]
         rows[p]["sample_pdms"] = [x.get("pdms") for x in recs]
         rows[p]["sample_epdms"] = [x.get("epdms") for x in recs]
+        rows[p]["sample_hc"] = [x.get("hc") for x in recs]
+        rows[p]["sample_ec"] = [x.get("ec") for x in recs]
     merged = getattr(args, "merge_from", None) if planners is None else None
     if merged:  # rows of planners scored earlier on the same samples (same source, seeds and sample count)
         old = json.loads(Path(merged).read_text())
@@ -477,6 +479,13 @@ def table_planners(args: argparse.Namespace, planners: tuple[str, ...] | None = 
     chain = [p for p in ORDERING if p in rows]
     paired = {f"{a}-{b}": {k: _paired(rows[a].get(f"sample_{k}", []), rows[b].get(f"sample_{k}", []))
                            for k in ("pdms", "epdms")} for a, b in zip(chain, chain[1:], strict=False)}
+    for pair in [q.strip() for q in (getattr(args, "pairs", None) or "").split(",") if q.strip()]:
+        a, sep, b = pair.partition("~")
+        a, b = (canonical_name(a), canonical_name(b)) if sep else (a, b)
+        if not sep or a not in rows or b not in rows:
+            raise ValueError(f"--pairs {pair!r}: give A~B with both planners among the rows")
+        paired[f"{a}-{b}"] = {k: _paired(rows[a].get(f"sample_{k}", []), rows[b].get(f"sample_{k}", []))
+                              for k in ("pdms", "epdms", "hc", "ec")}
     return {"table": "planners", "protocol": "open", "rows": rows, "merged_from": merged, "paired": paired,
             **_meta(args, results)}
 
@@ -807,8 +816,10 @@ def markdown(report: dict[str, Any]) -> str:
         for k, d in report.get("paired", {}).items():
             if d and d.get("pdms"):
                 a, e = d["pdms"], d["epdms"]
+                extra = "".join(f", {m.upper()} {d[m]['mean']:+.3f} ± {_f(d[m]['ci95'], 3)}" for m in ("hc", "ec")
+                                if d.get(m))
                 lines.append(f"\npaired {k}: PDMS {a['mean']:+.4f} ± {_f(a['ci95'], 4)}, EPDMS {e['mean']:+.4f} ± "
-                             f"{_f(e['ci95'], 4)} (n={a['n']}; PDMS wins {a['wins']}, losses {a['losses']})")
+                             f"{_f(e['ci95'], 4)}{extra} (n={a['n']}; PDMS wins {a['wins']}, losses {a['losses']})")
     elif t == "components":
         lines.append("| model | planner | open PDMS | open EPDMS | two-stage EPDMS | closed PDMS | closed EPDMS | "
                      "closed EC | route compl. | collisions/km |")
@@ -902,6 +913,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planners", default=",".join(ALL_PLANNERS), help="planners/goals: comma list")
     parser.add_argument("--merge-from", default=None, help="planners: keep the rows of this earlier planners "
                         "report (same samples) for planners not given in --planners")
+    parser.add_argument("--pairs", default=None, help="planners: extra paired differences, comma list of A~B "
+                        "(PDMS, EPDMS, HC, EC per sample)")
     parser.add_argument("--horizons", default=",".join(str(n) for n in HORIZONS))
     parser.add_argument("--plan-source", choices=("planner", "log"), default="planner",
                         help="horizon: the latest plan the cache extrapolates from: the planner's plan of frame "
