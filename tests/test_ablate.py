@@ -139,7 +139,7 @@ def test_goal_response_on_a_tiny_dataset(tmp_path: Path, ck: Path, capsys: pytes
     assert lo <= ratio <= hi and ratio > 0
     for b in RESPONSE_B:
         assert np.isfinite(m[f"resp_lat_b{b:g}"][0]) and np.isfinite(m[f"resp_lon_b{b:g}"][0])
-    assert "oracle / goal-free" in md and "lat b=0.5" in md
+    assert "oracle / goal-free" in md and "lat b=0.5" in md and "FDE" in md and "fde_oracle_m" in m
     rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--planners", "cv",
                    "--json", str(tmp_path / "cv.json")])
     assert rc == 2 and "privileged scene" in capsys.readouterr().err

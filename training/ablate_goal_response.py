@@ -1,7 +1,8 @@
 """`mimir ablate goal-response`: does the planner follow its goal? One sampling path, paired per sample.
 
+
 For each sample of a dataset and each planner:
-- one-path ADE (the inference path: `EvalPlanner.plan`, fixed noise seed) goal-free, with the oracle goal (the
+- one-path ADE and FDE (the inference path: `EvalPlanner.plan`, fixed noise seed) goal-free, with the oracle goal (the
   logged 4 s position, b = ORACLE_B) and with the planner's own guidance goal; the oracle / goal-free ratio with a
   bootstrap 95% interval, and the paired differences;
 - the goal response: the oracle goal is moved sideways by +-LAT_SHIFT_M and forward/back by +-LON_SHIFT_M, and the
@@ -23,8 +24,10 @@ LON_SHIFT_M = 10.0
 GOAL_FREE_ONLY = ("diffusiondrive",)
 
 
-def _ade(poses: np.ndarray, truth: np.ndarray) -> float:
-    return float(np.linalg.norm(poses[:, :2] - truth[:, :2], axis=1).mean())
+def _errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(ADE, FDE) in metres."""
+    d = np.linalg.norm(poses[:, :2] - truth[:, :2], axis=1)
+    return float(d.mean()), float(d[-1])
 
 
 def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray) -> dict[str, Any]:
@@ -35,12 +38,13 @@ def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray) -
         return check_poses(pl.plan(sample, None, goal))
 
     end = np.asarray(truth[-1, :2], np.float64)
-    out: dict[str, Any] = {"ade_none": _ade(plan(None), truth)}
+    out: dict[str, Any] = {}
+    out["ade_none"], out["fde_none"] = _errors(plan(None), truth)
     if not pl.guided:
         return out
-    out["ade_oracle"] = _ade(plan((end, np.full(2, ORACLE_B))), truth)
+    out["ade_oracle"], out["fde_oracle"] = _errors(plan((end, np.full(2, ORACLE_B))), truth)
     g = pl.guide(sample)
-    out["ade_guidance"] = _ade(plan((np.asarray(g["mu"]), np.asarray(g["b"]))), truth)
+    out["ade_guidance"], out["fde_guidance"] = _errors(plan((np.asarray(g["mu"]), np.asarray(g["b"]))), truth)
     for b in RESPONSE_B:
         bb = np.full(2, b)
         base = plan((end, bb))[-1, :2]
@@ -95,14 +99,15 @@ def table_goal_response(args: argparse.Namespace) -> dict[str, Any]:
             sample = {k: s[k] for k in ("camera", "lidar_bev", "ego_status")}
             recs.append(sample_response(pl, sample, np.asarray(s["trajectory"], np.float64)))
         row: dict[str, Any] = {"n": len(recs), "per_sample": recs}
-        none = np.array([r["ade_none"] for r in recs])
-        row["ade_none_m"] = _mean_ci(none)
-        if pl.guided:
-            for key in ("ade_oracle", "ade_guidance"):
-                v = np.array([r[key] for r in recs])
-                row[f"{key}_m"] = _mean_ci(v)
-                row[f"{key}_minus_none_m"] = _mean_ci(v - none)
-                row[f"{key}_over_none"] = _ratio_ci(v, none)
+        for err in ("ade", "fde"):
+            none = np.array([r[f"{err}_none"] for r in recs])
+            row[f"{err}_none_m"] = _mean_ci(none)
+            if pl.guided:
+                for key in (f"{err}_oracle", f"{err}_guidance"):
+                    v = np.array([r[key] for r in recs])
+                    row[f"{key}_m"] = _mean_ci(v)
+                    row[f"{key}_minus_none_m"] = _mean_ci(v - none)
+                    row[f"{key}_over_none"] = _ratio_ci(v, none)
             for key in recs[0]:
                 if key.startswith("resp_"):
                     row[key] = _mean_ci(np.array([r[key] for r in recs]))
@@ -117,16 +122,17 @@ def _ci(v: tuple[float, float], digits: int = 2) -> str:
 def markdown_goal_response(report: dict[str, Any]) -> str:
     lines = [f"Goal use on one sampling path ({report['data']}; oracle = logged 4 s position with b = "
              f"{report['oracle_b']} m; ± = 95% interval; ratio interval by paired bootstrap)", "",
-             "| planner | n | ADE goal-free (m) | ADE oracle (m) | ADE guidance (m) | oracle / goal-free | "
-             "guidance - goal-free (m) |", "|---|---|---|---|---|---|---|"]
+             "| planner | error | n | goal-free (m) | oracle (m) | guidance (m) | oracle / goal-free | "
+             "guidance - goal-free (m) |", "|---|---|---|---|---|---|---|---|"]
     for name, r in report["rows"].items():
-        if "ade_oracle_m" not in r:
-            lines.append(f"| {name} | {r['n']} | {_ci(r['ade_none_m'])} | - | - | - | - |")
-            continue
-        ratio = r["ade_oracle_over_none"]
-        lines.append(f"| {name} | {r['n']} | {_ci(r['ade_none_m'])} | {_ci(r['ade_oracle_m'])} | "
-                     f"{_ci(r['ade_guidance_m'])} | {ratio[0]:.2f} [{ratio[1]:.2f}, {ratio[2]:.2f}] | "
-                     f"{_ci(r['ade_guidance_minus_none_m'])} |")
+        for err in ("ade", "fde"):
+            head = f"| {name} | {err.upper()} | {r['n']} | {_ci(r[f'{err}_none_m'])} |"
+            if f"{err}_oracle_m" not in r:
+                lines.append(f"{head} - | - | - | - |")
+                continue
+            ratio, diff = r[f"{err}_oracle_over_none"], _ci(r[f"{err}_guidance_minus_none_m"])
+            lines.append(f"{head} {_ci(r[f'{err}_oracle_m'])} | {_ci(r[f'{err}_guidance_m'])} | "
+                         f"{ratio[0]:.2f} [{ratio[1]:.2f}, {ratio[2]:.2f}] | {diff} |")
     bs = report["response_b"]
     lines += ["", f"Goal response: plan-end shift per metre of goal shift (lateral ±{report['lat_shift_m']:g} m, "
               f"longitudinal ±{report['lon_shift_m']:g} m) at b = " + ", ".join(f"{b:g}" for b in bs) + " m", "",

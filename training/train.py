@@ -160,20 +160,23 @@ class PlannerStep(nn.Module):
 def one_path_ade(net: PlannerNet, per, gt: torch.Tensor, mu: torch.Tensor | None,  # noqa: ANN001 - PerceptionOutput
                  b: torch.Tensor | None, guided: tuple[torch.Tensor, torch.Tensor] | None = None
                  ) -> dict[str, float]:
-    """ADE of the inference path (`sample`, fixed noise seed) goal-free, with the oracle goal (the logged 4 s
+    """ADE and FDE of the inference path (`sample`, fixed noise seed) goal-free, with the oracle goal (the logged 4 s
     position, b = ORACLE_B_M), with the synthetic training goal and, when known, the guidance network's goal:
     one path, so they compare."""
-    def ade(m: torch.Tensor | None, s: torch.Tensor | None) -> float:
+    parts: dict[str, float] = {}
+
+    def errors(name: str, m: torch.Tensor | None, s: torch.Tensor | None) -> None:
         logits, traj = net.sample(per, m, s, generator=torch.Generator().manual_seed(0))
         best = traj[torch.arange(gt.shape[0]), logits.argmax(-1)]
-        return float(torch.linalg.norm(best[..., :2] - gt[..., :2], dim=-1).mean())
+        d = torch.linalg.norm(best[..., :2] - gt[..., :2], dim=-1)
+        parts[f"ade_{name}_m"], parts[f"fde_{name}_m"] = float(d.mean()), float(d[:, -1].mean())
 
-    parts = {"ade_none_m": ade(None, None)}
+    errors("none", None, None)
     if net.cfg.guidance != "none":
-        parts["ade_oracle_m"] = ade(gt[:, -1, :2], torch.full_like(gt[:, -1, :2], ORACLE_B_M))
-        parts["ade_goal_m"] = ade(mu, b)
+        errors("oracle", gt[:, -1, :2], torch.full_like(gt[:, -1, :2], ORACLE_B_M))
+        errors("goal", mu, b)
         if guided is not None:
-            parts["ade_guidance_m"] = ade(*guided)
+            errors("guidance", *guided)
     return parts
 
 
