@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("runtime.launcher", "start the units in deploy/systemd/ under the built-in supervisor"),
     "world dataset": ("world.dataset", "generate expert logs and a sharded training dataset"),
     "world expert": ("world.logs", "expert rollouts: dropped episodes and comfort (p99 lat acc, yaw rate, jerk)"),
+    "data navsim": ("datasources.openscene", "convert OpenScene/NAVSIM logs and sensor blobs into dataset shards"),
     "world calibrate": ("scoring.calibrate", "PDMS/EPDMS of expert, reference, CV and stop per scenario"),
     "train": ("training.train", "train guidance, planner or a baseline for a preset"),
     "eval": ("training.evaluate", "score a planner on a protocol and split"),

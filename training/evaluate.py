@@ -479,6 +479,13 @@ def run(args: argparse.Namespace) -> int:
     planner = canonical_name(args.planner)
     if args.workers < 1:
         raise ValueError("--workers must be >= 1")
+    if args.data:
+        from datasources.openscene import is_navsim_dataset
+
+        if is_navsim_dataset(args.data):  # OpenScene data without maps: the unofficial open-loop proxy
+            from datasources.proxy_eval import run_proxy
+
+            return run_proxy(args, planner)
     jobs = build_jobs(args, planner)
     loaded = get_planner(planner, args.checkpoint_dir, args.device)  # fail fast, in one line, before spawning
     t0 = time.perf_counter()

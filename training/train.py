@@ -283,6 +283,12 @@ def _train(args: argparse.Namespace, name: str, network: str, overrides: dict, r
         net = PlannerNet(cfg, voc.anchors, voc.vocab_id)
         step = PlannerStep(net)
         kind, key_metric = PLANNER_KIND, "ade_m"
+    from datasources.openscene import mask_map_losses
+
+    masked = mask_map_losses(cfg, args.data)  # data without a map target (OpenScene without nuPlan maps)
+    if masked and rank == 0:
+        print(f"{name}: {args.data} has no BEV map target: map-head losses masked ({', '.join(masked)} = 0)",
+              flush=True)
     step.to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     per_rank = len(train) // world

@@ -1,0 +1,15 @@
+"""Sources of training samples from outside datasets, beside `world/` (DESIGN section 2).
+
+Named `datasources` (not `navsim`, `openscene` or `nuplan`): a package named after the project it adapts would
+shadow that project's own package in a user's environment, and NAVSIM users have `navsim` installed.
+
+- `openscene`: OpenScene / NAVSIM logs (navsim_logs/<split>/*.pkl + sensor_blobs/<split>/) -> our dataset shards
+  (`mimir data navsim`);
+- `navsim_agent`: the self-contained NAVSIM agent a user copies into their NAVSIM checkout (imports none of our
+  packages); its feature code (camera cut and stitch, LiDAR histogram) is what the reader uses too;
+- `pcd`: binary PCD read/write (numpy only);
+- `openscene_fixture`: a small OpenScene-format tree written from the embedded world, for tests;
+- `proxy_eval`: the map-free open-loop proxy scores `mimir eval --protocol open --data` prints for such data.
+
+This file imports nothing, so `navsim_agent` and `pcd` stay importable in NAVSIM's own Python 3.9 environment.
+"""
