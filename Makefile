@@ -66,3 +66,14 @@ baselines: $(STAMP)
 test-data: $(STAMP)
 	$(BIN)/mimir world dataset --out data/test --split test --episodes 64 --workers 2 --overwrite
 	$(BIN)/mimir world dataset --out data/test2 --split test --seeds 200064:200192 --workers 2 --overwrite
+
+# An interpreter with NAVSIM's pins (Python 3.9, numpy 1.23.4, opencv 4.9) plus eclipse-zenoh and msgpack, for the
+# NAVSIM agent's tests (tests/test_navsim.py runs the agent harness with it when .venv39 exists, else with .venv).
+# Needs a python3.9 (e.g. pyenv's) as PY39.
+PY39 ?= $(shell command -v python3.9 || ls $(HOME)/.pyenv/versions/3.9*/bin/python 2>/dev/null | head -1)
+.PHONY: navsim-env
+navsim-env:
+	@test -n "$(PY39)" || (echo "navsim-env: no python3.9 found; set PY39=/path/to/python3.9" >&2; exit 2)
+	@test -x .venv39/bin/python || $(PY39) -m venv .venv39
+	.venv39/bin/python -m pip install -q numpy==1.23.4 opencv-python-headless==4.9.0.80 pillow msgpack \
+		'eclipse-zenoh>=1.10,<1.11'

@@ -31,7 +31,6 @@ import json
 import multiprocessing as mp
 import os
 import pickle
-import shutil
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -44,7 +43,15 @@ from datasources import navsim_agent
 from datasources.pcd import PcdError, read_pcd
 from schemas.messages import SensorFrame
 from schemas.presets import Preset, get_preset
-from world.dataset import FORMAT_VERSION, MANIFEST, SHARD_SIZE, _ShardWriter, dataset_fields, poses_in_frame
+from world.dataset import (
+    FORMAT_VERSION,
+    MANIFEST,
+    SHARD_SIZE,
+    _ShardWriter,
+    dataset_fields,
+    poses_in_frame,
+    prepare_dataset_dir,
+)
 from world.types import MAX_AGENTS
 
 FORMAT = "mimir.navsim.dataset"
@@ -363,13 +370,7 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
         paths = [p for p in paths if p.stem in wanted]
     if not paths:
         raise LayoutError(f"{logs_dir} holds no log pickles" + (" named in the filter" if flt.log_names else ""))
-    out = Path(out)
-    existing = [p for p in (out / MANIFEST, out / "shards") if p.exists()]
-    if existing and not overwrite:
-        raise ValueError(f"{out} already holds a dataset ({existing[0].name}); pass --overwrite to replace it")
-    for p in existing:
-        shutil.rmtree(p) if p.is_dir() else p.unlink()
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_dataset_dir(out, overwrite, ("shards",))
     fields = dataset_fields(preset)
     maps = find_maps(maps_root)
     jobs = [{"index": i, "path": str(p), "blobs": str(blobs), "filter": flt, "preset": preset.name, "strict": strict}

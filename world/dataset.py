@@ -254,6 +254,18 @@ class _ShardWriter:
                 np.save(path, data)
 
 
+def prepare_dataset_dir(out: str | Path, overwrite: bool, parts: tuple[str, ...]) -> Path:
+    """Create `out`; an existing manifest or one of `parts` there is an error unless `overwrite` (then removed)."""
+    root = Path(out)
+    existing = [p for p in (root / MANIFEST, *(root / name for name in parts)) if p.exists()]
+    if existing and not overwrite:
+        raise ValueError(f"{root} already holds a dataset ({existing[0].name}); pass --overwrite to replace it")
+    for p in existing:
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    root.mkdir(parents=True, exist_ok=True)
+    return root
+
+
 def write_dataset(
     out: str | Path,
     split: str,
@@ -278,13 +290,7 @@ def write_dataset(
         raise ValueError(f"--duration must be > 0 seconds, got {duration_s}")
     if shard_size < 1:
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
-    root = Path(out)
-    existing = [p for p in (root / MANIFEST, root / "shards", root / "logs") if p.exists()]
-    if existing and not overwrite:
-        raise ValueError(f"{root} already holds a dataset ({existing[0].name}); pass --overwrite to replace it")
-    for p in existing:
-        shutil.rmtree(p) if p.is_dir() else p.unlink()
-    root.mkdir(parents=True, exist_ok=True)
+    root = prepare_dataset_dir(out, overwrite, ("shards", "logs"))
     fields = dataset_fields(preset)
     jobs = [
         {

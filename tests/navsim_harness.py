@@ -1,0 +1,66 @@
+"""Drive the NAVSIM agent module as `run_pdm_score`'s worker does: instantiate, initialize(), get_sensor_config(),
+then per token get_agent_input_from_token + compute_trajectory. Run as a script, under NAVSIM's Python (3.9) when
+one is installed; imports the agent from its file path (as NAVSIM imports a copied agent) with stand-in classes.
+
+Writes --out JSON: {"ok", "error", "elapsed_s", "tokens", "poses", "modes", "python"}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # for tests.navsim_standins and datasources.pcd (numpy-only modules)
+
+from tests import navsim_standins as ns  # noqa: E402
+
+
+def main(argv=None) -> int:  # noqa: ANN001 - 3.9-compatible script entry
+    p = argparse.ArgumentParser()
+    p.add_argument("--agent", required=True, help="path of the agent module file")
+    p.add_argument("--root", required=True)
+    p.add_argument("--split", default="mini")
+    p.add_argument("--tokens", required=True, help="comma list of scene tokens, in call order")
+    p.add_argument("--base-port", type=int, required=True)
+    p.add_argument("--connect-timeout", type=float, default=60.0)
+    p.add_argument("--plan-timeout", type=float, default=60.0)
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    report = {"ok": False, "error": None, "tokens": [], "poses": [], "modes": {}, "python": sys.version.split()[0]}
+    t0 = time.monotonic()
+    agent = None
+    try:
+        spec = importlib.util.spec_from_file_location("mimir_agent", args.agent)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        mod.use_navsim_api(ns.SensorConfig, ns.Trajectory, ns.TrajectorySampling)
+        agent = mod.MimirAgent(trajectory_sampling=ns.TrajectorySampling(time_horizon=4, interval_length=0.5),
+                               base_port=args.base_port, connect_timeout_s=args.connect_timeout,
+                               plan_timeout_s=args.plan_timeout)
+        agent.initialize()
+        tokens = args.tokens.split(",")
+        loader = ns.SceneLoader(args.root, args.split, agent.get_sensor_config(), tokens=tokens)
+        for token in tokens:
+            traj = agent.compute_trajectory(loader.get_agent_input_from_token(token))
+            assert isinstance(traj, ns.Trajectory)
+            report["tokens"].append(token)
+            report["poses"].append(traj.poses.tolist())
+        report["modes"] = agent.modes
+        report["ok"] = True
+    except Exception as exc:  # noqa: BLE001 - the test reads the message
+        report["error"] = f"{type(exc).__name__}: {exc}"
+    finally:
+        report["elapsed_s"] = time.monotonic() - t0
+        if agent is not None and hasattr(agent, "close"):
+            agent.close()
+    Path(args.out).write_text(json.dumps(report))
+    return 0 if report["ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

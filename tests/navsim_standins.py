@@ -1,0 +1,171 @@
+"""Stand-ins for the NAVSIM classes the agent meets, and a loader that builds AgentInputs as NAVSIM's does.
+
+The `navsim` package cannot be installed here, so these mirror its interfaces as the NAVSIM reference
+(shared/reference/navsim_reference.md, sections 2-4) documents them: SensorConfig's nine fields (bool or frame
+index list), AgentInput's per-history-frame lists of EgoStatus (poses local to the last history frame), Cameras
+(eight, images only where the sensor config asks) and Lidar ((6, N) float32), Trajectory's checks, and
+TrajectorySampling's "any two of num_poses / time_horizon / interval_length determine the third".
+Python 3.9 syntax and numpy / Pillow only: the harness runs this in NAVSIM's interpreter version.
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Union
+
+import numpy as np
+
+CAMERAS = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
+
+
+class TrajectorySampling:
+    def __init__(self, num_poses: Optional[int] = None, time_horizon: Optional[float] = None,
+                 interval_length: Optional[float] = None) -> None:
+        if num_poses is None:
+            num_poses = int(round(time_horizon / interval_length))
+        elif time_horizon is None:
+            time_horizon = num_poses * interval_length
+        elif interval_length is None:
+            interval_length = time_horizon / num_poses
+        self.num_poses, self.time_horizon, self.interval_length = int(num_poses), float(time_horizon), \
+            float(interval_length)
+
+
+@dataclass
+class Trajectory:
+    poses: np.ndarray
+    trajectory_sampling: TrajectorySampling = field(
+        default_factory=lambda: TrajectorySampling(time_horizon=4, interval_length=0.5))
+
+    def __post_init__(self) -> None:
+        assert self.poses.ndim == 2, "Trajectory poses should have two dimensions for samples and poses."
+        assert self.poses.shape[1] == 3, "Trajectory poses should have three columns for (x, y, heading)."
+        assert self.poses.shape[0] == self.trajectory_sampling.num_poses, "Trajectory poses and sampling differ."
+
+
+@dataclass
+class SensorConfig:
+    cam_f0: Union[bool, List[int]]
+    cam_l0: Union[bool, List[int]]
+    cam_l1: Union[bool, List[int]]
+    cam_l2: Union[bool, List[int]]
+    cam_r0: Union[bool, List[int]]
+    cam_r1: Union[bool, List[int]]
+    cam_r2: Union[bool, List[int]]
+    cam_b0: Union[bool, List[int]]
+    lidar_pc: Union[bool, List[int]]
+
+    def wants(self, sensor: str, index: int) -> bool:
+        v = getattr(self, sensor)
+        return bool(v) if isinstance(v, bool) else index in v
+
+
+@dataclass
+class Camera:
+    image: Optional[np.ndarray] = None
+    sensor2lidar_rotation: Optional[np.ndarray] = None
+    sensor2lidar_translation: Optional[np.ndarray] = None
+    intrinsics: Optional[np.ndarray] = None
+    distortion: Optional[np.ndarray] = None
+
+
+@dataclass
+class Cameras:
+    cam_f0: Camera
+    cam_l0: Camera
+    cam_l1: Camera
+    cam_l2: Camera
+    cam_r0: Camera
+    cam_r1: Camera
+    cam_r2: Camera
+    cam_b0: Camera
+
+
+@dataclass
+class Lidar:
+    lidar_pc: Optional[np.ndarray] = None
+
+
+@dataclass
+class EgoStatus:
+    ego_pose: np.ndarray
+    ego_velocity: np.ndarray
+    ego_acceleration: np.ndarray
+    driving_command: np.ndarray
+    in_global_frame: bool = False
+
+
+@dataclass
+class AgentInput:
+    ego_statuses: List[EgoStatus]
+    cameras: List[Cameras]
+    lidars: List[Lidar]
+
+
+def _yaw(q: Any) -> float:
+    w, x, y, z = (float(v) for v in q)
+    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+def _local(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """NAVSIM's convert_absolute_to_relative_se2_array: subtract, rotate by -origin yaw, wrap heading."""
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    d = pose[:2] - origin[:2]
+    h = pose[2] - origin[2]
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], np.arctan2(np.sin(h), np.cos(h))])
+
+
+class SceneLoader:
+    """NAVSIM's SceneLoader for the AgentInput path: scene windows per log, AgentInput per token."""
+
+    def __init__(self, root: str, split: str, sensor_config: SensorConfig, num_history_frames: int = 4,
+                 num_future_frames: int = 10, frame_interval: Optional[int] = 1,
+                 tokens: Optional[List[str]] = None) -> None:
+        self.blobs = Path(root) / "sensor_blobs" / split
+        self.sensor_config = sensor_config
+        self.h = num_history_frames
+        n = num_history_frames + num_future_frames
+        self.scenes: Dict[str, List[Dict[str, Any]]] = {}
+        wanted = None if tokens is None else set(tokens)
+        for path in sorted((Path(root) / "navsim_logs" / split).glob("*.pkl")):
+            with open(path, "rb") as f:
+                frames = pickle.load(f)
+            for i in range(0, len(frames) - n + 1, frame_interval or n):
+                window = frames[i:i + n]
+                token = window[self.h - 1]["token"]
+                if len(window[self.h - 1]["roadblock_ids"]) and (wanted is None or token in wanted):
+                    self.scenes[token] = window
+
+    @property
+    def tokens(self) -> List[str]:
+        return list(self.scenes)
+
+    def get_agent_input_from_token(self, token: str) -> AgentInput:
+        from PIL import Image
+
+        from datasources.pcd import read_pcd
+
+        window = self.scenes[token][:self.h]
+        poses = [np.array([*np.asarray(f["ego2global_translation"], dtype=np.float64)[:2],
+                           _yaw(f["ego2global_rotation"])]) for f in window]
+        statuses, cameras, lidars = [], [], []
+        for j, f in enumerate(window):
+            dyn = np.asarray(f["ego_dynamic_state"], dtype=np.float32)
+            statuses.append(EgoStatus(_local(poses[-1], poses[j]), dyn[:2], dyn[2:],
+                                      np.asarray(f["driving_command"])))
+            cams = {}
+            for name in CAMERAS:
+                entry = f["cams"][name.upper()]
+                image = None
+                if self.sensor_config.wants(name, j):
+                    image = np.array(Image.open(self.blobs / entry["data_path"]))
+                cams[name] = Camera(image, entry["sensor2lidar_rotation"], entry["sensor2lidar_translation"],
+                                    entry["cam_intrinsic"], entry["distortion"])
+            cameras.append(Cameras(**cams))
+            pc = None
+            if self.sensor_config.wants("lidar_pc", j):
+                pc = read_pcd((self.blobs / f["lidar_path"]).read_bytes())
+            lidars.append(Lidar(pc))
+        return AgentInput(statuses, cameras, lidars)

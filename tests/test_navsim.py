@@ -1,0 +1,327 @@
+"""NAVSIM users (issue 17): OpenScene reader round trip, training and proxy eval on converted data, the NAVSIM agent
+module against a live `navsim` profile stack, and the agent's Python 3.9 syntax and imports.
+
+One fixture tree (datasources.openscene_fixture: three expert logs of 31 frames at 2 Hz, written from the embedded
+world) is built per module; the world's logged truth is what the converted samples are checked against.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datasources import navsim_agent, openscene, openscene_fixture
+from runtime import cli
+from tests.procs import REPO, alive, free_base_port
+from world.dataset import SampleReader, poses_in_frame
+
+AGENT_FILE = REPO / "datasources" / "navsim_agent.py"
+PY39_FILES = [AGENT_FILE, REPO / "datasources" / "pcd.py", REPO / "tests" / "navsim_standins.py",
+              REPO / "tests" / "navsim_harness.py"]
+NAVSIM_PYTHON_ENV = "MIMIR_NAVSIM_PYTHON"  # an interpreter with NAVSIM's pins (make navsim-env builds .venv39)
+
+
+def navsim_python() -> str | None:
+    """NAVSIM's interpreter (Python 3.9, numpy 1.23 + zenoh + msgpack + Pillow) if one is installed."""
+    for cand in (os.environ.get(NAVSIM_PYTHON_ENV), str(REPO / ".venv39" / "bin" / "python")):
+        if cand and Path(cand).is_file():
+            return cand
+    return None
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    root = tmp_path_factory.mktemp("openscene")
+    written = openscene_fixture.write_fixture(root, n_logs=3, duration_s=15.0)
+    names = sorted(written)
+    all_tokens = {n: w["tokens"][3:-10] for n, w in written.items()}
+    # the filter keeps every scene of the first two logs and every other scene of the third
+    kept = all_tokens[names[0]] + all_tokens[names[1]] + all_tokens[names[2]][::2]
+    openscene_fixture.write_filter(root / "navtest_like.yaml", kept, names)
+    # one scene loses its current frame's front camera: dropped and counted
+    lost_token = all_tokens[names[1]][4]
+    log1 = written[names[1]]
+    frame = log1["tokens"].index(lost_token)
+    with open(root / "navsim_logs" / "mini" / f"{names[1]}.pkl", "rb") as f:
+        frames = pickle.load(f)
+    (root / "sensor_blobs" / "mini" / frames[frame]["cams"]["CAM_F0"]["data_path"]).unlink()
+    out = tmp_path_factory.mktemp("converted") / "navsim-mini"
+    code = cli.main(["data", "navsim", "--root", str(root), "--split", "mini", "--filter",
+                     str(root / "navtest_like.yaml"), "--out", str(out), "--no-progress"])
+    assert code == 0
+    return {"root": root, "written": written, "names": names, "kept": kept, "lost": lost_token, "out": out}
+
+
+# ------------------------------------------------------------------------------------------------- reader
+def test_reader_round_trip_matches_the_world_truth(tree: dict) -> None:
+    reader = SampleReader(tree["out"])
+    assert len(reader) == len(tree["kept"]) - 1
+    assert reader.manifest["dropped"] == {"missing_camera": 1}
+    assert reader.manifest["map_target"] is False
+    seen = []
+    for e, ep in enumerate(reader.episodes):
+        w = tree["written"][ep["log_name"]]
+        truth = openscene_fixture.rear_axle_truth(w["log"].ego[w["steps"]])
+        for j, token in enumerate(ep["tokens"]):
+            s = reader[ep["first_sample"] + j]
+            f = w["tokens"].index(token)
+            seen.append(token)
+            assert s["episode"] == e and s["step"] == f
+            want = poses_in_frame(truth[f + 1 : f + 9, :3], truth[f, :3])
+            np.testing.assert_allclose(s["trajectory"], want, atol=1e-4)
+            np.testing.assert_allclose(s["ego_history"], poses_in_frame(truth[f - 3 : f + 1, :3], truth[f, :3]),
+                                       atol=1e-4)
+            np.testing.assert_allclose(s["ego_status"][4:], truth[f, 3:7], rtol=1e-6, atol=1e-5)
+            command = int(w["log"].commands[w["steps"][f]])
+            assert s["ego_status"][:4].tolist() == [float(i == command) for i in range(4)]
+            assert s["agents_mask"].sum() > 0 and s["lidar_bev"].sum() > 0 and s["camera"].std() > 5
+            assert not s["bev_semantic"].any()
+    assert sorted(seen) == sorted(t for t in tree["kept"] if t != tree["lost"])
+
+
+def test_agents_are_the_logged_vehicles_in_the_ego_frame(tree: dict) -> None:
+    from scoring.tracker import absolute_to_relative
+
+    reader = SampleReader(tree["out"])
+    ep = reader.episodes[0]
+    w = tree["written"][ep["log_name"]]
+    s = reader[ep["first_sample"]]
+    f = w["tokens"].index(ep["tokens"][0])
+    rear = openscene_fixture.rear_axle_truth(w["log"].ego[w["steps"]])[f, :3]
+    agents = w["log"].agents[w["steps"][f]]
+    agents = agents[np.all(np.isfinite(agents), axis=1)]
+    rel = absolute_to_relative(rear, agents[:, :3])
+    got = s["agents"][s["agents_mask"]]
+    for box in got:  # every converted box is a logged vehicle, nearest first
+        d = np.hypot(*(rel[:, :2] - box[:2]).T)
+        assert d.min() < 1e-3
+    assert np.all(np.diff(np.hypot(got[:, 0], got[:, 1])) >= -1e-6)
+    assert s["agents_future_mask"][s["agents_mask"]].any()
+
+
+def test_reader_errors_are_one_line(tree: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    def run(root: Path, *extra: str) -> str:
+        code = cli.main(["data", "navsim", "--root", str(root), "--split", "mini", "--out", str(tmp_path / "o"),
+                         "--no-progress", "--overwrite", *extra])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1, err
+        return err
+
+    assert "not found" in run(tmp_path / "nowhere")
+    (tmp_path / "bad" / "navsim_logs" / "mini").mkdir(parents=True)
+    assert "sensor_blobs" in run(tmp_path / "bad")
+    (tmp_path / "bad" / "sensor_blobs" / "mini").mkdir(parents=True)
+    (tmp_path / "bad" / "navsim_logs" / "mini" / "x.pkl").write_bytes(pickle.dumps({"not": "a list"}))
+    assert "list of frame dicts" in run(tmp_path / "bad")
+    bad = tmp_path / "lacks"
+    shutil.copytree(tree["root"], bad)
+    name = tree["names"][0]
+    path = bad / "navsim_logs" / "mini" / f"{name}.pkl"
+    frames = pickle.loads(path.read_bytes())
+    del frames[5]["ego_dynamic_state"]
+    path.write_bytes(pickle.dumps(frames))
+    msg = run(bad)
+    assert "frame 5" in msg and "ego_dynamic_state" in msg
+    assert "scene filter" in run(tree["root"], "--filter", str(tmp_path / "nope.yaml"))
+    assert "not found" in run(tree["root"], "--strict", "--filter", str(tree["root"] / "navtest_like.yaml"))
+
+
+def test_fixture_pickles_load_under_numpy_1(tree: dict) -> None:
+    path = next((tree["root"] / "navsim_logs" / "mini").glob("*.pkl"))
+    assert b"numpy._core" not in path.read_bytes()
+    py = navsim_python()
+    if py is None:
+        pytest.skip("no NAVSIM-pinned interpreter (make navsim-env)")
+    code = ("import pickle,sys,numpy; f=pickle.load(open(sys.argv[1],'rb')); "
+            "assert f[0]['anns']['gt_boxes'].dtype==numpy.float64 and len(f[0]['cams'])==8; print(numpy.__version__)")
+    out = subprocess.run([py, "-c", code, str(path)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith("1.23"), out.stderr
+
+
+def test_stitch_and_lidar_follow_transfuser_and_our_grid() -> None:
+    from schemas.presets import get_preset
+    from world.sensors import bev_index_of
+
+    imgs = [np.full((1080, 1920, 3), v, np.uint8) for v in (30, 120, 210)]
+    strip = navsim_agent.stitch_cameras(*imgs, (256, 1024))
+    assert strip.shape == (256, 1024, 3)
+    assert strip[:, :270].max() == 30 and strip[:, 275:749].min() == 120 and strip[:, 754:].min() == 210
+    spec = get_preset("tiny").sensors
+    for name in ("tiny", "paper"):
+        p = get_preset(name).sensors
+        geo = navsim_agent.PRESETS[name]
+        assert (tuple(geo["camera_hw"]), tuple(geo["bev_hw"])) == (p.camera_hw, p.bev_hw)
+        assert (tuple(geo["bev_x_range"]), tuple(geo["bev_y_range"])) == (p.bev_x_range, p.bev_y_range)
+    rng = np.random.default_rng(0)
+    pts = np.stack([rng.uniform(-30, 130, 5000), rng.uniform(-80, 80, 5000), rng.uniform(-1, 3, 5000)])
+    hist = navsim_agent.lidar_bev(pts, navsim_agent.PRESETS["tiny"])
+    keep = (pts[2] > 0.2) & (pts[2] < 100)
+    rc, inside = bev_index_of(pts[:2, keep].T, spec)
+    want = np.zeros(spec.bev_hw, np.int64)
+    np.add.at(want, (rc[inside, 0], rc[inside, 1]), 1)
+    np.testing.assert_array_equal(hist[0], np.minimum(want, 255))
+
+
+def test_agent_payload_is_a_valid_sensor_frame() -> None:
+    from schemas.codec import decode
+    from schemas.messages import SensorFrame
+
+    imgs = [np.full((1080, 1920, 3), 90, np.uint8)] * 3
+    feats = navsim_agent.frame_features(*imgs, np.zeros((6, 3), np.float32), [5.0, 0.1], [0.5, -0.2], [0, 0, 1, 0],
+                                        "tiny")
+    msg = decode(navsim_agent.sensor_frame_payload(feats, [1.0, 2.0, 0.3], 7, 3, 3_500_000_000), SensorFrame)
+    assert (msg.frame_id, msg.episode, msg.command) == (7, 3, 2)
+    st = msg.to_sample()["ego_status"]
+    np.testing.assert_allclose(st, [0, 0, 1, 0, 5.0, 0.1, 0.5, -0.2], rtol=1e-6)
+
+
+def test_agent_recognises_consecutive_scenes() -> None:
+    rng = np.random.default_rng(1)
+    poses = np.cumsum(rng.normal([2.0, 0.1, 0.02], 0.05, (8, 3)), axis=0)
+    hist = [np.array([navsim_agent.compose(navsim_agent.invert(poses[k + 3]), poses[k + j]) for j in range(4)])
+            for k in range(4)]
+    assert all(navsim_agent.follows(hist[k], hist[k + 1]) for k in range(3))
+    assert not navsim_agent.follows(hist[0], hist[2])
+
+
+# --------------------------------------------------------------------------------------- train and eval
+def test_one_training_step_on_converted_shards(tree: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                               ) -> None:
+    import torch
+
+    code = cli.main(["train", "planner", "--data", str(tree["out"]), "--out", str(tmp_path / "run"), "--epochs",
+                     "1", "--max-steps", "1", "--batch-size", "8", "--threads", "1", "--vocab-size", "32",
+                     "--no-progress"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "map-head losses masked (w_bev = 0)" in out
+    ck = torch.load(tmp_path / "run" / "planner_last.pt", map_location="cpu", weights_only=False)
+    assert ck["config"]["w_bev"] == 0.0 and ck["epoch"] == 1
+
+
+def test_map_losses_masked_only_without_map_target(tree: dict, tmp_path: Path) -> None:
+    from schemas.presets import get_preset
+    from slow_guidance.config import GuidanceConfig
+    from training.data import write_fake_dataset
+
+    cfg = GuidanceConfig.from_preset(get_preset("tiny"))
+    assert openscene.mask_map_losses(cfg, str(tree["out"])) == ["w_bev", "w_dac"]
+    assert (cfg.w_bev, cfg.w_dac) == (0.0, 0.0)
+    fake = write_fake_dataset(tmp_path / "fake", 20, get_preset("tiny"))
+    cfg2 = GuidanceConfig.from_preset(get_preset("tiny"))
+    assert openscene.mask_map_losses(cfg2, str(fake)) == [] and cfg2.w_bev == 1.0
+
+
+def test_open_eval_prints_an_unofficial_proxy(tree: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                              ) -> None:
+    path = tmp_path / "eval.json"
+    code = cli.main(["eval", "--planner", "mimir", "--protocol", "open", "--data", str(tree["out"]), "--json",
+                     str(path), "--max-samples-per-episode", "2", "--no-progress"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "UNOFFICIAL proxy" in out and "missing sub-scores: no_at_fault_collisions" in out
+    rep = json.loads(path.read_text())
+    assert rep["official"] is False and rep["pdms"] is None and rep["n"] == 6
+    assert {"l2_4s_m", "collision_free", "comfort"} <= set(rep["metrics"])
+    assert "drivable_area_compliance" in rep["missing_sub_scores"]
+
+
+def test_proxy_scores_of_the_logged_trajectory_are_perfect(tree: dict) -> None:
+    from datasources.proxy_eval import sample_scores
+
+    reader = SampleReader(tree["out"])
+    for i in range(0, len(reader), 7):
+        s = reader[i]
+        r = sample_scores(s["trajectory"].astype(np.float64), s)
+        assert r["ade_m"] < 1e-9 and r["collision_free"] == 1.0 and r["comfort"] == 1.0
+        shifted = s["trajectory"].astype(np.float64) + [[1.0, 0.0, 0.0]]
+        assert abs(sample_scores(shifted, s)["l2_2s_m"] - 1.0) < 1e-6
+
+
+# ------------------------------------------------------------------------------------------ agent module
+def _imported_roots(path: Path) -> set[str]:
+    roots = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            roots |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            roots.add(node.module.split(".")[0])
+    return roots
+
+
+def test_agent_module_is_python39_and_imports_only_navsims_environment() -> None:
+    for path in PY39_FILES:
+        ast.parse(path.read_text(), filename=str(path), feature_version=(3, 9))
+    ours = {"schemas", "runtime", "perception", "slow_guidance", "fast_planner", "world", "scoring", "training",
+            "deploy", "datasources", "tests"}
+    roots = _imported_roots(AGENT_FILE)
+    assert not roots & ours
+    assert roots - set(sys.stdlib_module_names) <= {"numpy", "cv2", "msgpack", "zenoh", "navsim", "nuplan"}
+    assert _imported_roots(REPO / "datasources" / "pcd.py") - set(sys.stdlib_module_names) == {"numpy"}
+
+
+def _harness(py: str, tokens: list[str], root: Path, port: int, out: Path, timeout_s: float, **kw: float
+             ) -> tuple[dict, float]:
+    cmd = [py, str(REPO / "tests" / "navsim_harness.py"), "--agent", str(AGENT_FILE), "--root", str(root),
+           "--tokens", ",".join(tokens), "--base-port", str(port), "--out", str(out)]
+    for k, v in kw.items():
+        cmd += [f"--{k.replace('_', '-')}", str(v)]
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        log, _ = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    assert out.is_file(), log.decode(errors="replace")[-2000:]
+    return json.loads(out.read_text()), time.monotonic() - t0
+
+
+def test_agent_without_a_stack_fails_clearly_and_in_bounded_time(tree: dict, tmp_path: Path) -> None:
+    py = navsim_python() or sys.executable
+    rep, wall = _harness(py, tree["kept"][:1], tree["root"], free_base_port(), tmp_path / "r.json", 60,
+                         connect_timeout=2.0)
+    assert not rep["ok"] and "mimir launch --profile navsim" in rep["error"] and "RuntimeError" in rep["error"]
+    assert rep["elapsed_s"] < 20 and wall < 60
+
+
+def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
+    """The harness calls the agent as run_pdm_score does; the stack is the `navsim` launch profile (guidance +
+    planner with the shipped checkpoints, lockstep) on free loopback ports; every process is reaped by PID."""
+    from runtime.launcher import DEFAULT_UNITS_DIR, Supervisor, resolve_profile, units_for_profile
+
+    py = navsim_python() or sys.executable
+    port = free_base_port()
+    names = tree["names"]
+    first = tree["written"][names[0]]["tokens"][3:-10][:5]  # five consecutive scenes of one log
+    other = tree["written"][names[2]]["tokens"][3:-10][:1]  # then a scene of another log: a new episode
+    units = units_for_profile(resolve_profile("navsim"), DEFAULT_UNITS_DIR)
+    assert [u.name for u in units] == ["mimir-slow-guidance.service", "mimir-fast-planner.service"]
+    sup = Supervisor(units, tmp_path / "run", {"MIMIR_ZENOH_BASE_PORT": str(port)})
+    try:
+        assert sup.start(timeout=180), "\n".join(sup.status_lines())
+        rep, _ = _harness(py, first + other, tree["root"], port, tmp_path / "h.json", 240, plan_timeout=60.0)
+    finally:
+        started = {e.pid for e in sup.events(kind="start") if e.pid}
+        sup.close(timeout=30)
+    assert [pid for pid in started if alive(pid)] == []
+    assert rep["ok"], rep["error"]
+    if navsim_python():
+        assert rep["python"].startswith("3.9")
+    poses = np.array(rep["poses"])
+    assert poses.shape == (6, 8, 3) and np.isfinite(poses).all()
+    assert poses[:, -1, 0].min() > 5.0  # the expert drives on; so does the planner
+    # lockstep k = 2: fresh guidance on frames 0, 2, 4 of the first log and frame 0 of the next; L-KE between
+    assert rep["modes"] == {"fresh": 4, "linear": 2}
