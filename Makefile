@@ -70,7 +70,7 @@ test-data: $(STAMP)
 # An interpreter with NAVSIM's pins (Python 3.9, numpy 1.23.4, opencv 4.9) plus eclipse-zenoh and msgpack, for the
 # NAVSIM agent's tests (tests/test_navsim.py runs the agent harness with it when .venv39 exists, else with .venv).
 # Needs a python3.9 (e.g. pyenv's) as PY39.
-PY39 ?= $(shell command -v python3.9 || ls $(HOME)/.pyenv/versions/3.9*/bin/python 2>/dev/null | head -1)
+PY39 ?= $(or $(shell ls $(HOME)/.pyenv/versions/3.9*/bin/python 2>/dev/null | head -1),$(shell command -v python3.9))
 .PHONY: navsim-env
 navsim-env:
 	@test -n "$(PY39)" || (echo "navsim-env: no python3.9 found; set PY39=/path/to/python3.9" >&2; exit 2)

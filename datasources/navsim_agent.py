@@ -21,6 +21,7 @@ any other scene starts a new episode (the services reset guidance and cache on a
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import threading
@@ -213,6 +214,27 @@ def zenoh_config(base_port: int, unix_dir: Optional[str] = None) -> Any:
     return cfg
 
 
+_SESSIONS: Dict[Tuple[int, Optional[str]], Any] = {}
+
+
+def shared_session(base_port: int, unix_dir: Optional[str]) -> Any:
+    """One zenoh session per process and endpoint: NAVSIM may instantiate the agent more than once per worker,
+    and only one of them can listen on the world's port."""
+    import zenoh
+
+    key = (int(base_port), unix_dir)
+    if key not in _SESSIONS:
+        if unix_dir:
+            os.makedirs(unix_dir, exist_ok=True)
+        try:
+            _SESSIONS[key] = zenoh.open(zenoh_config(base_port, unix_dir))
+        except Exception as exc:  # noqa: BLE001 - zenoh raises ZError; the message is what matters
+            raise RuntimeError("MimirAgent cannot listen on the stack's world endpoint (port %d): %s; is another "
+                               "NAVSIM worker or a Mimir world already there? run NAVSIM with worker=sequential"
+                               % (base_port, exc)) from None
+    return _SESSIONS[key]
+
+
 # ----------------------------------------------------------------------------------------- NAVSIM API
 _API: Dict[str, Any] = {}
 
@@ -292,12 +314,12 @@ class MimirAgent(_AgentBase):
         """Join the stack's zenoh mesh and wait (bounded) until its planner is alive."""
         try:
             import msgpack  # noqa: F401
-            import zenoh
+            import zenoh  # noqa: F401
         except ImportError as exc:
             raise RuntimeError(f"MimirAgent needs eclipse-zenoh and msgpack ({exc}): "
                                "pip install 'eclipse-zenoh==1.10.*' msgpack") from None
         if self._session is None:
-            self._session = zenoh.open(zenoh_config(self.base_port, self.unix_dir))
+            self._session = shared_session(self.base_port, self.unix_dir)
             prefix = "mimir/%s/" % self.namespace
             self._pub = self._session.declare_publisher(prefix + "sensors/frame")
             self._sub = self._session.declare_subscriber(prefix + "plan", self._on_plan)
@@ -391,8 +413,13 @@ class MimirAgent(_AgentBase):
 
     def close(self) -> None:
         """Leave the mesh (NAVSIM never calls this; the process exit does the same)."""
-        if self._session is not None:
-            try:
-                self._session.close()
-            finally:
-                self._session = None
+        if self._session is None:
+            return
+        for handle in (self._sub, self._pub):
+            with contextlib.suppress(Exception):  # already gone with the session
+                handle.undeclare()
+        key = (self.base_port, self.unix_dir)
+        if _SESSIONS.get(key) is self._session:
+            del _SESSIONS[key]
+            self._session.close()
+        self._session = self._pub = self._sub = None

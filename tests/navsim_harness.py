@@ -29,6 +29,7 @@ def main(argv=None) -> int:  # noqa: ANN001 - 3.9-compatible script entry
     p.add_argument("--base-port", type=int, required=True)
     p.add_argument("--connect-timeout", type=float, default=60.0)
     p.add_argument("--plan-timeout", type=float, default=60.0)
+    p.add_argument("--instances", type=int, default=1, help="agent instances, each taking a chunk of the tokens")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     report = {"ok": False, "error": None, "tokens": [], "poses": [], "modes": {}, "python": sys.version.split()[0]}
@@ -39,18 +40,22 @@ def main(argv=None) -> int:  # noqa: ANN001 - 3.9-compatible script entry
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
         mod.use_navsim_api(ns.SensorConfig, ns.Trajectory, ns.TrajectorySampling)
-        agent = mod.MimirAgent(trajectory_sampling=ns.TrajectorySampling(time_horizon=4, interval_length=0.5),
-                               base_port=args.base_port, connect_timeout_s=args.connect_timeout,
-                               plan_timeout_s=args.plan_timeout)
-        agent.initialize()
         tokens = args.tokens.split(",")
-        loader = ns.SceneLoader(args.root, args.split, agent.get_sensor_config(), tokens=tokens)
-        for token in tokens:
-            traj = agent.compute_trajectory(loader.get_agent_input_from_token(token))
-            assert isinstance(traj, ns.Trajectory)
-            report["tokens"].append(token)
-            report["poses"].append(traj.poses.tolist())
-        report["modes"] = agent.modes
+        size = -(-len(tokens) // args.instances)
+        for chunk in [tokens[i:i + size] for i in range(0, len(tokens), size)]:
+            # run_pdm_score instantiates the agent per chunk of work, then initialize() and one call per token
+            agent = mod.MimirAgent(trajectory_sampling=ns.TrajectorySampling(time_horizon=4, interval_length=0.5),
+                                   base_port=args.base_port, connect_timeout_s=args.connect_timeout,
+                                   plan_timeout_s=args.plan_timeout)
+            agent.initialize()
+            loader = ns.SceneLoader(args.root, args.split, agent.get_sensor_config(), tokens=chunk)
+            for token in chunk:
+                traj = agent.compute_trajectory(loader.get_agent_input_from_token(token))
+                assert isinstance(traj, ns.Trajectory)
+                report["tokens"].append(token)
+                report["poses"].append(traj.poses.tolist())
+            for mode, n in agent.modes.items():
+                report["modes"][mode] = report["modes"].get(mode, 0) + n
         report["ok"] = True
     except Exception as exc:  # noqa: BLE001 - the test reads the message
         report["error"] = f"{type(exc).__name__}: {exc}"

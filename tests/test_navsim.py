@@ -312,7 +312,8 @@ def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
     sup = Supervisor(units, tmp_path / "run", {"MIMIR_ZENOH_BASE_PORT": str(port)})
     try:
         assert sup.start(timeout=180), "\n".join(sup.status_lines())
-        rep, _ = _harness(py, first + other, tree["root"], port, tmp_path / "h.json", 240, plan_timeout=60.0)
+        rep, _ = _harness(py, first + other, tree["root"], port, tmp_path / "h.json", 240, plan_timeout=60.0,
+                          instances=2)
     finally:
         started = {e.pid for e in sup.events(kind="start") if e.pid}
         sup.close(timeout=30)
@@ -323,5 +324,7 @@ def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
     poses = np.array(rep["poses"])
     assert poses.shape == (6, 8, 3) and np.isfinite(poses).all()
     assert poses[:, -1, 0].min() > 5.0  # the expert drives on; so does the planner
-    # lockstep k = 2: fresh guidance on frames 0, 2, 4 of the first log and frame 0 of the next; L-KE between
+    # two agent instances in one process (as run_pdm_score makes per chunk) share one zenoh session; each starts
+    # an episode. Lockstep k = 2: instance 1 serves scenes 1-3 as frames 0, 1, 2 (fresh, L-KE, fresh), instance 2
+    # scenes 4-5 as frames 0, 1 and the other log's scene as a new episode's frame 0 (fresh, L-KE, fresh)
     assert rep["modes"] == {"fresh": 4, "linear": 2}
