@@ -237,7 +237,7 @@ def test_open_eval_prints_an_unofficial_proxy(tree: dict, tmp_path: Path, capsys
 
 
 def test_proxy_scores_of_the_logged_trajectory_are_perfect(tree: dict) -> None:
-    from datasources.proxy_eval import sample_scores
+    from training.navsim_proxy import sample_scores
 
     reader = SampleReader(tree["out"])
     for i in range(0, len(reader), 7):

@@ -483,7 +483,7 @@ def run(args: argparse.Namespace) -> int:
         from datasources.openscene import is_navsim_dataset
 
         if is_navsim_dataset(args.data):  # OpenScene data without maps: the unofficial open-loop proxy
-            from datasources.proxy_eval import run_proxy
+            from training.navsim_proxy import run_proxy
 
             return run_proxy(args, planner)
     jobs = build_jobs(args, planner)
