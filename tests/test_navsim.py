@@ -328,3 +328,30 @@ def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
     # an episode. Lockstep k = 2: instance 1 serves scenes 1-3 as frames 0, 1, 2 (fresh, L-KE, fresh), instance 2
     # scenes 4-5 as frames 0, 1 and the other log's scene as a new episode's frame 0 (fresh, L-KE, fresh)
     assert rep["modes"] == {"fresh": 4, "linear": 2}
+
+
+def test_workers_give_the_same_shards_and_anns_are_optional(tree: dict, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    root = tmp_path / "tree"
+    shutil.copytree(tree["root"], root)
+    name = tree["names"][2]
+    path = root / "navsim_logs" / "mini" / f"{name}.pkl"
+    frames = pickle.loads(path.read_bytes())
+    for f in frames:  # test-style metadata: no annotations
+        del f["anns"]
+    path.write_bytes(pickle.dumps(frames))
+    out = tmp_path / "w2"
+    code = cli.main(["data", "navsim", "--root", str(root), "--split", "mini", "--filter",
+                     str(root / "navtest_like.yaml"), "--out", str(out), "--workers", "2", "--no-progress"])
+    assert code == 0
+    assert "scenes had no `anns`" in capsys.readouterr().out
+    a, b = SampleReader(tree["out"]), SampleReader(out)
+    assert len(a) == len(b) and a.manifest["episodes"] == b.manifest["episodes"]
+    for i in range(len(a)):
+        sa, sb = a[i], b[i]
+        third = a.episodes[2]["first_sample"] <= i
+        for k in sa:
+            if third and k.startswith("agents"):
+                assert not sb[k].any()
+            else:
+                np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
