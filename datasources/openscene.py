@@ -365,8 +365,10 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
     if not blobs.is_dir():
         raise LayoutError(f"{blobs} not found: sensors go to sensor_blobs/<split>/<log>/CAM_*/ and MergedPointCloud/")
     paths = sorted(logs_dir.glob("*.pkl"))
+    absent: list[str] = []
     if flt.log_names is not None:
         wanted = set(flt.log_names)
+        absent = sorted(wanted - {p.stem for p in paths})
         paths = [p for p in paths if p.stem in wanted]
     if not paths:
         raise LayoutError(f"{logs_dir} holds no log pickles" + (" named in the filter" if flt.log_names else ""))
@@ -412,6 +414,8 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
              + "; bev_semantic is background and `mimir train` masks the BEV-semantic and DAC losses"]
     if no_anns:
         notes.append(f"{no_anns} scenes had no `anns` (test-style metadata): no agent targets")
+    if absent:
+        notes.append(f"{len(absent)} log names of the filter have no pickle in {logs_dir} (e.g. {absent[0]})")
     if flt.ignored:
         notes.append(f"filter fields not used by this reader: {', '.join(flt.ignored)}")
     manifest = {
