@@ -32,6 +32,7 @@ import multiprocessing as mp
 import os
 import pickle
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,7 +128,8 @@ def load_filter(path: str | Path | None) -> SceneFilter:
 def load_log(path: Path) -> list[dict[str, Any]]:
     """One log pickle -> its frames, checked for every key NAVSIM uses (one-line LayoutError otherwise)."""
     try:
-        with open(path, "rb") as fh:
+        with open(path, "rb") as fh, warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # numpy 1.x pickles (all real logs) name numpy.core
             frames = pickle.load(fh)
     except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ModuleNotFoundError, ValueError) as exc:
         raise LayoutError(f"{path}: not a readable log pickle ({type(exc).__name__}: {str(exc)[:120]})") from None

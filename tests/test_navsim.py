@@ -136,16 +136,24 @@ def test_reader_errors_are_one_line(tree: dict, tmp_path: Path, capsys: pytest.C
     assert "not found" in run(tree["root"], "--strict", "--filter", str(tree["root"] / "navtest_like.yaml"))
 
 
-def test_fixture_pickles_load_under_numpy_1(tree: dict) -> None:
+def test_fixture_pickles_load_under_numpy_1(tree: dict, tmp_path: Path) -> None:
     path = next((tree["root"] / "navsim_logs" / "mini").glob("*.pkl"))
     assert b"numpy._core" not in path.read_bytes()
     py = navsim_python()
     if py is None:
         pytest.skip("no NAVSIM-pinned interpreter (make navsim-env)")
+    copy = tmp_path / "np1"
+    shutil.copytree(tree["root"], copy)
+    again = copy / "navsim_logs" / "mini" / path.name
+    # load under numpy 1.23 and write back with numpy 1.23's own pickler: a log as OpenScene ships it
     code = ("import pickle,sys,numpy; f=pickle.load(open(sys.argv[1],'rb')); "
-            "assert f[0]['anns']['gt_boxes'].dtype==numpy.float64 and len(f[0]['cams'])==8; print(numpy.__version__)")
-    out = subprocess.run([py, "-c", code, str(path)], capture_output=True, text=True, timeout=60)
+            "assert f[0]['anns']['gt_boxes'].dtype==numpy.float64 and len(f[0]['cams'])==8; "
+            "pickle.dump(f, open(sys.argv[2],'wb'), protocol=pickle.HIGHEST_PROTOCOL); print(numpy.__version__)")
+    out = subprocess.run([py, "-c", code, str(path), str(again)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.startswith("1.23"), out.stderr
+    assert b"numpy.core" in again.read_bytes()
+    frames = openscene.load_log(again)  # numpy 2 reads numpy 1 pickles
+    np.testing.assert_array_equal(frames[3]["ego2global_rotation"], openscene.load_log(path)[3]["ego2global_rotation"])
 
 
 def test_stitch_and_lidar_follow_transfuser_and_our_grid() -> None:
