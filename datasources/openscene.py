@@ -16,8 +16,10 @@ in the shard format of world/dataset.py (manifest.json + shards/NNNNN/<field>.np
   current rear-axle frame (x forward, y left), headings wrapped, as NAVSIM's get_future_trajectory;
 - agents / agents_future: the nearest `vehicle` boxes inside the BEV grid (x, y, heading, length, width) and the
   same tracks' poses at the 8 future frames (matched by track token);
-- bev_semantic: all background, and the manifest says `map_target: false`: rasterising nuPlan's GPKG maps is not
-  implemented, so `mimir train` masks the map-derived losses (BEV semantic and DAC) for such data and says so.
+- bev_semantic: with nuPlan maps (--maps or NUPLAN_MAPS_ROOT), drivable area, centrelines, boundaries and the
+  frame's vehicle boxes drawn by world.sensors from the log's map (datasources.nuplan_maps), around the rear axle;
+  without maps all background, the manifest says `map_target: false` and `mimir train` masks the map-derived losses
+  (BEV semantic and DAC) for such data and says so.
 
 Errors (a missing folder, a pickle that is not a list of frame dicts, a frame lacking a key NAVSIM uses) are one
 line naming the file; a scene with a missing sensor blob is dropped and counted (navtrain ships partial blobs),
@@ -272,14 +274,33 @@ def agent_targets(window: list[dict[str, Any]], h: int, poses_now: np.ndarray, p
     return out
 
 
+def world_agents(frame: dict[str, Any], pose: np.ndarray) -> np.ndarray:
+    """The frame's `vehicle` boxes as world rows of world.types.AGENT_FIELDS (x, y, heading, speed, length, width)."""
+    boxes, names, _ = _boxes(frame)
+    boxes = boxes[names == "vehicle"]
+    rows = np.zeros((len(boxes), 6))
+    for i, b in enumerate(boxes):
+        rows[i, :3] = navsim_agent.compose(pose, b[[0, 1, 6]])
+        rows[i, 4:] = b[3], b[4]
+    return rows
+
+
 def scene_sample(window: list[dict[str, Any]], flt: SceneFilter, blobs: Path, preset: Preset,
-                 fields: dict[str, tuple[str, tuple[int, ...]]]) -> dict[str, np.ndarray]:
-    """One scene (history + future frames) -> one sample of `fields` (episode/step set by the caller)."""
+                 fields: dict[str, tuple[str, tuple[int, ...]]], road: Any = None,
+                 map_origin: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """One scene (history + future frames) -> one sample of `fields` (episode/step set by the caller). `road` is
+    the log's RoadGeometry from the map, shifted by `map_origin` (None: no map target)."""
     h = flt.num_history_frames
     poses = np.stack([global_pose(fr) for fr in window])
     origin = poses[h - 1]
     sample = {k: np.zeros(shape, dtype=dtype) for k, (dtype, shape) in fields.items()}
     sample.update(frame_sample(window[h - 1], blobs, preset))
+    if road is not None:
+        from world.sensors import renderer_for
+
+        local = origin - np.array([map_origin[0], map_origin[1], 0.0])
+        sample["bev_semantic"] = renderer_for(road, preset.sensors).bev_semantic(
+            local, world_agents(window[h - 1], local))
     hist = poses_in_frame(poses[h - preset.history_frames : h], origin)
     future = poses_in_frame(poses[h : h + preset.horizon_poses], origin)
     sample["ego_history"] = hist.astype(np.float32)
@@ -302,10 +323,13 @@ def _log_job(job: dict[str, Any]) -> dict[str, Any]:
         out["drops"].update(why)
         out["n_frames"] = len(frames)
         out["map_location"] = frames[0]["map_location"] if frames else None
+        road = map_origin = None
+        if job["maps"] and starts:
+            road, map_origin = log_road(job["maps"], frames, preset)
         for i in starts:
             window = frames[i : i + flt.num_frames]
             try:
-                s = scene_sample(window, flt, Path(job["blobs"]), preset, fields)
+                s = scene_sample(window, flt, Path(job["blobs"]), preset, fields, road, map_origin)
             except MissingBlob as exc:
                 if job["strict"]:
                     raise LayoutError(f"{exc.path} not found (scene {window[flt.num_history_frames - 1]['token']})"
@@ -320,9 +344,23 @@ def _log_job(job: dict[str, Any]) -> dict[str, Any]:
             out["tokens"].append(str(current["token"]))
             out["steps"].append(i + flt.num_history_frames - 1)
             out["samples"].append(s)
-    except (LayoutError, ValueError, FileNotFoundError) as exc:
+    except (LayoutError, ValueError, FileNotFoundError) as exc:  # MapError is a ValueError
         out["error"] = str(exc)
     return out
+
+
+def log_road(maps: str, frames: list[dict[str, Any]], preset: Preset) -> tuple[Any, np.ndarray]:
+    """The log's road from the map: every feature within the BEV's reach of any ego pose, shifted to the first
+    pose (small numbers for the raster); returns (RoadGeometry, origin xy)."""
+    from datasources.nuplan_maps import MapSet
+
+    xy = np.stack([global_pose(f)[:2] for f in frames])
+    s = preset.sensors
+    reach = float(np.hypot(max(abs(v) for v in s.bev_x_range), max(abs(v) for v in s.bev_y_range))) + 10.0
+    origin = np.round(xy[0])
+    lo, hi = xy.min(axis=0) - reach, xy.max(axis=0) + reach
+    road = MapSet(maps).road_geometry(frames[0]["map_location"], (lo[0], lo[1], hi[0], hi[1]), (origin[0], origin[1]))
+    return road, origin
 
 
 def _run_jobs(jobs: list[dict[str, Any]], workers: int):  # noqa: ANN202 - iterator of job results
@@ -377,8 +415,14 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
     out = prepare_dataset_dir(out, overwrite, ("shards",))
     fields = dataset_fields(preset)
     maps = find_maps(maps_root)
-    jobs = [{"index": i, "path": str(p), "blobs": str(blobs), "filter": flt, "preset": preset.name, "strict": strict}
-            for i, p in enumerate(paths)]
+    if maps_root and maps is None:
+        raise LayoutError(f"--maps {maps_root}: no {MAP_VERSION}.json there (NUPLAN_MAPS_ROOT's layout)")
+    if maps is not None:
+        from datasources.nuplan_maps import MapSet
+
+        MapSet(maps)  # a broken map set is one line now, not one per worker
+    jobs = [{"index": i, "path": str(p), "blobs": str(blobs), "filter": flt, "preset": preset.name, "strict": strict,
+             "maps": str(maps) if maps else None} for i, p in enumerate(paths)]
     writer = _ShardWriter(out, fields, shard_size)
     episodes: list[dict[str, Any]] = []
     drops: Counter = Counter()
@@ -411,9 +455,9 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
     finally:
         bar.close()
         writer.close()
-    notes = ["map target: " + (f"nuPlan maps found at {maps}, but rasterising them is not implemented"
-                               if maps else "no nuPlan maps (NUPLAN_MAPS_ROOT / --maps)")
-             + "; bev_semantic is background and `mimir train` masks the BEV-semantic and DAC losses"]
+    notes = [f"map target: drawn from the nuPlan maps at {maps}" if maps else
+             "map target: no nuPlan maps (NUPLAN_MAPS_ROOT / --maps); bev_semantic is background and `mimir train` "
+             "masks the BEV-semantic and DAC losses"]
     if no_anns:
         notes.append(f"{no_anns} scenes had no `anns` (test-style metadata): no agent targets")
     if absent:
@@ -425,7 +469,7 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
         "sample_dt_s": navsim_agent.POSE_DT_S, "shard_size": shard_size,
         "fields": {k: [d, list(s)] for k, (d, s) in fields.items()}, "n_samples": writer.total,
         "shards": writer.shards, "episodes": episodes, "dropped": dict(sorted(drops.items())),
-        "map_target": False, "maps_root": str(maps) if maps else None,
+        "map_target": maps is not None, "maps_root": str(maps) if maps else None,
         "source": {"root": str(root.resolve()), "split": split, "filter": flt.source, "logs": len(paths),
                    "frames": frames_read, "num_history_frames": flt.num_history_frames,
                    "num_future_frames": flt.num_future_frames, "frame_interval": flt.frame_interval,

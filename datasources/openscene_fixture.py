@@ -40,6 +40,10 @@ SIDE_CAMERA_YAW_RAD = np.deg2rad(55.0)
 FRAME_STRIDE = 5  # 10 Hz world log -> 2 Hz frames
 T0_US = 1_620_000_000_000_000
 BOX_HEIGHT_M = 1.6
+MAP_DATA_VERSION = "9.15.1915"
+UTM_CRS = "EPSG:32611"  # Las Vegas's UTM zone
+UTM_ORIGIN = (664_000.0, 3_997_000.0)
+LOG_SPACING_M = 5_000.0  # each log's road sits this far east of the previous one in the shared map
 
 
 # -------------------------------------------------------------------------------------------- pickles
@@ -113,8 +117,10 @@ def _lidar_points(hits_center: np.ndarray, rear_to_center: float, rng: np.random
     return np.stack([x, y, z, rng.uniform(0, 100, n), rng.integers(0, 64, n), rng.integers(0, 5, n)]).astype(np.float32)
 
 
-def write_log(root: Path, log: Any, log_name: str, split: str = SPLIT) -> list[str]:
-    """One EpisodeLog -> its pickle and sensor blobs; returns the frame tokens."""
+def write_log(root: Path, log: Any, log_name: str, split: str = SPLIT, offset: tuple[float, float] = (0.0, 0.0)
+              ) -> list[str]:
+    """One EpisodeLog -> its pickle and sensor blobs; returns the frame tokens. Global poses are the world's plus
+    `offset` (the log's place in the map's UTM frame)."""
     import cv2
 
     from schemas.presets import SensorSpec
@@ -153,6 +159,7 @@ def write_log(root: Path, log: Any, log_name: str, split: str = SPLIT) -> list[s
         lidar_rel = f"{log_name}/MergedPointCloud/{_token(log_name, 'pcd', i)}.pcd"
         write_pcd(str(root / "sensor_blobs" / split / lidar_rel), _lidar_points(hits, REAR_AXLE_TO_CENTER_M, rng))
         rear = truth[i, :3]
+        glob = rear + np.array([offset[0], offset[1], 0.0])
         present = np.all(np.isfinite(agents), axis=1)
         boxes_c = agents_in_ego_frame(agents[present], rear)  # rear-axle ego frame: x, y, heading, l, w
         n = len(boxes_c)
@@ -164,10 +171,10 @@ def write_log(root: Path, log: Any, log_name: str, split: str = SPLIT) -> list[s
         rel_h = gt_boxes[:, 6]
         vel = np.stack([speed * np.cos(rel_h), speed * np.sin(rel_h), np.zeros(n)], axis=1)
         ids = log.agent_ids[present]
-        ego2global = _homogeneous(rear)
+        ego2global = _homogeneous(glob)
         can_bus = np.zeros(18)
-        can_bus[:3] = (rear[0], rear[1], 0.0)
-        can_bus[3:7] = _quat(rear[2])
+        can_bus[:3] = (glob[0], glob[1], 0.0)
+        can_bus[3:7] = _quat(glob[2])
         can_bus[7:9] = truth[i, 5:7]
         can_bus[10:12] = truth[i, 3:5]
         command = np.zeros(4, dtype=np.int64)
@@ -178,8 +185,8 @@ def write_log(root: Path, log: Any, log_name: str, split: str = SPLIT) -> list[s
             "vehicle_name": "veh-00", "scene_token": scene_token, "map_location": MAP_LOCATION,
             "roadblock_ids": [str(lane) for lane in log.route_lanes], "can_bus": can_bus,
             "lidar_path": lidar_rel, "lidar2ego_translation": np.array([0.0, 0.0, 1.8]),
-            "lidar2ego_rotation": [1.0, 0.0, 0.0, 0.0], "ego2global_translation": np.array([rear[0], rear[1], 0.0]),
-            "ego2global_rotation": _quat(rear[2]), "ego_dynamic_state": [float(v) for v in truth[i, 3:7]],
+            "lidar2ego_rotation": [1.0, 0.0, 0.0, 0.0], "ego2global_translation": np.array([glob[0], glob[1], 0.0]),
+            "ego2global_rotation": _quat(glob[2]), "ego_dynamic_state": [float(v) for v in truth[i, 3:7]],
             "traffic_lights": [], "driving_command": command, "cams": cams,
             "sample_prev": tokens[i - 1] if i > 0 else None,
             "sample_next": tokens[i + 1] if i + 1 < len(steps) else None,
@@ -194,6 +201,53 @@ def write_log(root: Path, log: Any, log_name: str, split: str = SPLIT) -> list[s
     return tokens
 
 
+def write_maps(maps_root: Path, roads: list[tuple[Any, tuple[float, float]]]) -> Path:
+    """A nuPlan-style map set with one location: the logs' RoadGeometries, each shifted by its offset into the
+    UTM zone of Las Vegas, stored as lon/lat (EPSG:4326) with `meta.projectedCoordSystem` = the UTM zone.
+    Layers: the drivable polygons as lanes_polygons, lane centrelines as baseline_paths, boundaries as boundaries.
+    """
+    import json
+    import sqlite3
+
+    import pyproj
+    import shapely
+
+    from datasources.nuplan_maps import MAP_VERSION, gpkg_blob
+
+    folder = maps_root / MAP_LOCATION / MAP_DATA_VERSION
+    folder.mkdir(parents=True, exist_ok=True)
+    (maps_root / f"{MAP_VERSION}.json").write_text(json.dumps({MAP_LOCATION: {"version": MAP_DATA_VERSION}}))
+    tf = pyproj.Transformer.from_crs(UTM_CRS, "EPSG:4326", always_xy=True)
+    rows: dict[str, list[Any]] = {"lanes_polygons": [], "baseline_paths": [], "boundaries": []}
+    for road, (ox, oy) in roads:
+        shift = lambda g, ox=ox, oy=oy: shapely.transform(  # noqa: E731 - world -> UTM -> lon/lat
+            g, lambda xy: np.stack(tf.transform(xy[:, 0] + ox, xy[:, 1] + oy), axis=1))
+        for poly in getattr(road.drivable, "geoms", [road.drivable]):
+            rows["lanes_polygons"].append(shift(poly))
+        rows["baseline_paths"] += [shift(shapely.LineString(lane.centerline)) for lane in road.lanes]
+        rows["boundaries"] += [shift(shapely.LineString(b)) for b in road.boundaries if len(b) >= 2]
+    path = folder / "map.gpkg"
+    path.unlink(missing_ok=True)
+    con = sqlite3.connect(path)
+    con.execute("CREATE TABLE gpkg_spatial_ref_sys (srs_name TEXT, srs_id INTEGER PRIMARY KEY, organization TEXT, "
+                "organization_coordsys_id INTEGER, definition TEXT, description TEXT)")
+    con.execute("INSERT INTO gpkg_spatial_ref_sys VALUES ('WGS 84', 4326, 'EPSG', 4326, ?, '')",
+                (pyproj.CRS.from_epsg(4326).to_wkt(),))
+    con.execute("CREATE TABLE gpkg_geometry_columns (table_name TEXT, column_name TEXT, geometry_type_name TEXT, "
+                "srs_id INTEGER, z INTEGER, m INTEGER)")
+    con.execute("CREATE TABLE meta (fid INTEGER PRIMARY KEY, key TEXT, value TEXT)")
+    con.executemany("INSERT INTO meta (key, value) VALUES (?, ?)",
+                    [("geographicCoordSystem", "EPSG:4326"), ("projectedCoordSystem", UTM_CRS)])
+    for layer, geoms in rows.items():
+        kind = "POLYGON" if layer == "lanes_polygons" else "LINESTRING"
+        con.execute(f'CREATE TABLE "{layer}" (fid INTEGER PRIMARY KEY, geom BLOB)')
+        con.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, 4326, 0, 0)", (layer, kind))
+        con.executemany(f'INSERT INTO "{layer}" (geom) VALUES (?)', [(gpkg_blob(g, 4326),) for g in geoms])
+    con.commit()
+    con.close()
+    return maps_root
+
+
 def write_filter(path: Path, tokens: list[str], log_names: list[str] | None = None) -> None:
     """A scene filter YAML in NAVSIM's format (train_test_split/scene_filter/*.yaml)."""
     import yaml
@@ -205,8 +259,9 @@ def write_filter(path: Path, tokens: list[str], log_names: list[str] | None = No
 
 
 def write_fixture(out: str | Path, n_logs: int = 3, duration_s: float = 15.0, scenarios: tuple[str, ...] =
-                  ("highway", "merge", "exit"), first_seed: int = 200000) -> dict[str, Any]:
-    """Write the tree; returns {log_name: {"log": EpisodeLog, "tokens": [...], "steps": [...]}} (the truth)."""
+                  ("highway", "merge", "exit"), first_seed: int = 200000, maps: bool = True) -> dict[str, Any]:
+    """Write the tree (and OUT/maps/, a nuPlan-style map set, unless maps=False); returns the truth:
+    {log_name: {"log": EpisodeLog, "tokens": [...], "steps": [...], "offset": (x, y)}}."""
     from world.logs import rollout_episode
 
     root = Path(out)
@@ -221,8 +276,12 @@ def write_fixture(out: str | Path, n_logs: int = 3, duration_s: float = 15.0, sc
         if log is None:
             continue
         name = f"2021.05.12.22.00.38_veh-35_{seed - 1:05d}_{len(written):05d}"
-        tokens = write_log(root, log, name)
-        written[name] = {"log": log, "tokens": tokens, "steps": list(range(0, log.n_steps, FRAME_STRIDE))}
+        offset = (UTM_ORIGIN[0] + LOG_SPACING_M * len(written), UTM_ORIGIN[1])
+        tokens = write_log(root, log, name, offset=offset)
+        written[name] = {"log": log, "tokens": tokens, "steps": list(range(0, log.n_steps, FRAME_STRIDE)),
+                         "offset": offset}
+    if maps:
+        write_maps(root / "maps", [(w["log"].geometry, w["offset"]) for w in written.values()])
     return written
 
 
@@ -235,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     written = write_fixture(args.out, args.logs, args.duration)
     tokens = [t for w in written.values() for t in w["tokens"][3:-10]]  # every scene token with 4/10 frames
     write_filter(Path(args.out) / "scene_filter.yaml", tokens, sorted(written))
-    print(f"wrote {len(written)} logs to {args.out} and scene_filter.yaml ({len(tokens)} tokens)")
+    print(f"wrote {len(written)} logs to {args.out}, a map set in {args.out}/maps and scene_filter.yaml "
+          f"({len(tokens)} tokens)")
     return 0
 
 

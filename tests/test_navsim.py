@@ -56,8 +56,10 @@ def tree(tmp_path_factory: pytest.TempPathFactory) -> dict:
         frames = pickle.load(f)
     (root / "sensor_blobs" / "mini" / frames[frame]["cams"]["CAM_F0"]["data_path"]).unlink()
     out = tmp_path_factory.mktemp("converted") / "navsim-mini"
-    code = cli.main(["data", "navsim", "--root", str(root), "--split", "mini", "--filter",
-                     str(root / "navtest_like.yaml"), "--out", str(out), "--no-progress"])
+    with pytest.MonkeyPatch.context() as mp:  # the map-free path: whatever the caller's environment says
+        mp.delenv("NUPLAN_MAPS_ROOT", raising=False)
+        code = cli.main(["data", "navsim", "--root", str(root), "--split", "mini", "--filter",
+                         str(root / "navtest_like.yaml"), "--out", str(out), "--no-progress"])
     assert code == 0
     return {"root": root, "written": written, "names": names, "kept": kept, "lost": lost_token, "out": out}
 
@@ -363,3 +365,37 @@ def test_workers_give_the_same_shards_and_anns_are_optional(tree: dict, tmp_path
                 assert not sb[k].any()
             else:
                 np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
+
+
+def test_map_target_from_nuplan_style_maps(tree: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """With a map set (the fixture's GPKG: lon/lat layers, UTM `meta.projectedCoordSystem`, as nuPlan's), the BEV
+    target is drawn from the map around the rear axle and matches the world's own render of the same road."""
+    from schemas.presets import get_preset
+    from world.sensors import renderer_for
+
+    out = tmp_path / "mapped"
+    code = cli.main(["data", "navsim", "--root", str(tree["root"]), "--split", "mini", "--filter",
+                     str(tree["root"] / "navtest_like.yaml"), "--out", str(out), "--maps",
+                     str(tree["root"] / "maps"), "--no-progress"])
+    assert code == 0 and "drawn from the nuPlan maps" in capsys.readouterr().out
+    reader = SampleReader(out)
+    assert reader.manifest["map_target"] is True and openscene.lacks_map_target(str(out)) == []
+    spec = get_preset("tiny").sensors
+    agree = []
+    for ep in reader.episodes:
+        w = tree["written"][ep["log_name"]]
+        truth = openscene_fixture.rear_axle_truth(w["log"].ego[w["steps"]])
+        render = renderer_for(w["log"].geometry, spec)
+        for j in range(0, ep["n_samples"], 3):
+            s = reader[ep["first_sample"] + j]
+            f = int(s["step"])
+            want = render.bev_semantic(truth[f, :3], w["log"].agents[w["steps"][f]])
+            agree.append(float((s["bev_semantic"] == want).mean()))
+            assert (s["bev_semantic"] > 0).mean() > 0.05
+    assert np.mean(agree) > 0.97 and min(agree) > 0.93, agree
+    bad = tmp_path / "nomaps"
+    bad.mkdir()
+    code = cli.main(["data", "navsim", "--root", str(tree["root"]), "--split", "mini", "--out", str(tmp_path / "x"),
+                     "--maps", str(bad), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "nuplan-maps-v1.0.json" in err and len(err.splitlines()) == 1
