@@ -1,9 +1,10 @@
-"""Open-loop scores on converted OpenScene data without nuPlan maps: an UNOFFICIAL proxy, never a PDMS.
+"""Open-loop scores on converted OpenScene data: an UNOFFICIAL proxy, never a PDMS.
 
-`mimir eval --protocol open --data DIR` lands here when DIR was written by `mimir data navsim`. Without the map,
-NAVSIM's DAC, DDC, TLC, LK and EP (centreline progress against PDM-Closed) cannot be computed at all, and NC / TTC
-only approximately (they classify collisions with the map), so no PDMS or EPDMS is reported. What is computed,
-per sample, from the logged rear-axle trajectory and the logged vehicle boxes:
+`mimir eval --protocol open --data DIR` lands here when DIR was written by `mimir data navsim`. Our scorer does not
+build NAVSIM's metric cache from nuPlan maps (the converter reads maps only for the BEV target), so NAVSIM's DAC,
+DDC, TLC, LK and EP (centreline progress against PDM-Closed) are not computed, NC and TTC only as a map-free
+contact check, and no PDMS or EPDMS is reported. What is computed, per sample, from the logged rear-axle
+trajectory and the logged vehicle boxes:
 
 - l2_{1,2,3,4}s_m, ade_m, fde_m: distance of the plan's poses to the logged ones;
 - collision_free: 0 if the ego box (NAVSIM's Pacifica, 5.176 x 2.297 m, rear axle 1.461 m behind its centre)
@@ -90,7 +91,7 @@ def run_proxy(args: argparse.Namespace, planner_name: str) -> int:
     keys = [k for k in records[0] if k != "token"] if records else []
     means = {k: float(np.mean([r[k] for r in records])) for k in keys}
     report = {"planner": planner_name, "protocol": "open", "official": False,
-              "proxy": "OpenScene without nuPlan maps: displacement, contact with logged vehicle boxes, comfort",
+              "proxy": "converted OpenScene data: displacement, contact with logged vehicle boxes, comfort",
               "n": len(records), "episodes": len(episodes), "pdms": None, "epdms": None, "metrics": means,
               "missing_sub_scores": list(MISSING), "counters": counters, "data": args.data,
               "checkpoint_dir": args.checkpoint_dir, "preset": reader.manifest["preset"], "wall_s": wall,
@@ -99,7 +100,8 @@ def run_proxy(args: argparse.Namespace, planner_name: str) -> int:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_jsonable(report), indent=1))
     shown = " ".join(f"{k}={v:.3f}" for k, v in means.items() if math.isfinite(v))
-    print(f"{planner_name} open on {args.data}: n={len(records)} UNOFFICIAL proxy (no nuPlan maps, not a PDMS): "
+    print(f"{planner_name} open on {args.data}: n={len(records)} UNOFFICIAL proxy (not a PDMS: no metric cache "
+          f"from nuPlan maps here; NAVSIM's run_pdm_score gives the official one): "
           f"{shown} in {wall:.1f} s -> {path}")
     print("missing sub-scores: " + ", ".join(m.split(" ")[0] for m in MISSING))
     return 0
