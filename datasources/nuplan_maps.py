@@ -101,7 +101,7 @@ class MapSet:
         return RoadGeometry(lanes=lanes, drivable=drivable, boundaries=bounds)
 
 
-@lru_cache(maxsize=2)
+@lru_cache(maxsize=4)  # the four nuPlan cities: logs of several cities interleave in a split
 def _load_map(path: str) -> dict[str, tuple[shapely.STRtree | None, list[BaseGeometry]]]:
     """Every used layer of one GPKG in its projected (UTM) frame, with a spatial index; cached per process."""
     import pyproj
