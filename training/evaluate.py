@@ -482,7 +482,7 @@ def run(args: argparse.Namespace) -> int:
     if args.data:
         from datasources.openscene import is_navsim_dataset
 
-        if is_navsim_dataset(args.data):  # OpenScene data without maps: the unofficial open-loop proxy
+        if is_navsim_dataset(args.data):  # converted OpenScene data: the unofficial proxy
             from training.navsim_proxy import run_proxy
 
             return run_proxy(args, planner)
