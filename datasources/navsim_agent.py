@@ -271,7 +271,7 @@ class MimirAgent(_AgentBase):
 
     def __init__(self, trajectory_sampling: Any = None, preset: str = "tiny", namespace: str = "default",
                  base_port: int = 7447, unix_dir: Optional[str] = None, connect_timeout_s: float = 60.0,
-                 plan_timeout_s: float = 30.0, requires_scene: bool = False) -> None:
+                 plan_timeout_s: float = 60.0, requires_scene: bool = False) -> None:
         try:  # NAVSIM v2's AbstractAgent takes the sampling; v1's takes only requires_scene
             super().__init__(trajectory_sampling=trajectory_sampling, requires_scene=requires_scene)
         except TypeError:

@@ -11,7 +11,7 @@ namespace: default      # key expressions mimir/<namespace>/...
 base_port: 7447         # MIMIR_ZENOH_BASE_PORT of the stack; the agent listens on base_port (the world's slot)
 unix_dir: null          # or the stack's MIMIR_ZENOH_UNIX_DIR
 connect_timeout_s: 60.0 # initialize(): wait this long for the planner's liveliness token
-plan_timeout_s: 30.0    # compute_trajectory(): wait this long for the frame's Plan
+plan_timeout_s: 60.0    # compute_trajectory(): wait this long for the frame's Plan
 
 # NAVSIM v2 passes the output sampling to AbstractAgent; v1 ignores it (delete this block on the v1.1 branch).
 trajectory_sampling:
