@@ -14,10 +14,10 @@ from fast_planner.loss import planner_loss
 from fast_planner.model import PlannerNet
 from perception.encoder import prepare_inputs
 from schemas.presets import get_preset
+from schemas.world_types import sample_fields
 from slow_guidance.config import GuidanceConfig
 from slow_guidance.loss import guidance_loss
 from slow_guidance.model import GuidanceNet
-from world.types import sample_fields
 
 
 def _random_sample(preset_name: str, n: int, seed: int = 0) -> dict[str, np.ndarray]:

@@ -16,7 +16,7 @@ from torch.nn import functional as F
 
 from perception.blocks import MLP, FusionTransformer, ResidualBranch
 from schemas.presets import BEV_CLASSES, Preset
-from world.types import MAX_AGENTS
+from schemas.world_types import MAX_AGENTS
 
 LIDAR_HIT_CLIP = 5.0  # as TransFuser: counts clipped at 5 and divided by 5
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from world.types import EGO_LENGTH_M, EGO_WIDTH_M
+from schemas.world_types import EGO_LENGTH_M, EGO_WIDTH_M
 
 SCENE_UPDATE = "foxglove.SceneUpdate"
 FRAME_TRANSFORM = "foxglove.FrameTransform"

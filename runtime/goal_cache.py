@@ -21,12 +21,11 @@ from typing import Literal, get_args
 
 import numpy as np
 
-from runtime.geometry import se2_apply_inverse_xy, se2_apply_xy
+from schemas.geometry import se2_apply_inverse_xy, se2_apply_xy
+from schemas.messages import GUIDANCE_MODES, GuidanceMode
 
 Extension = Literal["dac", "linear", "mlp"]
-GoalMode = Literal["fresh", "mlp", "linear", "dac", "none"]
 EXTENSIONS: tuple[str, ...] = get_args(Extension)
-GOAL_MODES: tuple[str, ...] = get_args(GoalMode)
 REJECT_REASONS = ("stale_or_duplicate", "vocab_mismatch", "invalid")
 # Why a query served `none`, and the fallbacks taken inside an extension; all counted in `stats()`.
 NONE_REASONS = ("no_guidance", "frame_before_guidance", "too_old_frames", "too_old_s", "time_backwards")
@@ -63,7 +62,7 @@ class GoalQuery:
     the guidance, time going backwards; -1/0.0 with no guidance): clamp them before filling a `Plan`.
     """
 
-    mode: GoalMode
+    mode: GuidanceMode
     mu: np.ndarray  # (2,)
     b: np.ndarray  # (2,)
     guidance_frame: int  # -1 when none
@@ -172,7 +171,7 @@ class GoalCache:
         self._guidance: _Cached | None = None
         self._v0 = (0.0, 0.0)  # world frame, m/s
         self._acc = (0.0, 0.0)  # world frame, m/s^2
-        self._modes = dict.fromkeys(GOAL_MODES, 0)
+        self._modes = dict.fromkeys(GUIDANCE_MODES, 0)
         self._rejects = dict.fromkeys(REJECT_REASONS, 0)
         self._none_reasons = dict.fromkeys(NONE_REASONS, 0)
         self._events = dict.fromkeys(EVENTS, 0)
@@ -264,7 +263,7 @@ class GoalCache:
         if dt > self.max_age_s:
             return self._none("too_old_s", age, dt)
 
-        mode: GoalMode = self.extension
+        mode: GuidanceMode = self.extension
         detail = ""
         vocab_index = -1
         if mode == "mlp" and g.mu_next_world is None:

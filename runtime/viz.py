@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from runtime.geometry import world_to_ego
 from runtime.recording import iter_messages
 from schemas.arrays import MessageError
 from schemas.codec import decode
+from schemas.geometry import world_to_ego
 from schemas.messages import Episode, Guidance, Plan, Truth
 
 MODE_COLOURS = {"fresh": "#d62728", "dac": "#ff7f0e", "linear": "#9467bd", "mlp": "#8c564b", "none": "#7f7f7f"}

@@ -14,13 +14,14 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from schemas.arrays import ArraySpec
+from schemas.features import ego_status
+from schemas.world_types import COMMANDS
 
 Vec2 = Annotated[np.ndarray, ArraySpec("float32", (2,))]
 Pose3 = Annotated[np.ndarray, ArraySpec("float64", (3,))]
 
 GUIDANCE_MODES = ("fresh", "mlp", "linear", "dac", "none")
 GuidanceMode = Literal["fresh", "mlp", "linear", "dac", "none"]
-COMMAND_NAMES = ("left", "straight", "right", "unknown")
 
 
 def mono_now_ns() -> int:
@@ -60,18 +61,15 @@ class SensorFrame(Message):
     ego_pose: Pose3  # world frame x, y, yaw
     ego_velocity: Vec2  # ego frame
     ego_acceleration: Vec2  # ego frame
-    command: int = Field(ge=0, le=3)  # index into COMMAND_NAMES
+    command: int = Field(ge=0, le=len(COMMANDS) - 1)  # index into schemas.world_types.COMMANDS
     camera: Annotated[np.ndarray, ArraySpec("uint8", (None, None, 3), max_bytes=16 << 20)]
     lidar_bev: Annotated[np.ndarray, ArraySpec("uint8", (1, None, None), max_bytes=4 << 20)]
     scenario: str = Field(default="", max_length=128)
     episode: int = Field(default=0, ge=0)
 
     def to_sample(self) -> dict[str, np.ndarray]:
-        """The network input of this frame (the keys of world.types.sample_fields that exist at run time)."""
-        status = np.zeros(8, dtype=np.float32)
-        status[self.command] = 1.0
-        status[4:6] = self.ego_velocity
-        status[6:8] = self.ego_acceleration
+        """The network input of this frame (the keys of schemas.world_types.sample_fields that exist at run time)."""
+        status = ego_status(self.command, self.ego_velocity, self.ego_acceleration)
         return {"camera": self.camera, "lidar_bev": self.lidar_bev, "ego_status": status}
 
 
@@ -140,9 +138,9 @@ class Truth(Message):
 
     SCHEMA: ClassVar[str] = "mimir.Truth/1"
 
-    ego_state: Annotated[np.ndarray, ArraySpec("float64", (7,))]  # world.types.EGO_FIELDS
+    ego_state: Annotated[np.ndarray, ArraySpec("float64", (7,))]  # schemas.world_types.EGO_FIELDS
     agent_ids: Annotated[np.ndarray, ArraySpec("int64", (None,))]
-    agents: Annotated[np.ndarray, ArraySpec("float64", (None, 6))]  # world.types.AGENT_FIELDS
+    agents: Annotated[np.ndarray, ArraySpec("float64", (None, 6))]  # schemas.world_types.AGENT_FIELDS
     scenario: str = ""
     episode: int = 0
     route_progress_m: float = 0.0

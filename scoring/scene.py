@@ -15,6 +15,7 @@ import shapely
 from shapely.geometry import LineString, MultiPoint, Polygon
 from shapely.geometry.base import BaseGeometry
 
+from schemas.world_types import EpisodeLog, Lane, RoadGeometry
 from scoring.polyline import Polyline
 from scoring.tracker import (
     AX,
@@ -32,7 +33,6 @@ from scoring.tracker import (
     ego_params,
     wrap_angle,
 )
-from world.types import EpisodeLog, Lane, RoadGeometry
 
 FUTURE_FRAMES = 51  # 5 s of agents at 10 Hz: NAVSIM v1 keeps one extra second for TTC
 HISTORY_STEPS = 15  # HC history: 1.5 s of logged ego states

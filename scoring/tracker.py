@@ -23,6 +23,10 @@ from functools import lru_cache
 
 import numpy as np
 
+from schemas.geometry import absolute_to_relative, relative_to_absolute, wrap_angle
+
+__all__ = ["absolute_to_relative", "relative_to_absolute", "wrap_angle"]  # the scorer's callers use these names
+
 X, Y, HEADING, VX, VY, AX, AY, STEER, STEER_RATE, YAW_RATE, YAW_ACCEL = range(11)
 STATE_DIM = 11
 
@@ -85,32 +89,6 @@ def rear_axle_to_center(poses: np.ndarray, ego: EgoParams) -> np.ndarray:
     d = ego.rear_axle_to_center_m
     out[..., X] += d * np.cos(out[..., HEADING])
     out[..., Y] += d * np.sin(out[..., HEADING])
-    return out
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Principal value in [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-def relative_to_absolute(origin: np.ndarray, rel: np.ndarray) -> np.ndarray:
-    """SE(2) composition: poses (..., 3) in the frame of `origin` (x, y, heading) -> world poses."""
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    out = np.empty_like(rel, dtype=np.float64)
-    out[..., 0] = origin[0] + c * rel[..., 0] - s * rel[..., 1]
-    out[..., 1] = origin[1] + s * rel[..., 0] + c * rel[..., 1]
-    out[..., 2] = wrap_angle(origin[2] + rel[..., 2])
-    return out
-
-
-def absolute_to_relative(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """Inverse of `relative_to_absolute`: world poses (..., 3) -> frame of `origin`."""
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    dx, dy = poses[..., 0] - origin[0], poses[..., 1] - origin[1]
-    out = np.empty_like(poses, dtype=np.float64)
-    out[..., 0] = c * dx + s * dy
-    out[..., 1] = -s * dx + c * dy
-    out[..., 2] = wrap_angle(poses[..., 2] - origin[2])
     return out
 
 

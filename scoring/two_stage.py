@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from schemas.world_types import EpisodeLog
 from scoring.pdms import ScoreResult, score_trajectory, simulate_plans
 from scoring.scene import (
     HISTORY_STEPS,
@@ -36,7 +37,6 @@ from scoring.tracker import (
     rear_axle_to_center,
     relative_to_absolute,
 )
-from world.types import EpisodeLog
 
 Planner = Callable[[ScoringScene], np.ndarray]
 SIGMA2 = 0.1

@@ -9,8 +9,8 @@ from torch.nn import functional as F
 
 from perception.losses import agent_losses, bev_semantic_loss
 from perception.sampling import ego_xy_to_pixel
+from schemas.world_types import EGO_LENGTH_M, EGO_WIDTH_M
 from slow_guidance.config import GuidanceConfig
-from world.types import EGO_LENGTH_M, EGO_WIDTH_M
 
 POSE_DT_S = 0.5
 

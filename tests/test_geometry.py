@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from runtime.geometry import (
+from schemas.geometry import (
     ego_to_world,
     relative_pose,
     rotate_vectors,

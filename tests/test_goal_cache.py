@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from runtime.geometry import ego_to_world, world_to_ego
 from runtime.goal_cache import GoalCache, GoalQuery, GuidanceSample
+from schemas.geometry import ego_to_world, world_to_ego
 
 VOCAB_ID = "vocab-test"
 DT = 0.5

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from world.types import AGENT_FIELDS, EGO_FIELDS, EpisodeLog, Lane, RoadGeometry
+from schemas.world_types import AGENT_FIELDS, EGO_FIELDS, EpisodeLog, Lane, RoadGeometry
 
 LANE_W = 4.0
 DT = 0.1

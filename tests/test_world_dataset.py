@@ -8,11 +8,12 @@ import math
 import numpy as np
 import pytest
 
+from schemas.features import ego_status_of
 from schemas.presets import get_preset
+from schemas.world_types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, MAX_AGENTS, EpisodeLog
 from world.dataset import (
     SampleReader,
     dataset_fields,
-    ego_status_of,
     episode_samples,
     plan_episodes,
     reader_samples_per_s,
@@ -20,7 +21,6 @@ from world.dataset import (
     write_dataset,
 )
 from world.sensors import synthetic_lane_geometry
-from world.types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, MAX_AGENTS, EpisodeLog
 
 TINY = get_preset("tiny")
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from schemas.world_types import AGENT_FIELDS, EGO_FIELDS
 from world import logs
 from world.logs import expert_comfort_stats, load_log, rollout_episode, save_log
-from world.types import AGENT_FIELDS, EGO_FIELDS
 
 
 def test_rollout_shapes_and_roundtrip(tmp_path) -> None:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from schemas.presets import BEV_CLASSES, SensorSpec, get_preset
+from schemas.world_types import AGENT_FIELDS, MAX_AGENTS
 from world.sensors import (
     SensorRenderer,
     agent_boxes,
@@ -18,7 +19,6 @@ from world.sensors import (
     render_sensors,
     synthetic_lane_geometry,
 )
-from world.types import AGENT_FIELDS, MAX_AGENTS
 
 TINY = get_preset("tiny").sensors
 PAPER = get_preset("paper").sensors

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from highway_env.vehicle.behavior import IDMVehicle
 
+from schemas.world_types import AGENT_FIELDS, COMMANDS, EGO_FIELDS
 from world.scenarios import CATALOGUE, route_choice
 from world.sim import WorldSim
 from world.splits import SCENARIOS, SPLIT_SEEDS, parse_scenarios, parse_seeds, split_of_seed
-from world.types import AGENT_FIELDS, COMMANDS, EGO_FIELDS
 
 REPO = Path(__file__).resolve().parents[1]
 

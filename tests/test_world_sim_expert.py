@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 from highway_env.road.regulation import RegulatedRoad
 
+from schemas.world_types import AGENT_FIELDS, COMMANDS
 from world.logs import align_agent_frames, expert_comfort_stats, rollout_episode
 from world.scenarios import route_choice
 from world.sim import WorldSim
-from world.types import AGENT_FIELDS, COMMANDS
 
 
 def test_align_agent_frames_sorts_ids_and_fills_nan() -> None:

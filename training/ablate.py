@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.geometry import absolute_to_relative
 from world.splits import SPLITS, parse_scenarios, parse_seeds
 
 TABLES = ("components", "extension", "horizon", "planners", "goals", "goal-response")
@@ -114,7 +115,7 @@ class _Frames:
 
     def sample(self, step: int) -> dict[str, np.ndarray]:
         if step not in self._samples:
-            from world.dataset import ego_status_of
+            from schemas.features import ego_status_of
 
             log = self.log
             sensors = self.renderer.render(log.ego[step, :3], log.agents[step])
@@ -262,18 +263,14 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
 
 def _logged_plan(log: Any, step: int) -> np.ndarray:
     """The logged ego poses 0.5 ... 4 s after `step`, in ego frame `step` (a privileged, smooth 'plan')."""
-    from world.dataset import poses_in_frame
-
     ego = log.ego[:, :3]
-    return poses_in_frame(ego[step + STRIDE * np.arange(1, 9)], ego[step])
+    return absolute_to_relative(ego[step], ego[step + STRIDE * np.arange(1, 9)])
 
 
 def _goal_truth(log: Any, step: int) -> np.ndarray:
     """The logged ego position 4 s after `step`, in ego frame `step`."""
-    from world.dataset import poses_in_frame
-
     ego = log.ego[:, :3]
-    return poses_in_frame(ego[step + 8 * STRIDE][None], ego[step])[0, :2]
+    return absolute_to_relative(ego[step], ego[step + 8 * STRIDE][None])[0, :2]
 
 
 # ------------------------------------------------------------------------------------------------ closed loop

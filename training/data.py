@@ -1,4 +1,4 @@
-"""Dataset loading for training: a directory of samples (world.types.sample_fields) -> stacked arrays.
+"""Dataset loading for training: a directory of samples (schemas.world_types.sample_fields) -> stacked arrays.
 
 Reads with world.dataset.SampleReader when that module is present; otherwise (and for tests) reads the
 plain shard format written by `write_shards`: manifest.json + shard_*.npz holding stacked fields. Samples
@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from schemas.presets import Preset
-from world.types import MAX_AGENTS, sample_fields
+from schemas.world_types import MAX_AGENTS, sample_fields
 
 MANIFEST = "manifest.json"
 TRAIN_FIELDS = ("camera", "lidar_bev", "bev_semantic", "ego_status", "ego_history", "trajectory", "agents",

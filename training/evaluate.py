@@ -67,8 +67,8 @@ def _finite_dict(d: dict[str, float]) -> dict[str, float]:
 
 def sample_from_scene(scene: Any, command: int, spec: Any, geometry: Any) -> dict[str, np.ndarray]:
     """Network inputs rendered at a scoring scene's start state (stage-2 frames have no logged sample)."""
+    from schemas.features import ego_status_of
     from scoring.tracker import AX, AY, HEADING, VX, X, Y
-    from world.dataset import ego_status_of
     from world.sensors import renderer_for
 
     st = scene.initial_state

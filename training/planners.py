@@ -2,7 +2,7 @@
 
 `EvalPlanner.plan(sample, scene, goal) -> (8, 3)` ego-frame poses 0.5 s apart, where
 
-- `sample` is the network input of the frame (camera, lidar_bev, ego_status: world.types.sample_fields),
+- `sample` is the network input of the frame (camera, lidar_bev, ego_status: schemas.world_types.sample_fields),
   given to planners with `uses_sample`;
 - `scene` is the scoring scene (scoring.scene.ScoringScene, privileged ground truth: map, agents, logged
   future), given only to planners with `uses_scene` (expert, pdm-closed, cv, stop);

@@ -4,7 +4,7 @@ Sample at 10 Hz log step t (every 0.5 s, only where the full history and future 
     sensors (camera, lidar_bev, bev_semantic) from world.sensors; ego_status = command one-hot (4), velocity
     (vx, vy) and acceleration (ax, ay) (see `ego_status_of`); ego_history = poses at t-1.5, t-1.0, t-0.5 s
     and t (oldest first, the last is (0, 0, 0)); trajectory = the 8 poses at t+0.5 ... t+4 s; agents = the
-    agent-head boxes with agents_mask; plus (beyond world.types.sample_fields) the agents' futures: the same
+    agent-head boxes with agents_mask; plus (beyond schemas.world_types.sample_fields) the agents' futures: the same
     slots' (x, y, heading) at the 8 future times with a presence mask. What scoring needs (lanes, drivable
     area, route, every agent's motion) is the episode's EpisodeLog, saved under DIR/logs/ and named in the
     manifest; each sample's `episode` is its index in manifest["episodes"] and `step` its 10 Hz log step.
@@ -33,23 +33,23 @@ from typing import Any
 
 import numpy as np
 
+from schemas.features import ego_status_of
+from schemas.geometry import absolute_to_relative
 from schemas.presets import Preset, get_preset
-from world.sensors import agents_in_ego_frame, nearest_agent_rows, renderer_for, wrap_angle
+from schemas.world_types import AGENT_FIELDS, EGO_FIELDS, MAX_AGENTS, EpisodeLog, sample_fields
+from world.sensors import agents_in_ego_frame, nearest_agent_rows, renderer_for
 from world.splits import SCENARIOS, SPLITS, parse_scenarios, parse_seeds, seed_range, split_of_seed
-from world.types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, MAX_AGENTS, EpisodeLog, sample_fields
 
 FORMAT_VERSION = 1
 SHARD_SIZE = 256
 SAMPLE_DT_S = 0.5
 MANIFEST = "manifest.json"
 
-_IX, _IY, _IH, _ISPEED, _IACC, _IYAW = (
-    EGO_FIELDS.index(n) for n in ("x", "y", "heading", "speed", "accel", "yaw_rate")
-)
+_IX, _IY, _IH = (EGO_FIELDS.index(n) for n in ("x", "y", "heading"))
 
 
 def dataset_fields(preset: Preset) -> dict[str, tuple[str, tuple[int, ...]]]:
-    """Every per-sample array the writer stores: world.types.sample_fields plus the agents' futures."""
+    """Every per-sample array the writer stores: schemas.world_types.sample_fields plus the agents' futures."""
     fields = sample_fields(preset.sensors.camera_hw, preset.sensors.bev_hw)
     fields["agents_future"] = ("float32", (MAX_AGENTS, preset.horizon_poses, 3))
     fields["agents_future_mask"] = ("bool", (MAX_AGENTS, preset.horizon_poses))
@@ -57,30 +57,6 @@ def dataset_fields(preset: Preset) -> dict[str, tuple[str, tuple[int, ...]]]:
 
 
 # ---------------------------------------------------------------------------------------------- samples
-def ego_status_of(ego_row: np.ndarray, command: int) -> np.ndarray:
-    """(8,) float32: command one-hot (COMMANDS), ego-frame velocity (speed, 0) and acceleration
-    (longitudinal accel, centripetal speed * yaw_rate). Uses only the current state, so the world service
-    can build the same vector live."""
-    if not 0 <= int(command) < len(COMMANDS):
-        raise ValueError(f"command must index COMMANDS {COMMANDS}, got {command!r}")
-    row = np.asarray(ego_row, dtype=np.float64)
-    out = np.zeros(8, dtype=np.float32)
-    out[int(command)] = 1.0
-    out[4] = row[_ISPEED]
-    out[6] = row[_IACC]
-    out[7] = row[_ISPEED] * row[_IYAW]
-    return out
-
-
-def poses_in_frame(poses_world: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """World (N, 3) poses (x, y, heading) -> the frame of the world pose `origin`, heading wrapped."""
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    d = poses_world[:, :2] - origin[:2]
-    return np.stack(
-        [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap_angle(poses_world[:, 2] - origin[2])], axis=1
-    )
-
-
 def sample_steps(log: EpisodeLog, preset: Preset) -> np.ndarray:
     """10 Hz log steps that get a sample: every 0.5 s with full history and future inside the log."""
     stride = int(round(SAMPLE_DT_S / log.dt_s))
@@ -113,15 +89,15 @@ def episode_samples(log: EpisodeLog, preset: Preset) -> dict[str, np.ndarray]:
         out["lidar_bev"][k] = sensors["lidar_bev"]
         out["bev_semantic"][k] = sensors["bev_semantic"]
         out["ego_status"][k] = ego_status_of(log.ego[t], int(log.commands[t]))
-        out["ego_history"][k] = poses_in_frame(ego_poses[t + hist], pose)
-        out["trajectory"][k] = poses_in_frame(ego_poses[t + fut], pose)
+        out["ego_history"][k] = absolute_to_relative(pose, ego_poses[t + hist])
+        out["trajectory"][k] = absolute_to_relative(pose, ego_poses[t + fut])
         rows = nearest_agent_rows(agents, pose, spec)
         if rows.size:
             out["agents"][k, : rows.size] = agents_in_ego_frame(agents[rows], pose)
             out["agents_mask"][k, : rows.size] = True
             future = log.agents[t + fut][:, rows][:, :, ia]  # (8, K, 3) world
             present = np.all(np.isfinite(future), axis=2)
-            rel = poses_in_frame(np.nan_to_num(future.reshape(-1, 3)), pose).reshape(future.shape)
+            rel = absolute_to_relative(pose, np.nan_to_num(future.reshape(-1, 3))).reshape(future.shape)
             rel[~present] = 0.0
             out["agents_future"][k, : rows.size] = rel.transpose(1, 0, 2)
             out["agents_future_mask"][k, : rows.size] = present.T

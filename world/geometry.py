@@ -16,7 +16,7 @@ import shapely
 from highway_env.road.lane import AbstractLane, LineType
 from highway_env.road.road import LaneIndex, RoadNetwork
 
-from world.types import Lane, RoadGeometry
+from schemas.world_types import Lane, RoadGeometry
 
 SAMPLE_STEP_M = 1.0  # centreline spacing (contract: <= 1 m)
 SEAM_CLOSING_M = 2.0  # radius of the morphological closing that fills junction seams

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas.world_types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, EpisodeLog
 from world.geometry import road_geometry
 from world.scenarios import build_scenario, get_spec
 from world.sim import DT_S, WorldSim
 from world.splits import SPLITS, split_of_seed
-from world.types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, EpisodeLog
 
 FORMAT_VERSION = 1
 DROP_COUNTS: Counter[str] = Counter()  # reason -> number of dropped episodes in this process

@@ -32,8 +32,9 @@ import cv2
 import numpy as np
 import shapely
 
+from schemas.geometry import absolute_to_relative, wrap_angle
 from schemas.presets import BEV_CLASSES, SensorSpec, get_preset
-from world.types import AGENT_FIELDS, MAX_AGENTS, Lane, RoadGeometry
+from schemas.world_types import AGENT_FIELDS, MAX_AGENTS, Lane, RoadGeometry
 
 BG, DRIVABLE, CENTRELINE, BOUNDARY, VEHICLE = (BEV_CLASSES.index(n) for n in BEV_CLASSES)
 
@@ -130,19 +131,6 @@ def _ego_from_world_matrix(pose: np.ndarray) -> np.ndarray:
     return np.array([[c, s, -(c * pose[0] + s * pose[1])], [-s, c, s * pose[0] - c * pose[1]], [0.0, 0.0, 1.0]])
 
 
-def to_ego_frame(xy_world: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
-    """World (..., 2) points -> ego frame (..., 2)."""
-    pose = _check_pose(ego_pose)
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    d = np.asarray(xy_world, dtype=np.float64) - pose[:2]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def _box_corners(ego_boxes: np.ndarray) -> np.ndarray:
     """(N, >=5) ego-frame boxes (x, y, heading, length, width) -> (N, 4, 2) corners, counter-clockwise."""
     x, y, h, length, width = (ego_boxes[:, i] for i in range(5))
@@ -162,7 +150,7 @@ def agents_in_ego_frame(agents: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
     arr = _check_agents(agents)
     ix, iy, ih, il, iw = (AGENT_FIELDS.index(n) for n in ("x", "y", "heading", "length", "width"))
     out = np.empty((arr.shape[0], 5))
-    out[:, :2] = to_ego_frame(arr[:, [ix, iy]], pose)
+    out[:, :2] = absolute_to_relative(pose, arr[:, [ix, iy]])
     out[:, 2] = wrap_angle(arr[:, ih] - pose[2])
     out[:, 3] = arr[:, il]
     out[:, 4] = arr[:, iw]
@@ -179,7 +167,7 @@ def nearest_agent_rows(agents: np.ndarray, ego_pose: np.ndarray, spec: SensorSpe
     _check_agents(arr)
     cols = [AGENT_FIELDS.index(n) for n in ("x", "y", "heading", "length", "width")]
     rows = np.flatnonzero(np.all(np.isfinite(arr[:, cols]), axis=1))
-    xy = to_ego_frame(arr[rows][:, cols[:2]], pose)
+    xy = absolute_to_relative(pose, arr[rows][:, cols[:2]])
     inside = (
         (xy[:, 0] >= spec.bev_x_range[0])
         & (xy[:, 0] < spec.bev_x_range[1])
@@ -396,8 +384,8 @@ class SensorRenderer:
         spec = self.spec
         max_range = float(spec.lidar_max_range_m)
         p, q = self.road_edges.near(pose[:2], max_range)
-        seg_p = [to_ego_frame(p, pose)] if len(p) else []
-        seg_q = [to_ego_frame(q, pose)] if len(q) else []
+        seg_p = [absolute_to_relative(pose, p)] if len(p) else []
+        seg_q = [absolute_to_relative(pose, q)] if len(q) else []
         boxes = agents_in_ego_frame(agents, pose)
         if boxes.shape[0]:
             boxes = boxes[np.hypot(boxes[:, 0], boxes[:, 1]) <= max_range + boxes[:, 3]]

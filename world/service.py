@@ -19,12 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from schemas.features import ego_motion
 from schemas.messages import Episode, Plan, SensorFrame, Truth
 from schemas.presets import SensorSpec, get_preset
+from schemas.world_types import AGENT_FIELDS, EpisodeLog
 from world.sensors import render_sensors
 from world.sim import DT_S, WorldSim
 from world.splits import SCENARIOS, parse_scenarios, parse_seeds, seed_range
-from world.types import AGENT_FIELDS, EpisodeLog
 from world.vehicle import PLAN_DT_S, PlanFollower
 
 log = logging.getLogger("mimir.world")
@@ -96,14 +97,15 @@ class ClosedLoopEpisode:
         ids, agents = self.sim.agents()
         sensors = render_sensors(self.sim.geometry, ego[:3], agents, self.spec)
         stamp_ns = int(round(self.time_s() * 1e9))
+        velocity, acceleration = ego_motion(ego)
         self._poses_at_frame[self.frame_id] = ego[:3].copy()
         frame = SensorFrame(
             stamp_ns=stamp_ns,
             frame_id=self.frame_id,
             source="world",
             ego_pose=ego[:3].astype(np.float64),
-            ego_velocity=np.array([ego[3], 0.0], dtype=np.float32),
-            ego_acceleration=np.array([ego[4], ego[3] * ego[5]], dtype=np.float32),
+            ego_velocity=velocity,
+            ego_acceleration=acceleration,
             command=int(self.sim.command()),
             camera=sensors["camera"],
             lidar_bev=sensors["lidar_bev"],

@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-from runtime.geometry import wrap_angle
+from schemas.geometry import wrap_angle
+from schemas.world_types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, EGO_LENGTH_M, EGO_WIDTH_M, RoadGeometry
 from world.expert import ExpertVehicle
 from world.geometry import (
     RoutePath,
@@ -25,7 +26,6 @@ from world.geometry import (
     to_navsim,
 )
 from world.scenarios import BuiltScenario, build_scenario, good_lanes
-from world.types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, EGO_LENGTH_M, EGO_WIDTH_M, RoadGeometry
 
 DT_S = 0.1
 COMMAND_LOOKAHEAD_M = 30.0

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from schemas.world_types import EGO_LENGTH_M, EGO_WIDTH_M
 from scoring.tracker import (
     AX,
     HEADING,
@@ -33,14 +34,13 @@ from scoring.tracker import (
     reference_from_center_plan,
     simulate,
 )
-from world.types import EGO_LENGTH_M, EGO_WIDTH_M
 
 PLAN_DT_S = 0.5
 EGO = ego_params(EGO_LENGTH_M, EGO_WIDTH_M)  # the scorer's model of the same vehicle (scene_from_log)
 
 
 def tracker_state(ego_row: np.ndarray) -> np.ndarray:
-    """world.types.EGO_FIELDS row (box centre) -> the tracker's 11-column state at the rear axle.
+    """schemas.world_types.EGO_FIELDS row (box centre) -> the tracker's 11-column state at the rear axle.
 
     The rear axle's speed is the centre's times cos(beta), beta = arctan(tan(steer) * lr / L) the side slip.
     """

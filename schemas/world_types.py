@@ -1,7 +1,8 @@
-"""Data contracts of the embedded world, shared by the sensors, the dataset writer and the scorer.
+"""The world's table layouts that messages, samples and networks share (so none of them imports `world/`).
 
-Everything here is in the NAVSIM world frame (x, y, heading counter-clockwise; metres, radians):
-`world/sim.py` converts highway-env's y-down frame once with (x, y, h) -> (x, -y, -h).
+Everything is in the NAVSIM world frame (x, y, heading counter-clockwise; metres, radians); `world/sim.py`
+converts highway-env's y-down frame once. The road and episode-log types live here too, because
+the scorer reads them and must not import the world's simulator.
 """
 
 from __future__ import annotations
@@ -12,14 +13,17 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
-# Columns of EpisodeLog.ego (10 Hz).
+# Columns of an ego state row (EpisodeLog.ego at 10 Hz, Truth.ego_state).
 EGO_FIELDS = ("x", "y", "heading", "speed", "accel", "yaw_rate", "steer")
-# Columns of EpisodeLog.agents (10 Hz); rows of absent agents are NaN.
+# Columns of an agent row (EpisodeLog.agents, Truth.agents); rows of absent agents are NaN.
 AGENT_FIELDS = ("x", "y", "heading", "speed", "length", "width")
-# Driving command (from the route ahead), as in NAVSIM.
+# Driving command (from the route ahead), as in NAVSIM; SensorFrame.command indexes it.
 COMMANDS = ("left", "straight", "right", "unknown")
 EGO_LENGTH_M = 5.0
 EGO_WIDTH_M = 2.0
+MAX_AGENTS = 20  # agent-head slots per sample (nearest first, inside the BEV range)
+EGO_STATUS_DIM = 8  # command one-hot (4), velocity (2), acceleration (2): schemas.features.ego_status
+
 
 
 @dataclass
@@ -74,9 +78,6 @@ class EpisodeLog:
         return int(self.ego.shape[0])
 
 
-MAX_AGENTS = 20  # agent-head slots per sample (nearest first, inside the BEV range)
-
-
 def sample_fields(camera_hw: tuple[int, int], bev_hw: tuple[int, int]) -> dict[str, tuple[str, tuple[int, ...]]]:
     """The arrays of one 2 Hz training sample: name -> (dtype, shape). Everything in the current ego frame.
 
@@ -91,7 +92,7 @@ def sample_fields(camera_hw: tuple[int, int], bev_hw: tuple[int, int]) -> dict[s
         "camera": ("uint8", (h, w, 3)),
         "lidar_bev": ("uint8", (1, bh, bw)),
         "bev_semantic": ("uint8", (bh, bw)),
-        "ego_status": ("float32", (8,)),
+        "ego_status": ("float32", (EGO_STATUS_DIM,)),
         "ego_history": ("float32", (4, 3)),
         "trajectory": ("float32", (8, 3)),
         "agents": ("float32", (MAX_AGENTS, 5)),

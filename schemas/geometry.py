@@ -5,8 +5,11 @@ Vectorised numpy, float64 throughout. Every function accepts points `(2,)`/`(N, 
 may be `(3,)` (one frame for all rows) or `(N, 3)` (one frame per row). Bad shapes or non-finite values
 raise ValueError with a reason, so a bad message fails at the boundary and not deep inside a model.
 
-The scalar functions at the end (`se2_apply_xy`, `se2_apply_inverse_xy`) are the same maths on Python
-floats for hot paths such as the goal cache, where numpy's per-call overhead on 2-vectors dominates.
+`relative_to_absolute` / `absolute_to_relative` are the unchecked forms (any leading dimensions, NaN rows
+pass through) for hot paths such as the scorer; `ego_to_world` / `world_to_ego` validate first. This is the
+one place the project writes these transforms. The scalar functions at the end (`se2_apply_xy`,
+`se2_apply_inverse_xy`) are the same maths on Python floats for hot paths such as the goal cache, where
+numpy's per-call overhead on 2-vectors dominates.
 """
 
 from __future__ import annotations
@@ -54,39 +57,46 @@ def _rows(arr: np.ndarray) -> int | None:
     return arr.shape[0] if arr.ndim == 2 else None
 
 
-def _output(values: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """An output array of the broadcast shape of data rows and frame rows."""
-    if values.ndim == 1 and frame.ndim == 2:
-        return np.empty((frame.shape[0], values.shape[0]), dtype=np.float64)
-    return np.empty(values.shape, dtype=np.float64)
+def relative_to_absolute(origin: ArrayLike, rel: ArrayLike) -> np.ndarray:
+    """Unchecked SE(2) composition: points/poses (..., 2|3) in the frame of `origin` (..., 3) -> world.
+
+    The hot-path form (no validation; NaN rows pass through, as the scorer's absent agents need). Leading
+    dimensions broadcast, so one frame serves every row or each row has its own."""
+    o = np.asarray(origin, dtype=np.float64)
+    r = np.asarray(rel, dtype=np.float64)
+    c, s = np.cos(o[..., 2]), np.sin(o[..., 2])
+    x = o[..., 0] + c * r[..., 0] - s * r[..., 1]
+    y = o[..., 1] + s * r[..., 0] + c * r[..., 1]
+    if r.shape[-1] == 3:
+        return np.stack(np.broadcast_arrays(x, y, wrap_angle(o[..., 2] + r[..., 2])), axis=-1)
+    return np.stack(np.broadcast_arrays(x, y), axis=-1)
+
+
+def absolute_to_relative(origin: ArrayLike, poses: ArrayLike) -> np.ndarray:
+    """Unchecked inverse of `relative_to_absolute`: world points/poses (..., 2|3) -> the frame of `origin`."""
+    o = np.asarray(origin, dtype=np.float64)
+    p = np.asarray(poses, dtype=np.float64)
+    c, s = np.cos(o[..., 2]), np.sin(o[..., 2])
+    dx, dy = p[..., 0] - o[..., 0], p[..., 1] - o[..., 1]
+    x = c * dx + s * dy
+    y = -s * dx + c * dy
+    if p.shape[-1] == 3:
+        return np.stack(np.broadcast_arrays(x, y, wrap_angle(p[..., 2] - o[..., 2])), axis=-1)
+    return np.stack(np.broadcast_arrays(x, y), axis=-1)
 
 
 def ego_to_world(points_or_poses: ArrayLike, ego_pose: ArrayLike) -> np.ndarray:
-    """Express points/poses given in the ego frame of `ego_pose` in the world frame."""
+    """Express points/poses given in the ego frame of `ego_pose` in the world frame (validated)."""
     values = _as_points_or_poses(points_or_poses, "points_or_poses")
     frame = _as_frame_poses(ego_pose, "ego_pose", _rows(values))
-    c, s = np.cos(frame[..., 2]), np.sin(frame[..., 2])
-    x, y = values[..., 0], values[..., 1]
-    out = _output(values, frame)
-    out[..., 0] = c * x - s * y + frame[..., 0]
-    out[..., 1] = s * x + c * y + frame[..., 1]
-    if values.shape[-1] == 3:
-        out[..., 2] = wrap_angle(values[..., 2] + frame[..., 2])
-    return out
+    return relative_to_absolute(frame, values)
 
 
 def world_to_ego(points_or_poses: ArrayLike, ego_pose: ArrayLike) -> np.ndarray:
-    """Express world-frame points/poses in the ego frame of `ego_pose` (inverse of `ego_to_world`)."""
+    """Express world-frame points/poses in the ego frame of `ego_pose` (inverse of `ego_to_world`, validated)."""
     values = _as_points_or_poses(points_or_poses, "points_or_poses")
     frame = _as_frame_poses(ego_pose, "ego_pose", _rows(values))
-    c, s = np.cos(frame[..., 2]), np.sin(frame[..., 2])
-    dx, dy = values[..., 0] - frame[..., 0], values[..., 1] - frame[..., 1]
-    out = _output(values, frame)
-    out[..., 0] = c * dx + s * dy
-    out[..., 1] = -s * dx + c * dy
-    if values.shape[-1] == 3:
-        out[..., 2] = wrap_angle(values[..., 2] - frame[..., 2])
-    return out
+    return absolute_to_relative(frame, values)
 
 
 def relative_pose(pose_from: ArrayLike, pose_to: ArrayLike) -> np.ndarray:
