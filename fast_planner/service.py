@@ -11,11 +11,9 @@ import argparse
 import logging
 import threading
 import time
-from typing import Any, Protocol
 
-import numpy as np
-
-from runtime.goal_cache import GoalCache, GuidanceSample
+from fast_planner.step import PlannerModel, guidance_sample, plan_frame
+from runtime.goal_cache import GoalCache
 from runtime.node import Node
 from runtime.service_base import (
     add_common_arguments,
@@ -25,20 +23,10 @@ from runtime.service_base import (
     set_torch_threads,
     setup_process,
 )
-from runtime.stats import NodeStats
-from schemas.messages import Guidance, Plan, SensorFrame
+from schemas.messages import Guidance, SensorFrame
 
 log = logging.getLogger("mimir.fast_planner")
 STUCK_AFTER_S = 10.0
-
-
-class PlannerModel(Protocol):
-    vocab_id: str
-    vocabulary: np.ndarray  # (K, 2) goal points, ego frame
-
-    def infer(self, sample: dict[str, np.ndarray], mu: np.ndarray | None, b: np.ndarray | None) -> dict[str, Any]:
-        """-> poses (8, 3), candidate_scores (A,), optional candidates (A, 8, 3), timings {module: ms}."""
-        ...
 
 
 class PlannerService:
@@ -147,66 +135,6 @@ class PlannerService:
         self.mode_counts[plan.guidance_mode] = self.mode_counts.get(plan.guidance_mode, 0) + 1
         self._pub.put(plan)
         self.node.stats.frame_processed()
-
-
-def guidance_sample(msg: Guidance) -> GuidanceSample:
-    """What the goal cache keeps of a Guidance message."""
-    return GuidanceSample(
-        frame_id=msg.frame_id,
-        stamp_s=msg.stamp_ns / 1e9,
-        ego_pose=np.asarray(msg.ego_pose, dtype=np.float64),
-        mu=np.asarray(msg.mu, dtype=np.float64),
-        b=np.asarray(msg.b, dtype=np.float64),
-        vocab_id=msg.vocab_id,
-        dac_scores=np.asarray(msg.dac_scores, dtype=np.float32),
-        mu_next=None if msg.mu_next is None else np.asarray(msg.mu_next, dtype=np.float64),
-        b_next=None if msg.b_next is None else np.asarray(msg.b_next, dtype=np.float64),
-    )
-
-
-def plan_frame(model: PlannerModel, cache: GoalCache, frame: SensorFrame, stats: NodeStats,
-               lock: threading.Condition | None = None) -> Plan:
-    """One frame of the planner: goal from the cache, the network, the cache told about the plan. Pure apart
-    from `stats`; shared by the service and by `mimir replay`. `lock` (held by the caller) is released while
-    the network runs so guidance can arrive meanwhile."""
-    t0 = time.perf_counter()
-    ego_pose = np.asarray(frame.ego_pose, dtype=np.float64)
-    q = cache.query(frame.frame_id, frame.stamp_ns / 1e9, ego_pose)
-    stats.record("extrapolation", (time.perf_counter() - t0) * 1e3)
-    goal = q.mode != "none"
-    t_model = time.perf_counter()
-    if lock is not None:
-        lock.release()
-    try:
-        out = model.infer(frame.to_sample(), q.mu if goal else None, q.b if goal else None)
-    finally:
-        if lock is not None:
-            lock.acquire()
-    model_ms = (time.perf_counter() - t_model) * 1e3
-    stats.record_many(out.get("timings", {}))
-    poses = np.asarray(out["poses"], dtype=np.float32).reshape(8, 3)
-    cache.update_plan(poses.astype(np.float64), ego_pose)
-    stats.count(f"mode_{q.mode}")
-    candidates = out.get("candidates")
-    plan = Plan(
-        stamp_ns=frame.stamp_ns,
-        frame_id=frame.frame_id,
-        valid=frame.valid,
-        source="fast_planner",
-        poses=poses,
-        guidance_frame=q.guidance_frame,
-        guidance_age_frames=max(0, q.age_frames),
-        guidance_age_s=max(0.0, q.age_s),
-        guidance_mode=q.mode,
-        mu=np.asarray(q.mu, dtype=np.float32),
-        b=np.asarray(q.b, dtype=np.float32),
-        candidate_scores=np.asarray(out["candidate_scores"], dtype=np.float32).reshape(-1),
-        candidates=None if candidates is None else np.asarray(candidates, dtype=np.float32),
-        latency_ms=model_ms,
-        e2e_latency_ms=max(0.0, (time.monotonic_ns() - frame.mono_ns) / 1e6),
-    )
-    stats.record("total", (time.perf_counter() - t0) * 1e3)
-    return plan
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,7 +1,7 @@
 """`mimir replay FILE --node fast_planner|slow_guidance`: process replay, the regression test of models and cache.
 
 The recorded inputs of one node are fed, in recording order, through the same per-frame functions the node
-runs (`fast_planner.service.plan_frame`, `slow_guidance.service.compute_guidance`), and every output is compared
+runs (`fast_planner.step.plan_frame`, `slow_guidance.step.compute_guidance`), and every output is compared
 with the recorded one within tolerances; timing fields (mono_ns, latencies) are ignored. For the planner the
 recorded guidance is replayed too, and each frame is planned at the point where its recorded plan appears, so
 the cache holds exactly the guidance the live planner had.
@@ -18,11 +18,14 @@ from typing import Any
 
 import numpy as np
 
+from fast_planner.step import guidance_sample, plan_frame
+from runtime.goal_cache import GoalCache
 from runtime.recording import iter_messages
 from runtime.stats import NodeStats
 from schemas.arrays import MessageError
 from schemas.codec import decode
 from schemas.messages import Episode, Guidance, Plan, SensorFrame
+from slow_guidance.step import compute_guidance
 
 NODES = ("fast_planner", "slow_guidance")
 
@@ -64,9 +67,6 @@ def _diff(report: ReplayReport, frame: int, name: str, a: np.ndarray | None, b: 
 
 def replay_planner(path: str | Path, model: Any, every_k: int = 2, extension: str = "dac",
                    tol: Tolerances | None = None) -> ReplayReport:
-    from fast_planner.service import guidance_sample, plan_frame
-    from runtime.goal_cache import GoalCache
-
     tol = tol or Tolerances()
     report = ReplayReport("fast_planner")
     cache = GoalCache(model.vocabulary, model.vocab_id, extension=extension)
@@ -109,8 +109,6 @@ def replay_planner(path: str | Path, model: Any, every_k: int = 2, extension: st
 
 
 def replay_guidance(path: str | Path, model: Any, tol: Tolerances | None = None) -> ReplayReport:
-    from slow_guidance.service import compute_guidance
-
     tol = tol or Tolerances()
     report = ReplayReport("slow_guidance")
     stats = NodeStats("replay")

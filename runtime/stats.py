@@ -7,8 +7,9 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from typing import Protocol
 
 import numpy as np
 
@@ -25,6 +26,16 @@ MODULES = (
     "transport",
     "total",
 )
+
+
+class Instrument(Protocol):
+    """Where a per-frame step reports timings and counters: a NodeStats in a node, anything alike elsewhere."""
+
+    def record(self, module: str, ms: float) -> None: ...
+
+    def record_many(self, timings: Mapping[str, float]) -> None: ...
+
+    def count(self, name: str, n: int = 1) -> None: ...
 
 
 class NodeStats:
@@ -52,7 +63,7 @@ class NodeStats:
         with self._lock:
             self._lat.setdefault(module, deque(maxlen=self._max)).append((now, float(ms)))
 
-    def record_many(self, timings: dict[str, float]) -> None:
+    def record_many(self, timings: Mapping[str, float]) -> None:
         for module, ms in timings.items():
             self.record(module, ms)
 

@@ -10,9 +10,6 @@ import argparse
 import logging
 import threading
 import time
-from typing import Any, Protocol
-
-import numpy as np
 
 from runtime.node import Node
 from runtime.service_base import (
@@ -23,19 +20,11 @@ from runtime.service_base import (
     set_torch_threads,
     setup_process,
 )
-from runtime.stats import NodeStats
-from schemas.messages import Guidance, SensorFrame
+from schemas.messages import SensorFrame
+from slow_guidance.step import GuidanceModel, compute_guidance
 
 log = logging.getLogger("mimir.slow_guidance")
 STUCK_AFTER_S = 10.0  # one inference longer than this stops the watchdog pings
-
-
-class GuidanceModel(Protocol):
-    vocab_id: str
-
-    def infer(self, sample: dict[str, np.ndarray]) -> dict[str, Any]:
-        """-> raw_goal (2,), mu (2,), b (2,), dac_scores (K,), optional mu_next/b_next, timings {module: ms}."""
-        ...
 
 
 class GuidanceService:
@@ -84,35 +73,6 @@ class GuidanceService:
     def _compute(self, frame: SensorFrame) -> None:
         self._pub.put(compute_guidance(self.model, frame, self.node.stats))
         self.node.stats.frame_processed()
-
-
-def compute_guidance(model: GuidanceModel, frame: SensorFrame, stats: NodeStats) -> Guidance:
-    """One guidance result for a frame; pure apart from `stats` (shared by the service and `mimir replay`)."""
-    t0 = time.perf_counter()
-    out = model.infer(frame.to_sample())
-    latency_ms = (time.perf_counter() - t0) * 1e3
-    stats.record_many(out.get("timings", {}))
-    stats.record("total", latency_ms)
-
-    def vec(name: str) -> np.ndarray | None:
-        v = out.get(name)
-        return None if v is None else np.asarray(v, dtype=np.float32).reshape(2)
-
-    return Guidance(
-        stamp_ns=frame.stamp_ns,
-        frame_id=frame.frame_id,
-        valid=frame.valid,
-        source="slow_guidance",
-        ego_pose=np.asarray(frame.ego_pose, dtype=np.float64),
-        mu=vec("mu"),
-        b=vec("b"),
-        raw_goal=vec("raw_goal"),
-        vocab_id=model.vocab_id,
-        dac_scores=np.asarray(out["dac_scores"], dtype=np.float16),
-        mu_next=vec("mu_next"),
-        b_next=vec("b_next"),
-        latency_ms=latency_ms,
-    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -97,18 +97,27 @@ def test_components_two_stage_one_group(tmp_path: Path, ck: Path) -> None:
     assert "two-stage" in md
 
 
-def test_timed_cache_switches_b_next(ck: Path) -> None:
-    from runtime.goal_cache import GuidanceSample
+def test_extension_timer_sees_stale_frames_through_the_step(ck: Path) -> None:
+    """The planner step with the ablation's hook: b_next switched by the cache flag, one timing per stale frame."""
+    from fast_planner.step import plan_frame
+    from runtime.goal_cache import GoalCache, GuidanceSample
+    from tests.frame_source import make_frame
 
-    vocab = np.array([[10.0, 0.0], [20.0, 0.0]])
+    class Model:
+        vocab_id = "v"
+        vocabulary = np.array([[10.0, 0.0], [20.0, 0.0]])
+
+        def infer(self, sample: dict, mu: np.ndarray | None, b: np.ndarray | None) -> dict:
+            return {"poses": np.zeros((8, 3)), "candidate_scores": np.zeros(1)}
+
     for flag, want in ((False, 1.0), (True, 3.0)):
-        cache = ablate._timed_cache_class(flag)(vocab, "v", extension="dac")
+        cache = GoalCache(Model.vocabulary, "v", extension="dac", use_b_next=flag)
         cache.update_guidance(GuidanceSample(frame_id=0, stamp_s=0.0, ego_pose=np.zeros(3), mu=np.array([10.0, 0]),
                                              b=np.ones(2), vocab_id="v", dac_scores=np.ones(2, np.float32),
                                              mu_next=None, b_next=np.full(2, 3.0)))
-        ablate._QUERY_US.clear()
-        q = cache.query(1, 0.5, np.zeros(3))
-        assert q.mode == "dac" and q.b[0] == want and len(ablate._QUERY_US) == 1
+        timer = ablate.ExtensionTimer()
+        plan = plan_frame(Model(), cache, make_frame(1, 0.5), timer)
+        assert plan.guidance_mode == "dac" and plan.b[0] == want and len(timer.query_us) == 1
 
 
 def test_goals_on_a_tiny_dataset(tmp_path: Path, ck: Path) -> None:

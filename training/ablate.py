@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from schemas.geometry import absolute_to_relative
+from training.planners import safe_plan
 from world.splits import SPLITS, parse_scenarios, parse_seeds
 
 TABLES = ("components", "extension", "horizon", "planners", "goals", "goal-response")
@@ -146,17 +147,6 @@ def _scorable_steps(log: Any, preset: Any, back_frames: int) -> list[int]:
     return [s for s in steps if s + FUTURE_FRAMES <= log.n_steps and s - STRIDE * max(back_frames, 1) >= first]
 
 
-def _plan_safe(counters: dict[str, int], fn: Callable[[], Any]) -> np.ndarray:
-    from training.planners import check_poses
-
-    try:
-        out = fn()
-        return check_poses(out[0] if isinstance(out, tuple) else out)
-    except ValueError:
-        counters["invalid_plans"] = counters.get("invalid_plans", 0) + 1
-        return np.zeros((8, 3))
-
-
 # ------------------------------------------------------------------------------------------------ open loop
 def _planners_job(job: dict[str, Any]) -> dict[str, Any]:
     """Open loop, one episode: every planner of job["planners"] on the same scenes (EC from the plan 0.5 s
@@ -181,7 +171,7 @@ def _planners_job(job: dict[str, Any]) -> dict[str, Any]:
             def plan(s: int, pl: Any = pl) -> np.ndarray:
                 sample = frames.sample(s) if pl.uses_sample else None
                 scene = frames.scene(s) if pl.uses_scene else None
-                return _plan_safe(out["counters"], lambda: pl.plan_frame(sample, scene))
+                return safe_plan(out["counters"], lambda: pl.plan_frame(sample, scene))
 
             t0 = time.perf_counter()
             prev, poses = plan(step - STRIDE), plan(step)
@@ -224,7 +214,7 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
 
     for step in steps:
         g_prev = guide(step - STRIDE)
-        prev = _plan_safe(out["counters"], lambda s=step, g=g_prev: pl.plan(frames.sample(s - STRIDE), None,
+        prev = safe_plan(out["counters"], lambda s=step, g=g_prev: pl.plan(frames.sample(s - STRIDE), None,
                                                                           (g["mu"], g["b"])))
         scene = frames.scene(step)
         pose_t = frames.pose(step)
@@ -244,18 +234,18 @@ def _horizon_job(job: dict[str, Any]) -> dict[str, Any]:
                 key = f"{ext}@{n}"
                 out["modes"][q.mode] = out["modes"].get(q.mode, 0) + 1
                 goal = None if q.mode == "none" else (q.mu, q.b)
-                poses = _plan_safe(out["counters"], lambda s=step, goal=goal: pl.plan(frames.sample(s), None, goal))
+                poses = safe_plan(out["counters"], lambda s=step, goal=goal: pl.plan(frames.sample(s), None, goal))
                 t0 = time.perf_counter()
                 res = score_trajectory(scene, poses, previous_poses=prev)
                 out["score_s"] += time.perf_counter() - t0
                 out["by"][key].append({"step": step, **res.as_dict()})
                 out["goal_err"][key].append(float(np.hypot(*(np.asarray(q.mu) - truth))))
-        poses = _plan_safe(out["counters"], lambda s=step: pl.plan(frames.sample(s), None, None))
+        poses = safe_plan(out["counters"], lambda s=step: pl.plan(frames.sample(s), None, None))
         res = score_trajectory(scene, poses, previous_poses=prev)
         out["by"]["none"].append({"step": step, **res.as_dict()})
         # oracle: the logged 4 s position as mu with the fresh b (does the planner follow a right goal?)
         g0 = guide(step)
-        poses = _plan_safe(out["counters"], lambda s=step, b=g0["b"], m=truth: pl.plan(frames.sample(s), None, (m, b)))
+        poses = safe_plan(out["counters"], lambda s=step, b=g0["b"], m=truth: pl.plan(frames.sample(s), None, (m, b)))
         res = score_trajectory(scene, poses, previous_poses=prev)
         out["by"]["oracle"].append({"step": step, **res.as_dict()})
     return out
@@ -274,27 +264,24 @@ def _goal_truth(log: Any, step: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------ closed loop
-_QUERY_US: list[float] = []
+class ExtensionTimer:
+    """A step hook (runtime.stats.Instrument) that keeps the goal cache's query time (µs) of every frame served
+    by an extension (not `fresh`, not `none`): the planner step records `extrapolation`, then counts the mode."""
 
+    def __init__(self) -> None:
+        self.query_us: list[float] = []
+        self._last_ms = 0.0
 
-def _timed_cache_class(use_b_next: bool) -> type:
-    """A GoalCache whose constructor fixes use_b_next and whose stale-frame queries are timed (µs)."""
-    from runtime.goal_cache import GoalCache
+    def record(self, module: str, ms: float) -> None:
+        if module == "extrapolation":
+            self._last_ms = float(ms)
 
-    class TimedGoalCache(GoalCache):
-        def __init__(self, *a: Any, **kw: Any) -> None:
-            kw["use_b_next"] = use_b_next
-            super().__init__(*a, **kw)
+    def record_many(self, timings: Any) -> None:
+        pass
 
-        def query(self, frame_id: int, stamp_s: float, ego_pose: np.ndarray) -> Any:
-            t0 = time.perf_counter()
-            q = super().query(frame_id, stamp_s, ego_pose)
-            us = (time.perf_counter() - t0) * 1e6
-            if q.mode not in ("fresh", "none"):
-                _QUERY_US.append(us)
-            return q
-
-    return TimedGoalCache
+    def count(self, name: str, n: int = 1) -> None:
+        if name in ("mode_linear", "mode_dac", "mode_mlp"):
+            self.query_us.append(self._last_ms * 1e3)
 
 
 def _job_key(job: dict[str, Any]) -> str:
@@ -303,9 +290,9 @@ def _job_key(job: dict[str, Any]) -> str:
 
 
 def _closed_variant_job(job: dict[str, Any]) -> dict[str, Any]:
-    """training.evaluate's closed-loop episode with a timed GoalCache (use_b_next as the job says); the result
-    is cached under job["cache_dir"] keyed by the job and the checkpoints' stamps."""
-    import runtime.goal_cache as gc
+    """training.evaluate's closed-loop episode (use_b_next as the job says) with the extension latency taken
+    from the planner step's hook; the result is cached under job["cache_dir"] keyed by the job and the
+    checkpoints' stamps."""
     from training import evaluate
 
     path = Path(job["cache_dir"]) / f"{_job_key(job)}.json" if job.get("cache_dir") else None
@@ -313,14 +300,9 @@ def _closed_variant_job(job: dict[str, Any]) -> dict[str, Any]:
         res = json.loads(path.read_text())
         res["index"] = job["index"]
         return res
-    original = gc.GoalCache
-    gc.GoalCache = _timed_cache_class(bool(job["use_b_next"]))
-    _QUERY_US.clear()
-    try:
-        res = evaluate._closed_job(job)
-    finally:
-        gc.GoalCache = original
-    res["query_us"] = list(_QUERY_US)
+    timer = ExtensionTimer()
+    res = evaluate._closed_job(job, hook=timer)
+    res["query_us"] = timer.query_us
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(evaluate._jsonable(res)))

@@ -35,7 +35,15 @@ from typing import Any
 
 import numpy as np
 
-from training.planners import PLANNER_NAMES, EvalPlanner, canonical_name, check_poses, load_planner_by_name
+from training.planners import (
+    PLANNER_NAMES,
+    EvalPlanner,
+    StepGuidance,
+    StepPlanner,
+    canonical_name,
+    load_planner_by_name,
+    safe_plan,
+)
 from world.splits import SCENARIOS, SPLITS, parse_scenarios, parse_seeds
 
 PROTOCOLS = ("open", "two-stage", "closed")
@@ -48,17 +56,6 @@ def get_planner(name: str, checkpoint_dir: str | None, device: str = "cpu") -> E
     if key not in _PLANNERS:
         _PLANNERS[key] = load_planner_by_name(name, checkpoint_dir, device)
     return _PLANNERS[key]
-
-
-def _safe_plan(counters: dict[str, int], fn: Callable[..., Any], *args: Any) -> np.ndarray:
-    """fn(*args)'s plan (or the poses of a (poses, mode) pair), or the stop plan (counted `invalid_plans`)
-    when the planner returns garbage."""
-    try:
-        out = fn(*args)
-        return check_poses(out[0] if isinstance(out, tuple) else out)
-    except ValueError:
-        counters["invalid_plans"] = counters.get("invalid_plans", 0) + 1
-        return np.zeros((8, 3))
 
 
 def _finite_dict(d: dict[str, float]) -> dict[str, float]:
@@ -137,7 +134,7 @@ def _open_job(job: dict[str, Any]) -> dict[str, Any]:
                 return None
             scene = scene_at(step) if planner.uses_scene else None
             t0 = time.perf_counter()
-            plans[step] = _safe_plan(out["counters"], planner.plan_frame, samples.get(step), scene)
+            plans[step] = safe_plan(out["counters"], planner.plan_frame, samples.get(step), scene)
             out["plan_s"] += time.perf_counter() - t0
         return plans[step]
 
@@ -174,7 +171,7 @@ def _two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
             step = int(scene.meta.get("step", 0))
             command = int(log.commands[min(max(step, 0), log.n_steps - 1)])
             sample = sample_from_scene(scene, command, spec, log.geometry)
-        poses = _safe_plan(out["counters"], planner.plan_frame, sample, scene)
+        poses = safe_plan(out["counters"], planner.plan_frame, sample, scene)
         out["plan_s"] += time.perf_counter() - t0
         return poses
 
@@ -192,15 +189,19 @@ def _two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _closed_job(job: dict[str, Any]) -> dict[str, Any]:
-    """One closed-loop episode, lockstep and in process, guidance every k-th frame with a goal cache."""
-    from runtime.goal_cache import GoalCache, GuidanceSample
-    from schemas.messages import Plan
+def _closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
+    """One closed-loop episode, lockstep and in process: the guidance step every k-th frame, the planner step
+    (goal cache between) every frame: the same functions the live nodes run. `hook` (a runtime.stats.Instrument,
+    default a NodeStats) sees the steps' timings, e.g. the extension latency an ablation reports."""
+    from fast_planner.step import guidance_sample, plan_frame
+    from runtime.goal_cache import GoalCache
+    from runtime.stats import NodeStats
     from schemas.presets import get_preset
     from scoring.pdms import score_trajectory
     from scoring.reference import reference_plan
     from scoring.scene import FUTURE_FRAMES, scene_from_log
     from scoring.tracker import absolute_to_relative
+    from slow_guidance.step import compute_guidance
     from world.service import ClosedLoopEpisode
 
     out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"], "records": [],
@@ -209,9 +210,13 @@ def _closed_job(job: dict[str, Any]) -> dict[str, Any]:
     spec = get_preset(planner.preset or job["preset"]).sensors
     t_start = time.perf_counter()
     ep = ClosedLoopEpisode(job["scenario"], job["seed"], spec, job["duration_s"], job["density"], episode=job["index"])
+    model = StepPlanner(planner, out["counters"])
+    guidance = StepGuidance(planner) if planner.guided and planner.vocabulary is not None else None
     cache = None
-    if planner.guided and planner.vocabulary is not None:
-        cache = GoalCache(planner.vocabulary, planner.vocab_id, extension=job["extension"])
+    if guidance is not None:
+        cache = GoalCache(planner.vocabulary, planner.vocab_id, extension=job["extension"],
+                          use_b_next=bool(job.get("use_b_next", True)))
+    hook = hook if hook is not None else NodeStats("eval")
     expert_log = None
     if planner.name == "expert":  # closed-loop expert: follow the expert rollout of the same seed
         from world.logs import rollout_episode
@@ -221,50 +226,26 @@ def _closed_job(job: dict[str, Any]) -> dict[str, Any]:
     k = max(int(job["every_k"]), 1)
     while not ep.done:
         frame, _truth = ep.frame_messages()
-        n = frame.frame_id
-        stamp_s = frame.stamp_ns / 1e9
-        pose = np.asarray(frame.ego_pose, np.float64)
-        sample = frame.to_sample() if planner.uses_sample else None
-        goal, mode, q = None, "none", None
-        if cache is not None and sample is not None:
-            if n % k == 0:
-                t0 = time.perf_counter()
-                g = planner.guide(sample)
-                out["guide_s"] += time.perf_counter() - t0
-                if g is not None:
-                    cache.update_guidance(GuidanceSample(
-                        frame_id=n, stamp_s=stamp_s, ego_pose=pose, mu=g["mu"], b=g["b"], vocab_id=g["vocab_id"],
-                        dac_scores=np.asarray(g["dac_scores"], np.float32), mu_next=g.get("mu_next"),
-                        b_next=g.get("b_next")))
-            q = cache.query(n, stamp_s, pose)
-            mode = q.mode
-            if q.mode != "none":
-                goal = (q.mu, q.b)
-        scene = None
+        if guidance is not None and cache is not None and frame.frame_id % k == 0:
+            t0 = time.perf_counter()
+            cache.update_guidance(guidance_sample(compute_guidance(guidance, frame, hook)))
+            out["guide_s"] += time.perf_counter() - t0
+        model.scene = None
         if planner.uses_scene:
             log_now = ep.episode_log()
-            scene = scene_from_log(log_now, log_now.n_steps - 1)
+            model.scene = scene_from_log(log_now, log_now.n_steps - 1)
             if expert_log is not None:
                 step = log_now.n_steps - 1
                 if step + 40 < expert_log.n_steps:
-                    scene.expert_poses = absolute_to_relative(pose, expert_log.ego[step + 5 : step + 41 : 5, :3])
-        t0 = time.perf_counter()
-        if planner.name == "expert" and (scene is None or scene.expert_poses is None):
+                    model.scene.expert_poses = absolute_to_relative(
+                        np.asarray(frame.ego_pose, np.float64), expert_log.ego[step + 5 : step + 41 : 5, :3])
+        if planner.name == "expert" and (model.scene is None or model.scene.expert_poses is None):
             out["counters"]["expert_fallback"] = out["counters"].get("expert_fallback", 0) + 1
-            poses = reference_plan(scene)
-        else:
-            poses = _safe_plan(out["counters"], planner.plan, sample, scene, goal)
+            model.override = reference_plan(model.scene)
+        t0 = time.perf_counter()
+        plan = plan_frame(model, cache, frame, hook, source="eval")
         out["plan_s"] += time.perf_counter() - t0
-        if cache is not None:
-            cache.update_plan(poses, pose)
-        mu = np.zeros(2) if q is None or goal is None else q.mu
-        b = np.ones(2) if q is None or goal is None else q.b
-        ep.take_plan(Plan(stamp_ns=frame.stamp_ns, frame_id=n, poses=poses.astype(np.float32),
-                          guidance_frame=-1 if q is None else q.guidance_frame,
-                          guidance_age_frames=0 if q is None else max(0, q.age_frames),
-                          guidance_age_s=0.0 if q is None else max(0.0, q.age_s), guidance_mode=mode,
-                          mu=np.asarray(mu, np.float32), b=np.asarray(b, np.float32),
-                          candidate_scores=np.zeros(1, np.float32), source="eval"))
+        ep.take_plan(plan)
         ep.advance()
     result = ep.result(score=False)
     t0 = time.perf_counter()

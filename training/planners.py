@@ -107,6 +107,17 @@ def check_poses(poses: Any) -> np.ndarray:
     return arr
 
 
+def safe_plan(counters: dict[str, int], fn: Callable[..., Any], *args: Any) -> np.ndarray:
+    """fn(*args)'s plan (or the poses of a (poses, mode) pair), or the stop plan (counted `invalid_plans`)
+    when the planner returns garbage: one bad plan is scored as standing still, never a crash."""
+    try:
+        out = fn(*args)
+        return check_poses(out[0] if isinstance(out, tuple) else out)
+    except ValueError:
+        counters["invalid_plans"] = counters.get("invalid_plans", 0) + 1
+        return np.zeros((HORIZON, 3))
+
+
 def _preset_of(perception_cfg: Any) -> str:
     """Name of the preset whose sensor sizes match a network's perception config."""
     for name, p in PRESETS.items():
@@ -324,3 +335,42 @@ def load_planner_by_name(name: str, checkpoint_dir: str | Path | None = None,
     if net.cfg.guidance != "uncertainty":
         raise ValueError(f"{paths[1]} is a {net.cfg.guidance!r}-guidance planner, mimir needs 'uncertainty'")
     return DiffusionPlanner(name, net, guid, goal_source="mu")
+
+
+class StepPlanner:
+    """An EvalPlanner as the planner step's model (fast_planner.step.PlannerModel), so evaluation and the
+    ablations run the very step the live planner runs. Rule-based planners read `scene` (set per frame);
+    `override` (set per frame, then cleared) replaces the plan, e.g. the expert's fallback."""
+
+    def __init__(self, planner: EvalPlanner, counters: dict[str, int]) -> None:
+        self.planner = planner
+        self.counters = counters
+        self.vocab_id = planner.vocab_id
+        self.vocabulary = planner.vocabulary if planner.vocabulary is not None else np.zeros((0, 2))
+        self.scene: Any | None = None
+        self.override: np.ndarray | None = None
+
+    def infer(self, sample: Sample, mu: np.ndarray | None, b: np.ndarray | None) -> dict[str, Any]:
+        if self.override is not None:
+            poses, self.override = check_poses(self.override), None
+        else:
+            goal = None if mu is None else (mu, b)
+            pl = self.planner
+            poses = safe_plan(self.counters, pl.plan, sample if pl.uses_sample else None, self.scene, goal)
+        return {"poses": poses, "candidate_scores": np.zeros(1, np.float32)}
+
+
+class StepGuidance:
+    """A guided EvalPlanner's slow system as the guidance step's model (slow_guidance.step.GuidanceModel)."""
+
+    def __init__(self, planner: EvalPlanner) -> None:
+        if not planner.guided:
+            raise ValueError(f"planner {planner.name!r} has no guidance system")
+        self.planner = planner
+        self.vocab_id = planner.vocab_id
+
+    def infer(self, sample: Sample) -> dict[str, Any]:
+        out = self.planner.guide(sample)
+        if out is None:
+            raise ValueError(f"planner {self.planner.name!r} returned no guidance")
+        return out
