@@ -13,21 +13,21 @@ import sys
 
 # name -> (module, help). Nested commands ("world dataset") use a space.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("runtime.demo", "drive scenarios closed-loop with the shipped checkpoint and write runs/<stamp>/"),
+    "demo": ("runtime.tools.demo", "drive scenarios closed-loop with the shipped checkpoint and write runs/<stamp>/"),
     "launch": ("runtime.launcher", "start the units in deploy/systemd/ under the built-in supervisor"),
     "world dataset": ("world.dataset", "generate expert logs and a sharded training dataset"),
     "world expert": ("world.logs", "expert rollouts: dropped episodes and comfort (p99 lat acc, yaw rate, jerk)"),
-    "world calibrate": ("scoring.calibrate", "PDMS/EPDMS of expert, reference, CV and stop per scenario"),
+    "world calibrate": ("runtime.tools.calibrate", "PDMS/EPDMS of expert, reference, CV and stop per scenario"),
     "data navsim": ("datasources.openscene", "convert OpenScene/NAVSIM logs and sensor blobs into dataset shards"),
     "train": ("training.train", "train guidance, planner or a baseline for a preset"),
     "eval": ("training.evaluate", "score a planner on a protocol and split"),
     "ablate": ("training.ablate", "the paper's ablation tables"),
-    "bench": ("runtime.bench", "per-module FPS, extrapolation, codec and transport latency; --json"),
+    "bench": ("runtime.tools.bench", "per-module FPS, extrapolation, codec and transport latency; --json"),
     "record": ("runtime.recorder", "record a live stack to MCAP"),
-    "replay": ("runtime.replay", "replay a recording through one node and compare its outputs"),
+    "replay": ("runtime.tools.replay", "replay a recording through one node and compare its outputs"),
     "mcap recover": ("runtime.recording", "salvage an unfinished MCAP file"),
-    "stats": ("runtime.stats", "live per-module FPS/latency table from the stats topics"),
-    "viz": ("runtime.viz", "BEV pictures from a recording"),
+    "stats": ("runtime.tools.stats", "live per-module FPS/latency table from the stats topics"),
+    "viz": ("runtime.tools.viz", "BEV pictures from a recording"),
     "service": ("runtime.services", "run one node process (world, slow_guidance, fast_planner, recorder)"),
 }
 

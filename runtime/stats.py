@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import resource
-import sys
 import threading
 import time
 from collections import Counter, deque
@@ -126,65 +125,3 @@ def rss_mb() -> float:
         return pages * resource.getpagesize() / (1 << 20)
     except OSError:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-# --- `mimir stats`: the live table -------------------------------------------------------------------------------
-
-
-def format_stats_table(latest: dict[str, ModuleStats], now_mono_ns: int | None = None) -> str:
-    """Plain-text table: one row per node, FPS, drops, rejects, and p50/p99 of each module it timed."""
-    now = now_mono_ns if now_mono_ns is not None else time.monotonic_ns()
-    lines = [f"{'node':<14}{'fps':>7}{'in':>8}{'done':>8}{'drop':>6}{'rss MB':>8}  {'age s':>6}  modules p50/p99 ms"]
-    for node in sorted(latest):
-        s = latest[node]
-        mods = "  ".join(
-            f"{m}={v.p50_ms:.1f}/{v.p99_ms:.1f}" for m, v in sorted(s.latency.items()) if m in MODULES
-        )
-        rej = sum(s.rejected.values())
-        lines.append(
-            f"{node:<14}{s.fps:>7.1f}{s.frames_in:>8}{s.frames_processed:>8}{s.frames_dropped:>6}{s.rss_mb:>8.0f}"
-            f"  {(now - s.mono_ns) / 1e9:>6.1f}  {mods}" + (f"  rejected={dict(s.rejected)}" if rej else "")
-        )
-    return "\n".join(lines)
-
-
-def add_arguments(parser) -> None:  # noqa: ANN001 - argparse parser
-    from runtime.service_base import add_common_arguments
-
-    add_common_arguments(parser)
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    parser.add_argument("--once", action="store_true", help="print one table after the first round and exit")
-
-
-def run(args) -> int:  # noqa: ANN001 - argparse namespace
-    """Subscribe to mimir/<ns>/stats/* as a connect-only tool and redraw the table every second."""
-    import threading
-
-    from runtime.node import Node
-    from runtime.service_base import network_from_args
-
-    latest: dict[str, ModuleStats] = {}
-    lock = threading.Lock()
-
-    def on_stats(msg: ModuleStats) -> None:
-        with lock:
-            latest[msg.node] = msg
-
-    node = Node("mimir-stats", args.namespace, network_from_args(args), listen=False, stats_period_s=0)
-    node.install_signal_handlers()
-    node.subscribe("stats/*", on_stats, depth=64, key_expr=f"mimir/{args.namespace}/stats/*")
-    t_end = time.monotonic() + args.duration if args.duration else None
-    interactive = sys.stdout.isatty()
-    try:
-        while not node.wait(1.0):
-            with lock:
-                table = format_stats_table(dict(latest))
-            if interactive:
-                print("\x1b[2J\x1b[H" + table, flush=True)
-            else:
-                print(table + "\n", flush=True)
-            if (args.once and latest) or (t_end and time.monotonic() > t_end):
-                break
-    finally:
-        node.close()
-    return 0 if latest or not args.once else 1

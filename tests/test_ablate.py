@@ -101,7 +101,7 @@ def test_extension_timer_sees_stale_frames_through_the_step(ck: Path) -> None:
     """The planner step with the ablation's hook: b_next switched by the cache flag, one timing per stale frame."""
     from fast_planner.step import plan_frame
     from runtime.goal_cache import GoalCache, GuidanceSample
-    from tests.frame_source import make_frame
+    from runtime.tools.standins import synthetic_frame
 
     class Model:
         vocab_id = "v"
@@ -116,7 +116,7 @@ def test_extension_timer_sees_stale_frames_through_the_step(ck: Path) -> None:
                                              b=np.ones(2), vocab_id="v", dac_scores=np.ones(2, np.float32),
                                              mu_next=None, b_next=np.full(2, 3.0)))
         timer = ablate.ExtensionTimer()
-        plan = plan_frame(Model(), cache, make_frame(1, 0.5), timer)
+        plan = plan_frame(Model(), cache, synthetic_frame(1, 0.5), timer)
         assert plan.guidance_mode == "dac" and plan.b[0] == want and len(timer.query_us) == 1
 
 

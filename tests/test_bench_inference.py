@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from perception.blocks import WeightCache, attend, project_kv, single_key_attention
-from runtime.bench_multirate import FrameSource, guidance_model, planner_model
+from runtime.tools.bench_multirate import FrameSource, guidance_model, planner_model
 
 
 def test_attention_helpers_match_multihead_attention() -> None:

@@ -1,7 +1,7 @@
 """Process faults in realtime mode under the launcher's Supervisor (issue "Reliability and security", item 1).
 
 The shipped units of the `vehicle` profile (recorder, slow guidance, fast planner) run with stand-in models on
-a free loopback port range; this test process plays the world: it publishes `tests.frame_source` frames at
+a free loopback port range; this test process plays the world: it publishes `runtime.tools.frame_source` frames at
 8 Hz, records every plan it receives (frame, guidance mode, receive time) and watches the liveliness tokens.
 One stack serves the whole module; every test first waits until guidance is fresh again, injects one fault
 by PID and then reads the timeline from the plans and the supervisor's events. Each test prints its timeline
@@ -25,9 +25,9 @@ import pytest
 from runtime.launcher import DEFAULT_UNITS_DIR, Event, Supervisor, resolve_profile, units_for_profile
 from runtime.node import Node
 from runtime.recording import iter_messages, recover
+from runtime.tools.standins import synthetic_frame
 from runtime.transport import LocalNetwork
 from schemas.messages import Plan
-from tests.frame_source import make_frame
 from tests.procs import alive, free_base_port
 
 RATE_HZ = 8.0
@@ -87,7 +87,7 @@ class World:
         while not self.stop.is_set():
             with self.lock:
                 self.published[n] = time.time()
-            pub.put(make_frame(n, PERIOD_S))
+            pub.put(synthetic_frame(n, PERIOD_S))
             n += 1
             self.stop.wait(max(0.0, t0 + n * PERIOD_S - time.monotonic()))
 
@@ -146,8 +146,10 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     profile.write_text(
         f'units = ["{RECORDER}", "{GUIDANCE}", "{PLANNER}"]\n'
         f'[env]\nMIMIR_ZENOH_BASE_PORT = "{port}"\n'
-        f'[unit."{GUIDANCE}"]\nargs = ["--model-factory", "tests.standins:make_guidance", "--log-level", "WARNING"]\n'
-        f'[unit."{PLANNER}"]\nargs = ["--model-factory", "tests.standins:make_planner", "--log-level", "WARNING"]\n'
+        f'[unit."{GUIDANCE}"]\nargs = ["--model-factory", "runtime.tools.standins:make_guidance", '
+        '"--log-level", "WARNING"]\n'
+        f'[unit."{PLANNER}"]\nargs = ["--model-factory", "runtime.tools.standins:make_planner", '
+        '"--log-level", "WARNING"]\n'
         f'[unit."{RECORDER}"]\nargs = ["--no-viz", "--log-level", "WARNING"]\n'
     )
     units = units_for_profile(resolve_profile(str(profile)), DEFAULT_UNITS_DIR)

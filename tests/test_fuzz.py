@@ -21,11 +21,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from runtime.tools.standins import synthetic_frame
 from schemas.arrays import MessageError
 from schemas.codec import decode, encode
 from schemas.messages import Episode, Guidance, Message, ModuleStats, Plan, SensorFrame, Truth
 from schemas.service_table import SERVICE_TABLE
-from tests.frame_source import make_frame
 
 PAYLOADS_PER_TYPE = 10_000
 
@@ -33,7 +33,7 @@ PAYLOADS_PER_TYPE = 10_000
 def samples() -> dict[type[Message], Message]:
     rng = np.random.default_rng(0)
     return {
-        SensorFrame: make_frame(3, 0.5),
+        SensorFrame: synthetic_frame(3, 0.5),
         Guidance: Guidance(
             frame_id=4, stamp_ns=2_000_000_000, ego_pose=np.array([1.0, 2.0, 0.3]),
             mu=np.array([20.0, 1.0], np.float32), b=np.array([1.0, 0.5], np.float32),

@@ -21,13 +21,13 @@ import numpy as np
 import pytest
 
 from runtime.node import Node
+from runtime.tools.standins import VOCAB_ID, StandinGuidance, synthetic_frame
 from runtime.transport import LocalNetwork
 from schemas.arrays import MessageError
 from schemas.codec import decode, encode
 from schemas.messages import Guidance, ModuleStats, Plan, SensorFrame
 from schemas.service_table import key
 from tests.procs import alive, free_base_port, mimir, start, stop
-from tests.standins import VOCAB_ID, StandinGuidance
 from tests.test_fuzz import SAMPLES, mutate_bytes, mutate_tree, random_payload
 
 DT = 0.125
@@ -93,11 +93,7 @@ _stamp = iter(range(1, 10**9))
 def frame(n: int, episode: int, stamp_s: float | None = None) -> SensorFrame:
     """A unique-stamped frame (plans are matched to frames by stamp_ns)."""
     t = stamp_s if stamp_s is not None else next(_stamp) * DT
-    return SensorFrame(
-        stamp_ns=int(round(t * 1e9)), frame_id=n, source="world", ego_pose=np.array([10.0 * t, 0.0, 0.0]),
-        ego_velocity=np.array([10.0, 0.0], np.float32), ego_acceleration=np.zeros(2, np.float32), command=1,
-        camera=np.zeros((8, 32, 3), np.uint8), lidar_bev=np.zeros((1, 8, 8), np.uint8), episode=episode,
-    )
+    return synthetic_frame(n, episode=episode, stamp_s=t)
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +102,7 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
     port = free_base_port()
     planner = start(
         mimir("service", "fast_planner", "--base-port", str(port), "--mode", "realtime", "--realtime-grace", "0",
-              "--model-factory", "tests.standins:make_planner", "--log-level", "ERROR"),
+              "--model-factory", "runtime.tools.standins:make_planner", "--log-level", "ERROR"),
         tmp / "planner.log",
     )
     node = Node("world", network=LocalNetwork(base_port=port), stats_period_s=0)

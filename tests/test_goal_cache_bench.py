@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from runtime.bench_goal_cache import bench_goal_cache
+from runtime.tools.bench_goal_cache import bench_goal_cache
 
 KEYS = ("linear_us_p50", "linear_us_p99", "dac_us_p50", "dac_us_p99")
 

@@ -12,11 +12,11 @@ import pytest
 import zenoh
 
 from runtime.node import Node
+from runtime.tools.standins import synthetic_frame
 from runtime.transport import LocalNetwork, check_local_endpoint, local_config
 from schemas.codec import decode
 from schemas.messages import ModuleStats, Plan
 from schemas.service_table import key, stats_key
-from tests.frame_source import make_frame
 from tests.procs import alive, free_base_port, mimir, start, stop
 
 
@@ -55,9 +55,9 @@ def test_typed_pubsub_rejects_and_liveliness(network: LocalNetwork) -> None:
         pub = world.publisher("sensors/frame")
         raw = world.session.declare_publisher(key("default", "sensors/frame"))
         time.sleep(0.5)
-        pub.put(make_frame(1, 0.5))
+        pub.put(synthetic_frame(1, 0.5))
         raw.put(b"\x93garbage")
-        bad = make_frame(2, 0.5)
+        bad = synthetic_frame(2, 0.5)
         bad.ego_pose = np.array([np.nan, 0.0, 0.0])  # bypasses construction-time validation
         pub.put(bad)
         assert wait_until(lambda: len(got) == 1 and sum(planner.stats.rejected.values()) == 2)
@@ -86,10 +86,10 @@ def test_ring_channel_keeps_only_the_newest(network: LocalNetwork) -> None:
         planner.subscribe("sensors/frame", slow, depth=1)
         time.sleep(0.8)
         pub = world.publisher("sensors/frame")
-        pub.put(make_frame(0, 0.5))
+        pub.put(synthetic_frame(0, 0.5))
         assert wait_until(lambda: got == [0])
         for n in range(1, 30):  # the handler is busy: these overwrite each other in the ring
-            pub.put(make_frame(n, 0.5))
+            pub.put(synthetic_frame(n, 0.5))
         time.sleep(0.5)
         release.set()
         assert wait_until(lambda: len(got) == 2)
@@ -122,7 +122,8 @@ def test_stats_published_at_one_hertz(network: LocalNetwork) -> None:
 def test_service_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
     port = free_base_port()
     p = start(
-        mimir("service", "slow_guidance", "--base-port", str(port), "--model-factory", "tests.standins:make_guidance"),
+        mimir("service", "slow_guidance", "--base-port", str(port), "--model-factory",
+              "runtime.tools.standins:make_guidance"),
         tmp_path / "g.log",
     )
     try:

@@ -18,11 +18,10 @@ import numpy as np
 import pytest
 
 from runtime.node import Node
+from runtime.tools.standins import StandinPlanner, synthetic_frame
 from runtime.transport import LocalNetwork
 from schemas.messages import ModuleStats, Plan
-from tests.frame_source import make_frame
 from tests.procs import alive, free_base_port, mimir, start, stop
-from tests.standins import StandinPlanner
 
 SLEEP_MS = 50.0
 RATE_HZ = 100.0
@@ -79,7 +78,7 @@ def test_planner_takes_the_newest_frame_and_counts_drops(tmp_path: Path) -> None
         t0 = time.monotonic()
         for n in range(n_frames):
             sent_at[n] = time.monotonic_ns()
-            pub.put(make_frame(n, 1.0 / RATE_HZ))
+            pub.put(synthetic_frame(n, 1.0 / RATE_HZ))
             time.sleep(max(0.0, t0 + (n + 1) / RATE_HZ - time.monotonic()))
         elapsed = time.monotonic() - t0
         t_sent = time.monotonic_ns()
@@ -122,7 +121,7 @@ def test_planner_takes_the_newest_frame_and_counts_drops(tmp_path: Path) -> None
 
 @pytest.mark.slow
 def test_soak_one_minute(tmp_path: Path) -> None:
-    from runtime.soak import soak
+    from runtime.tools.soak import soak
 
     r = soak(1.0, 8.0, tmp_path, progress=False)
     print(r)

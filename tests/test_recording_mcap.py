@@ -12,6 +12,7 @@ from mcap.reader import make_reader
 from runtime import recording
 from runtime.cli import main as cli_main
 from runtime.recording import McapRecorder, iter_messages, recover, summary
+from runtime.tools import bench_recording
 
 TOPICS = ("mimir/default/sensors/frame", "mimir/default/guidance", "mimir/default/plan")
 SCHEMA = {"type": "object", "properties": {"schema": {"type": "string"}}}
@@ -161,7 +162,7 @@ def test_cli_mcap_recover(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_bench_write_returns_numbers(tmp_path: Path) -> None:
-    result = recording.bench_write(tmp_path, n_messages=200, payload_size=64)
+    result = bench_recording.bench_write(tmp_path, n_messages=200, payload_size=64)
     assert (
         result["messages"] == 200 and result["us_per_message"] > 0 and result["file_bytes"] > 64 * 64
     )  # 64 distinct random payloads

@@ -15,7 +15,7 @@ import torch
 from fast_planner.model import load_planner
 from perception.checkpoint import shipped_checkpoint
 from runtime.recording import summary
-from runtime.replay import replay_guidance, replay_planner
+from runtime.tools.replay import replay_guidance, replay_planner
 
 RECORDING = Path(__file__).parent / "data" / "replay_session.mcap"
 

@@ -8,11 +8,11 @@ import msgpack
 import numpy as np
 import pytest
 
+from runtime.tools.standins import synthetic_frame
 from schemas.arrays import MessageError
 from schemas.codec import decode, encode
 from schemas.messages import MESSAGE_TYPES, Episode, Guidance, ModuleStats, Plan, SensorFrame, Truth
 from schemas.service_table import SERVICE_TABLE, json_schema, key, stats_key, topic_of_key
-from tests.frame_source import make_frame
 
 
 def guidance(k: int = 8192) -> Guidance:
@@ -47,7 +47,7 @@ def plan() -> Plan:
 
 def all_messages() -> list:
     return [
-        make_frame(3, 0.5),
+        synthetic_frame(3, 0.5),
         guidance(),
         plan(),
         ModuleStats(node="fast_planner", window_s=5, fps=10.0, rejected={"bad_shape": 2}),

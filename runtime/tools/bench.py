@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from runtime.tools.standins import random_sensors, synthetic_frame
 from schemas.codec import decode, encode
-from schemas.messages import Episode, Guidance, Message, ModuleStats, Plan, SensorFrame, Truth
-from schemas.presets import get_preset
+from schemas.messages import Episode, Guidance, Message, ModuleStats, Plan, Truth
 
 
 def percentiles_us(samples_ns: list[int]) -> dict[str, float]:
@@ -43,20 +43,10 @@ def time_calls(fn: Callable[[], Any], n: int) -> list[int]:
 
 def example_messages(preset: str = "tiny", vocab_size: int = 8192) -> dict[str, Message]:
     """One realistic message of each type, sized by the preset (camera, BEV) and vocabulary."""
-    spec = get_preset(preset).sensors
     rng = np.random.default_rng(0)
-    h, w = spec.camera_hw
-    bh, bw = spec.bev_hw
+    camera, lidar = random_sensors(preset, rng)
     return {
-        "SensorFrame": SensorFrame(
-            frame_id=1,
-            ego_pose=np.zeros(3),
-            ego_velocity=np.ones(2, np.float32),
-            ego_acceleration=np.zeros(2, np.float32),
-            command=1,
-            camera=rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
-            lidar_bev=rng.integers(0, 8, (1, bh, bw), dtype=np.uint8),
-        ),
+        "SensorFrame": synthetic_frame(1, camera=camera, lidar_bev=lidar),
         "Guidance": Guidance(
             ego_pose=np.zeros(3),
             mu=np.ones(2, np.float32),
@@ -178,7 +168,7 @@ def bench_scaling(preset: str, n: int, vocab_sizes: tuple[int, ...] = (1024, 204
     import torch
 
     from runtime import bench_multirate as mr
-    from runtime.bench_goal_cache import bench_goal_cache
+    from runtime.tools.bench_goal_cache import bench_goal_cache
 
     torch.set_num_threads(1)
     frames = [mr.FrameSource(preset).frame(i).to_sample() for i in range(4)]
@@ -281,7 +271,7 @@ def run(args: argparse.Namespace) -> int:
         result["codec"] = bench_codec(preset, n)
     if "goal_cache" in sections:
         _progress("goal cache")
-        from runtime.bench_goal_cache import bench_goal_cache
+        from runtime.tools.bench_goal_cache import bench_goal_cache
 
         result["goal_cache"] = bench_goal_cache(vocab_size=8192, n_queries=n)
     if "networks" in sections:
@@ -289,11 +279,11 @@ def run(args: argparse.Namespace) -> int:
         result.update(bench_networks(preset, args.device, ckpt, 30 if quick else 300))
     if "transport" in sections:
         _progress("transport (two processes over zenoh)")
-        from runtime.bench_transport import bench_transport
+        from runtime.tools.bench_transport import bench_transport
 
         result["transport"] = bench_transport(preset, n=50 if quick else 1000)
     if "multirate" in sections:
-        from runtime.bench_multirate import bench_multirate
+        from runtime.tools.bench_multirate import bench_multirate
 
         frames = args.frames or (30 if quick else 200)
         rec_s = args.recorder_seconds if args.recorder_seconds is not None else (3.0 if quick else 10.0)

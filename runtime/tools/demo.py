@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.cli import CliError
-from runtime.stats import format_stats_table
+from runtime.tools.stats import format_stats_table
 from runtime.transport import free_base_port
 from schemas.messages import Episode, ModuleStats
 
@@ -211,7 +211,7 @@ def recorded_stats(path: Path) -> dict[str, ModuleStats]:
 def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleStats], episodes: list[Episode],
                  wall_s: float) -> dict[str, Any]:
     from runtime.recording import summary
-    from runtime.viz import render_recording
+    from runtime.tools.viz import render_recording
 
     for node, s in recorded_stats(out / "session.mcap").items():
         if node not in latest or s.frames_processed > latest[node].frames_processed:

@@ -1,5 +1,5 @@
 """Speed benchmarks of the networks (numbers, not asserts): single-sample inference FPS and training
-samples/s, torch.set_num_threads(threads). Run: python -m perception.bench [preset]."""
+samples/s, torch.set_num_threads(threads). Run: python -m runtime.tools.bench_inference [preset]."""
 
 from __future__ import annotations
 

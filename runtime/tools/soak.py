@@ -2,10 +2,10 @@
 a synthetic realtime world for N minutes; reports RSS (VmRSS from /proc/<pid>/status) of every process at start
 and end, restarts, plans received and guidance modes.
 
-    python -m runtime.soak --minutes 5 [--rate 8] [--json PATH]
+    python -m runtime.tools.soak --minutes 5 [--rate 8] [--json PATH]
 
-The stand-in models come from `tests.standins` (a repository checkout is needed); the world is this process,
-publishing `tests.frame_source.make_frame` frames at --rate Hz, so the stack runs exactly as in the fault tests.
+The stand-in models come from `runtime.tools.standins` (a repository checkout is needed); the world is this process,
+publishing `runtime.tools.frame_source.make_frame` frames at --rate Hz, so the stack runs exactly as in the fault tests.
 """
 
 from __future__ import annotations
@@ -41,9 +41,9 @@ def vm_rss_kb(pid: int) -> int | None:
 def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, progress: bool = True) -> dict[str, Any]:
     """Run the stack for `minutes`; returns RSS per process at start/end, restarts, plan counts and modes."""
     from runtime.node import Node
+    from runtime.tools.standins import synthetic_frame
     from runtime.transport import LocalNetwork
     from schemas.messages import Plan
-    from tests.frame_source import make_frame
 
     if not minutes > 0 or not rate_hz > 0:
         raise ValueError("minutes and rate must be > 0")
@@ -54,9 +54,9 @@ def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, prog
     profile.write_text(
         f"units = {json.dumps(list(UNITS))}\n"
         f'[env]\nMIMIR_ZENOH_BASE_PORT = "{port}"\n'
-        '[unit."mimir-slow-guidance.service"]\nargs = ["--model-factory", "tests.standins:make_guidance", '
+        '[unit."mimir-slow-guidance.service"]\nargs = ["--model-factory", "runtime.tools.standins:make_guidance", '
         '"--log-level", "WARNING"]\n'
-        '[unit."mimir-fast-planner.service"]\nargs = ["--model-factory", "tests.standins:make_planner", '
+        '[unit."mimir-fast-planner.service"]\nargs = ["--model-factory", "runtime.tools.standins:make_planner", '
         '"--log-level", "WARNING"]\n'
         '[unit."mimir-recorder.service"]\nargs = ["--no-viz", "--log-level", "WARNING"]\n'
     )
@@ -87,7 +87,7 @@ def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, prog
             n = 0
             next_report = t0 + 30.0
             while time.monotonic() < t_end:
-                pub.put(make_frame(n, period))
+                pub.put(synthetic_frame(n, period))
                 n += 1
                 time.sleep(max(0.0, t0 + n * period - time.monotonic()))
                 if progress and time.monotonic() >= next_report:
@@ -124,7 +124,7 @@ def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, prog
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m runtime.soak", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m runtime.tools.soak", description=__doc__.split("\n\n")[0])
     p.add_argument("--minutes", type=float, default=5.0)
     p.add_argument("--rate", type=float, default=8.0, help="frames per second")
     p.add_argument("--run-dir", default=None, help="where logs and the recording go (default: a temp dir)")

@@ -12,30 +12,10 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from runtime.node import Node
+from runtime.tools.standins import synthetic_frame
 from runtime.transport import LocalNetwork
-from schemas.messages import Plan, SensorFrame
-
-SPEED_MPS = 10.0
-
-
-def make_frame(n: int, dt_s: float, episode: int = 0) -> SensorFrame:
-    t = n * dt_s
-    return SensorFrame(
-        stamp_ns=int(round(t * 1e9)),
-        frame_id=n,
-        source="world",
-        ego_pose=np.array([SPEED_MPS * t, 0.0, 0.0]),
-        ego_velocity=np.array([SPEED_MPS, 0.0], dtype=np.float32),
-        ego_acceleration=np.zeros(2, dtype=np.float32),
-        command=1,
-        camera=np.zeros((8, 32, 3), dtype=np.uint8),
-        lidar_bev=np.zeros((1, 8, 8), dtype=np.uint8),
-        scenario="corridor",
-        episode=episode,
-    )
+from schemas.messages import Plan
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,11 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.monotonic()
     for n in range(args.frames):
         if args.mode == "lockstep":
-            pub.put(make_frame(n, 0.5))
+            pub.put(synthetic_frame(n, 0.5))
             with got:
                 got.wait_for(lambda n=n: n in plans, timeout=10.0)
         else:
-            pub.put(make_frame(n, period))
+            pub.put(synthetic_frame(n, period))
             time.sleep(max(0.0, t_start + (n + 1) * period - time.monotonic()))
     with got:
         got.wait_for(lambda: args.frames - 1 in plans, timeout=5.0)

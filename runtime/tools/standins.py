@@ -1,5 +1,5 @@
-"""Deterministic stand-in models for runtime tests (they live under tests/ only; DESIGN: the services accept
-any object that satisfies the model protocol).
+"""Deterministic stand-ins: models for runtime tests, soak and benches (the services accept any object that
+satisfies the model protocol), and the one synthetic sensor-frame factory that tests and benches share.
 
 The world is a straight corridor along +x; the stand-in guidance puts the goal 4 s ahead at the current speed,
 and the stand-in planner drives straight towards the injected goal (or straight ahead without one).
@@ -11,6 +11,9 @@ import hashlib
 from typing import Any
 
 import numpy as np
+
+from schemas.messages import SensorFrame
+from schemas.presets import get_preset
 
 CORRIDOR_HALF_WIDTH_M = 4.0
 
@@ -72,3 +75,35 @@ def make_guidance() -> StandinGuidance:
 
 def make_planner() -> StandinPlanner:
     return StandinPlanner()
+
+
+SPEED_MPS = 10.0
+
+
+def random_sensors(preset: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A random camera image and LiDAR BEV of the preset's sizes (for codec, transport and inference benches)."""
+    spec = get_preset(preset).sensors
+    camera = rng.integers(0, 255, (*spec.camera_hw, 3), dtype=np.uint8)
+    lidar = rng.integers(0, 8, (1, *spec.bev_hw), dtype=np.uint8)
+    return camera, lidar
+
+
+def synthetic_frame(n: int, dt_s: float = 0.5, episode: int = 0, *, stamp_s: float | None = None,
+                    camera: np.ndarray | None = None, lidar_bev: np.ndarray | None = None,
+                    scenario: str = "corridor") -> SensorFrame:
+    """Frame `n` of an ego driving along +x at SPEED_MPS (time n * dt_s unless `stamp_s`); tiny blank sensors
+    unless `camera`/`lidar_bev` are given."""
+    t = n * dt_s if stamp_s is None else stamp_s
+    return SensorFrame(
+        stamp_ns=int(round(t * 1e9)),
+        frame_id=n,
+        source="world",
+        ego_pose=np.array([SPEED_MPS * t, 0.0, 0.0]),
+        ego_velocity=np.array([SPEED_MPS, 0.0], dtype=np.float32),
+        ego_acceleration=np.zeros(2, dtype=np.float32),
+        command=1,
+        camera=np.zeros((8, 32, 3), dtype=np.uint8) if camera is None else camera,
+        lidar_bev=np.zeros((1, 8, 8), dtype=np.uint8) if lidar_bev is None else lidar_bev,
+        scenario=scenario,
+        episode=episode,
+    )

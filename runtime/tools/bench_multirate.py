@@ -22,7 +22,7 @@ level" speed-up).
 The recorder check runs the stack in realtime at 10 Hz with a recorder process and reads the recorder's own
 stats (frames in / dropped / rejected) and the MCAP it wrote (messages per topic vs. sent).
 
-Models: `--model-factory runtime.bench_multirate:guidance_model|planner_model`, which load the checkpoints in
+Models: `--model-factory runtime.tools.bench_multirate:guidance_model|planner_model`, which load the checkpoints in
 $MIMIR_BENCH_CHECKPOINT_DIR if set, else untrained networks of $MIMIR_BENCH_PRESET (same seeded vocabulary on
 both sides), on $MIMIR_BENCH_DEVICE; or the deterministic stand-ins of tests/ (`standins=True`).
 """
@@ -40,9 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from runtime.bench_transport import REPO, free_base_port
 from runtime.launcher import stop_process_groups
 from runtime.node import Node
+from runtime.tools.bench_transport import REPO, free_base_port
+from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork
 from schemas.messages import Guidance, ModuleStats, Plan, SensorFrame
 from schemas.presets import get_preset
@@ -141,18 +142,12 @@ class FrameSource:
     """Sensor frames of the preset's size along +x at constant speed (a few random images, reused)."""
 
     def __init__(self, preset: str, seed: int = 0) -> None:
-        spec = get_preset(preset).sensors
         rng = np.random.default_rng(seed)
-        self._cams = [rng.integers(0, 255, (*spec.camera_hw, 3), dtype=np.uint8) for _ in range(4)]
-        self._lidars = [rng.integers(0, 6, (1, *spec.bev_hw), dtype=np.uint8) for _ in range(4)]
+        self._sensors = [random_sensors(preset, rng) for _ in range(4)]
 
     def frame(self, n: int, episode: int = 0) -> SensorFrame:
-        t = n * FRAME_DT_S
-        return SensorFrame(
-            stamp_ns=int(round(t * 1e9)), frame_id=n, source="world", ego_pose=np.array([SPEED_MPS * t, 0.0, 0.0]),
-            ego_velocity=np.array([SPEED_MPS, 0.0], dtype=np.float32), ego_acceleration=np.zeros(2, np.float32),
-            command=1, camera=self._cams[n % 4], lidar_bev=self._lidars[n % 4], scenario="bench", episode=episode,
-        )
+        camera, lidar = self._sensors[n % 4]
+        return synthetic_frame(n, FRAME_DT_S, episode, camera=camera, lidar_bev=lidar, scenario="bench")
 
 
 # --- processes ---------------------------------------------------------------------------------------------
@@ -193,8 +188,8 @@ class Stack:
 
 def _model_args(kind: str, standins: bool) -> list[str]:
     if standins:
-        return ["--model-factory", f"tests.standins:make_{kind}"]
-    return ["--model-factory", f"runtime.bench_multirate:{kind}_model"]
+        return ["--model-factory", f"runtime.tools.standins:make_{kind}"]
+    return ["--model-factory", f"runtime.tools.bench_multirate:{kind}_model"]
 
 
 def _wait_peers(node: Node, names: set[str], stack: Stack, timeout_s: float) -> None:

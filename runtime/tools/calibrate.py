@@ -1,7 +1,7 @@
 """Calibration table: PDMS / EPDMS of the expert, the PDM-Closed-like reference, CV and stop, per scenario.
 
 If the scorer and the world are right, the expert and the reference score highest and the baselines far
-lower. Run: `python -m scoring.calibrate --split test --episodes N` (wired as `mimir world calibrate`).
+lower. Run: `python -m runtime.tools.calibrate --split test --episodes N` (wired as `mimir world calibrate`).
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m scoring.calibrate", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m runtime.tools.calibrate", description=__doc__)
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:

@@ -1,6 +1,6 @@
 """One-way transport latency between two OS processes over zenoh on loopback (called by `mimir bench`).
 
-The bench process plays `slow_guidance` and publishes; a child process (`python -m runtime.bench_transport
+The bench process plays `slow_guidance` and publishes; a child process (`python -m runtime.tools.bench_transport
 --role sub`) plays `fast_planner` and subscribes through the same `Node` path the planner uses (zenoh ring
 channel, worker thread, decode + validation). The publisher stamps `mono_ns` right before encode + put, the
 subscriber takes `time.monotonic_ns()` when the decoded message reaches its handler: CLOCK_MONOTONIC is one
@@ -24,11 +24,12 @@ from typing import Any
 import numpy as np
 
 from runtime.node import Node
+from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork, free_base_port
 from schemas.messages import Guidance, Message, SensorFrame
 from schemas.presets import get_preset
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TOPIC_OF = {"guidance": "guidance", "sensor_frame": "sensors/frame", "sensor_frame_paper": "sensors/frame"}
 
 
@@ -37,14 +38,8 @@ def transport_messages(preset: str = "tiny", vocab_size: int = 8192) -> dict[str
     rng = np.random.default_rng(0)
 
     def frame(name: str) -> SensorFrame:
-        spec = get_preset(name).sensors
-        h, w = spec.camera_hw
-        return SensorFrame(
-            frame_id=0, ego_pose=np.zeros(3), ego_velocity=np.ones(2, np.float32),
-            ego_acceleration=np.zeros(2, np.float32), command=1,
-            camera=rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
-            lidar_bev=rng.integers(0, 8, (1, *spec.bev_hw), dtype=np.uint8),
-        )
+        camera, lidar = random_sensors(name, rng)
+        return synthetic_frame(0, camera=camera, lidar_bev=lidar)
 
     msgs: dict[str, Message] = {
         "guidance": Guidance(
@@ -149,7 +144,7 @@ def _one_config(msgs: dict[str, Message], kinds: list[str], shm: bool, n: int, w
     with tempfile.TemporaryDirectory(prefix="mimir-bench-transport-") as tmp:
         out = Path(tmp) / "sub.json"
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-        cmd = [sys.executable, "-m", "runtime.bench_transport", "--role", "sub", "--base-port", str(base),
+        cmd = [sys.executable, "-m", "runtime.tools.bench_transport", "--role", "sub", "--base-port", str(base),
                "--shm", str(int(shm)), "--kinds", ",".join(kinds), "--n", str(n), "--warmup", str(warmup),
                "--out", str(out), "--timeout", str(timeout_s)]
         log = open(Path(tmp) / "sub.log", "wb")  # noqa: SIM115 - closed below
