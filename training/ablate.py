@@ -665,10 +665,10 @@ def _plot_b_vs_err(b: np.ndarray, e: np.ndarray, path: Path, name: str, rho: flo
 
 def _bev_examples(reader: Any, meta: list, b: np.ndarray, e: np.ndarray, out_dir: Path, k: int,
                   plan_fn: Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]) -> list[dict[str, Any]]:
-    """BEV pictures (runtime.tools.viz.draw_frame) of the samples with a wrong goal (top 10% error) and a high b,
+    """BEV pictures (world.pictures.draw_frame) of the samples with a wrong goal (top 10% error) and a high b,
     and of wrong goals with the lowest b (confidently wrong); the plan drawn is the planner's with that goal."""
-    from runtime.tools.viz import VizFrame, draw_frame
     from schemas.messages import Guidance, Plan, Truth
+    from world.pictures import VizFrame, draw_frame
 
     if k <= 0:
         return []

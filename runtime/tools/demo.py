@@ -20,7 +20,6 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from runtime.cli import CliError
 from runtime.tools.stats import format_stats_table
 from runtime.transport import free_base_port
 from schemas.messages import Episode, ModuleStats
@@ -105,12 +104,12 @@ def run(args: argparse.Namespace) -> int:
     scenarios = parse_scenarios(args.scenarios)
     seeds = parse_seeds(args.seeds)
     if args.episodes <= 0 or args.episodes > len(seeds):
-        raise CliError(f"--episodes must be in 1..{len(seeds)} (the number of --seeds)")
+        raise ValueError(f"--episodes must be in 1..{len(seeds)} (the number of --seeds)")
     ckpt_dir = Path(args.checkpoint_dir) if args.checkpoint_dir else SHIPPED_DIR / args.preset
     ckpts = {kind: ckpt_dir / f"{kind}.pt" for kind in ("guidance", "planner")}
     for kind, path in ckpts.items():
         if not path.is_file():
-            raise CliError(f"no {kind} checkpoint at {path} (train one: see docs/results.md, `make checkpoint`)")
+            raise ValueError(f"no {kind} checkpoint at {path} (train one: see docs/results.md, `make checkpoint`)")
     out = Path(args.out) / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=False)
     port = free_base_port()
@@ -146,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         print("starting recorder, guidance, planner and world (loading models takes a few seconds) ...", flush=True)
         if not supervisor.start(timeout=240):
-            raise CliError("the stack did not start: " + "; ".join(s.line() for s in supervisor.status()))
+            raise ValueError("the stack did not start: " + "; ".join(s.line() for s in supervisor.status()))
         ok = watch(supervisor, monitor, args, t0)
     finally:
         supervisor.stop()
