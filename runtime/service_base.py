@@ -10,6 +10,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from runtime import sdnotify
 from runtime.node import Node
 from runtime.transport import LocalNetwork
 
@@ -68,8 +69,6 @@ def load_factory(spec: str) -> Callable[..., Any]:
 
 def serve(node: Node, ready_status: str, healthy: Callable[[], bool] | None = None) -> None:
     """Tell the supervisor we are ready, ping its watchdog while healthy, and block until SIGTERM/SIGINT."""
-    from runtime import sdnotify
-
     node.install_signal_handlers()
     watchdog = sdnotify.Watchdog(healthy or (lambda: True))
     watchdog.start()

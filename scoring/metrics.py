@@ -14,6 +14,7 @@ import numpy as np
 import shapely
 from scipy.signal import savgol_filter
 
+from scoring.overlap import bounding_circles, boxes_overlap
 from scoring.scene import ScoringScene, agent_corners
 from scoring.tracker import AX, AY, HEADING, SIM_DT_S, VX, VY, YAW_ACCEL, YAW_RATE, box_corners
 
@@ -31,44 +32,6 @@ MAX_LAT_ACC, MAX_JERK, MAX_LON_JERK = 4.89, 8.37, 4.13
 MAX_YAW_ACC, MAX_YAW_RATE = 1.93, 0.95
 # extended comfort (inclusive)
 EC_ACC, EC_JERK, EC_YAW_RATE, EC_YAW_ACC = 0.7, 0.5, 0.1, 0.1
-
-
-def _sat(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Separating-axis overlap of same-shape (K, 4, 2) rectangles (touching counts)."""
-    axes = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], axis=1)  # (K, 4, 2)
-    pa = np.einsum("kad,kcd->kac", axes, a)
-    pb = np.einsum("kad,kcd->kac", axes, b)
-    sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
-    return ~sep.any(-1)
-
-
-def bounding_circles(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(..., 4, 2) rectangles -> centres (..., 2) and radii (...) of circles containing them."""
-    c = boxes.mean(axis=-2)
-    return c, np.sqrt(((boxes - c[..., None, :]) ** 2).sum(-1)).max(-1)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray, circles_a: tuple[np.ndarray, np.ndarray] | None = None,
-                  circles_b: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """Separating-axis test on broadcastable (..., 4, 2) rectangles: touching counts, NaN boxes never hit.
-
-    Bounding circles (`bounding_circles`, or precomputed ones of the same leading shape) prefilter the pairs:
-    disjoint circles cannot overlap, so only near pairs run the SAT.
-    """
-    shape = np.broadcast_shapes(a.shape, b.shape)
-    ca, ra = bounding_circles(a) if circles_a is None else circles_a
-    cb, rb = bounding_circles(b) if circles_b is None else circles_b
-    d2 = ((ca - cb) ** 2).sum(-1)
-    reach = (ra + rb) * (1.0 + 1e-9) + 1e-9
-    with np.errstate(invalid="ignore"):
-        near = np.broadcast_to(d2 <= reach * reach, shape[:-2])  # NaN boxes compare False
-    out = np.zeros(shape[:-2], dtype=bool)
-    if near.ndim == 0:  # one pair
-        return _sat(a.reshape(1, 4, 2), b.reshape(1, 4, 2)).reshape(()) if near else out
-    idx = np.nonzero(near)
-    if idx[0].size:
-        out[idx] = _sat(np.broadcast_to(a, shape)[idx], np.broadcast_to(b, shape)[idx])
-    return out
 
 
 def _angle_to(origin: np.ndarray, target_xy: np.ndarray) -> float:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from scoring.polyline import Polyline
+from scoring.rollout import ego_progress, raw_metrics, simulate_plans
 from scoring.scene import ScoringScene, agent_corners
 from scoring.tracker import SIM_DT_S, SIM_STEPS, wrap_angle
 
@@ -146,8 +147,6 @@ def reference_proposals(scene: ScoringScene) -> np.ndarray:
 def _choose(scene: ScoringScene) -> tuple[np.ndarray, np.ndarray]:
     """Best proposal by v1 PDMS among the 15 (cached): its 0.1 s ego-frame poses and simulated states."""
     if "reference" not in scene.cache:
-        from scoring.pdms import ego_progress, raw_metrics, simulate_plans
-
         props = reference_proposals(scene)
         states = simulate_plans(scene, props, interval_s=SIM_DT_S)
         raw = raw_metrics(scene, states, with_history=False)

@@ -16,6 +16,7 @@ from shapely.geometry import LineString, MultiPoint, Polygon
 from shapely.geometry.base import BaseGeometry
 
 from schemas.world_types import EpisodeLog, Lane, RoadGeometry
+from scoring.overlap import boxes_overlap
 from scoring.polyline import Polyline
 from scoring.tracker import (
     AX,
@@ -393,8 +394,6 @@ def remove_overlapping(agents: np.ndarray, ego_state: np.ndarray, ego: EgoParams
 
     `ego_state` is the scene's box-centre state (its footprint is the box around it).
     """
-    from scoring.metrics import boxes_overlap
-
     if agents.shape[1] == 0:
         return agents
     ego_c = box_corners(center_to_rear_axle(np.asarray(ego_state)[None, None], ego), ego)  # (1, 1, 4, 2)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import shapely
 
-from scoring.metrics import boxes_overlap
+from scoring.overlap import boxes_overlap
 from scoring.pdms import score_trajectory
 from scoring.polyline import Polyline
 from scoring.reference import constant_velocity_plan, reference_plan, stop_plan

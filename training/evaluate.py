@@ -7,7 +7,7 @@ Protocols:
   against the log (EC from the plan of the sample 0.5 s earlier).
 - `two-stage` (Navhard-like pseudo closed loop): scoring.two_stage.two_stage_score at log steps every
   --two-stage-stride steps; synthetic stage-2 frames get sensors rendered from their start state.
-- `closed`: whole episodes with world.service.ClosedLoopEpisode, in process and in lockstep (no zenoh): the
+- `closed`: whole episodes with world.episode.ClosedLoopEpisode, in process and in lockstep (no zenoh): the
   guidance runs every k-th frame and a runtime.goal_cache.GoalCache (DAC-KE by default) serves the frames
   between; every executed plan is scored with EPDMS against what the traffic did; route completion,
   collisions per km, off-road rate and guidance-mode counts are reported. The live-runtime closed loop
@@ -202,7 +202,7 @@ def _closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
     from scoring.scene import FUTURE_FRAMES, scene_from_log
     from scoring.tracker import absolute_to_relative
     from slow_guidance.step import compute_guidance
-    from world.service import ClosedLoopEpisode
+    from world.episode import ClosedLoopEpisode
 
     out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"], "records": [],
                            "counters": {}, "plan_s": 0.0, "guide_s": 0.0, "score_s": 0.0}

@@ -1,0 +1,208 @@
+"""One closed-loop episode of the world, pure (no zenoh): render frame n, take a plan, drive 0.5 s with the plan
+tracker, and at the end score every executed plan with EPDMS against what the traffic actually did.
+
+The world node (world/service.py) publishes it over zenoh; closed-loop evaluation (training/evaluate.py) drives
+it in process with the same service steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from schemas.features import ego_motion
+from schemas.messages import Plan, SensorFrame, Truth
+from schemas.presets import SensorSpec
+from schemas.world_types import AGENT_FIELDS, EpisodeLog
+from scoring.pdms import score_trajectory
+from scoring.scene import FUTURE_FRAMES, scene_from_log
+from world.logs import align_agent_frames
+from world.sensors import render_sensors
+from world.sim import DT_S, WorldSim
+from world.vehicle import PLAN_DT_S, PlanFollower
+
+TICKS_PER_FRAME = int(round(PLAN_DT_S / DT_S))
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    scenario: str
+    seed: int
+    frames: int
+    plans_received: int
+    plans_missing: int
+    crashed: bool
+    off_road: bool
+    route_progress_m: float
+    route_length_m: float
+    expert_progress_m: float  # how far the expert gets along the route in the same time: completion's 100%
+    distance_m: float
+    mean_epdms: float | None
+    mean_pdms: float | None
+    metrics: dict[str, float] = field(default_factory=dict)
+    modes: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def route_completion(self) -> float:
+        """Progress along the route relative to the expert's in the same time (routes can be 10 km long)."""
+        target = min(self.route_length_m, self.expert_progress_m)
+        return min(1.0, max(0.0, self.route_progress_m) / target) if target > 0 else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        d = dict(self.__dict__)
+        d["route_completion"] = self.route_completion
+        return d
+
+
+class ClosedLoopEpisode:
+    """One episode of the world driven by plans; every frame is 0.5 s of simulated time (2 Hz, as NAVSIM)."""
+
+    def __init__(self, scenario: str, seed: int, spec: SensorSpec, duration_s: float = 15.0, density: float = 1.0,
+                 episode: int = 0) -> None:
+        if duration_s <= 0:
+            raise ValueError(f"duration_s must be > 0, got {duration_s}")
+        self.sim = WorldSim(scenario, seed, density)
+        self.spec = spec
+        self.scenario, self.seed, self.episode, self.density = scenario, int(seed), int(episode), float(density)
+        self.n_frames = int(round(duration_s / PLAN_DT_S))
+        self.frame_id = 0
+        self.follower = PlanFollower()
+        self._poses_at_frame: dict[int, np.ndarray] = {}
+        self._ego_rows: list[np.ndarray] = [self.sim.ego_state()]
+        self._commands: list[int] = [self.sim.command()]
+        self._agent_frames: list[tuple[np.ndarray, np.ndarray]] = [self.sim.agents()]
+        self.executed: list[tuple[int, np.ndarray]] = []  # (10 Hz step, plan poses) of plans used
+        self.modes: dict[str, int] = {}
+        self.plans_missing = 0
+        self.ended_by: str | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.frame_id >= self.n_frames or self.ended_by is not None
+
+    def time_s(self) -> float:
+        return self.frame_id * PLAN_DT_S
+
+    def frame_messages(self) -> tuple[SensorFrame, Truth]:
+        ego = self.sim.ego_state()
+        ids, agents = self.sim.agents()
+        sensors = render_sensors(self.sim.geometry, ego[:3], agents, self.spec)
+        stamp_ns = int(round(self.time_s() * 1e9))
+        velocity, acceleration = ego_motion(ego)
+        self._poses_at_frame[self.frame_id] = ego[:3].copy()
+        frame = SensorFrame(
+            stamp_ns=stamp_ns,
+            frame_id=self.frame_id,
+            source="world",
+            ego_pose=ego[:3].astype(np.float64),
+            ego_velocity=velocity,
+            ego_acceleration=acceleration,
+            command=int(self.sim.command()),
+            camera=sensors["camera"],
+            lidar_bev=sensors["lidar_bev"],
+            scenario=self.scenario,
+            episode=self.episode,
+        )
+        truth = Truth(
+            stamp_ns=stamp_ns,
+            frame_id=self.frame_id,
+            source="world",
+            ego_state=ego.astype(np.float64),
+            agent_ids=ids.astype(np.int64),
+            agents=agents.astype(np.float64).reshape(-1, len(AGENT_FIELDS)),
+            scenario=self.scenario,
+            episode=self.episode,
+            route_progress_m=self.sim.route_progress_m,
+            crashed=self.sim.crashed,
+            off_road=bool(self.sim.off_road),
+        )
+        return frame, truth
+
+    def take_plan(self, plan: Plan | None) -> None:
+        """Use `plan` (made for one of this episode's frames) from now on; None = no new plan this frame."""
+        if plan is None or plan.frame_id not in self._poses_at_frame:
+            self.plans_missing += 1
+            return
+        poses = np.asarray(plan.poses, dtype=np.float64)
+        self.follower.set_plan(poses, self._poses_at_frame[plan.frame_id], plan.frame_id * PLAN_DT_S)
+        self.modes[plan.guidance_mode] = self.modes.get(plan.guidance_mode, 0) + 1
+        if plan.frame_id == self.frame_id:
+            self.executed.append((len(self._ego_rows) - 1, poses))
+
+    def advance(self) -> None:
+        """Drive 0.5 s (5 ticks at 10 Hz), re-running the tracker every tick, then move to the next frame."""
+        for tick in range(TICKS_PER_FRAME):
+            t_now = self.time_s() + tick * DT_S
+            accel, steer = self.follower.command(self.sim.ego_state(), t_now)
+            self.sim.step((accel, steer))
+            self._ego_rows.append(self.sim.ego_state())
+            self._commands.append(self.sim.command())
+            self._agent_frames.append(self.sim.agents())
+            if self.sim.crashed:
+                self.ended_by = "crashed"
+                break
+        self.frame_id += 1
+        self._poses_at_frame = {k: v for k, v in self._poses_at_frame.items() if k >= self.frame_id - 16}
+
+    def episode_log(self) -> EpisodeLog:
+        """The closed-loop run as a 10 Hz EpisodeLog (what the traffic actually did), for scoring and replay."""
+        ids, agents = align_agent_frames(self._agent_frames)
+        return EpisodeLog(
+            scenario=self.scenario, seed=self.seed, split="closed_loop", geometry=self.sim.geometry,
+            route_lanes=list(self.sim.route_lanes), route_centerline=self.sim.route_centerline.copy(),
+            ego=np.array(self._ego_rows), commands=np.array(self._commands, dtype=np.int8), agents=agents,
+            agent_ids=ids, dt_s=DT_S,
+        )
+
+    def result(self, score: bool = True) -> EpisodeResult:
+        ego = np.array(self._ego_rows)
+        distance = float(np.sum(np.hypot(np.diff(ego[:, 0]), np.diff(ego[:, 1])))) if len(ego) > 1 else 0.0
+        route = self.sim.route_centerline
+        route_len = float(np.sum(np.hypot(*np.diff(route, axis=0).T))) if len(route) > 1 else 0.0
+        epdms, pdms, metrics = (None, None, {})
+        if score and self.executed:
+            epdms, pdms, metrics = score_executed_plans(self.episode_log(), self.executed)
+        return EpisodeResult(
+            episode=self.episode, scenario=self.scenario, seed=self.seed, frames=self.frame_id,
+            plans_received=len(self.executed), plans_missing=self.plans_missing, crashed=self.sim.crashed,
+            off_road=bool(self.sim.off_road), route_progress_m=self.sim.route_progress_m,
+            route_length_m=route_len, expert_progress_m=expert_progress_m(self.scenario, self.seed, self.density,
+                                                                          self.frame_id * PLAN_DT_S),
+            distance_m=distance, mean_epdms=epdms, mean_pdms=pdms, metrics=metrics,
+            modes=dict(self.modes),
+        )
+
+
+def expert_progress_m(scenario: str, seed: int, density: float, duration_s: float) -> float:
+    """Route progress of the expert driving the same world for `duration_s` (it may crash: then until then)."""
+    sim = WorldSim(scenario, seed, density)
+    for _ in range(int(round(duration_s / DT_S))):
+        sim.step()
+        if sim.crashed:
+            break
+    return sim.route_progress_m
+
+
+def score_executed_plans(
+    log: EpisodeLog, executed: list[tuple[int, np.ndarray]]
+) -> tuple[float | None, float | None, dict[str, float]]:
+    """Mean EPDMS / PDMS of the plans the vehicle executed, each scored against the traffic's real future."""
+    epdms, pdms, subs = [], [], {}
+    previous = None
+    for step, poses in executed:
+        if step + FUTURE_FRAMES > log.n_steps:  # not enough future left to score against
+            previous = poses
+            continue
+        res = score_trajectory(scene_from_log(log, step), poses, previous)
+        epdms.append(res.epdms)
+        pdms.append(res.pdms)
+        for k, v in res.as_dict().items():
+            if np.isfinite(v):
+                subs.setdefault(k, []).append(v)
+        previous = poses
+    if not epdms:
+        return None, None, {}
+    return float(np.mean(epdms)), float(np.mean(pdms)), {k: float(np.mean(v)) for k, v in subs.items()}
