@@ -13,6 +13,7 @@ import pytest
 from runtime.cli import main as cli_main
 from tests.test_eval_planners import write_fake_checkpoints
 from training import ablate
+from training.ablations.common import ExtensionTimer
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +116,7 @@ def test_extension_timer_sees_stale_frames_through_the_step(ck: Path) -> None:
         cache.update_guidance(GuidanceSample(frame_id=0, stamp_s=0.0, ego_pose=np.zeros(3), mu=np.array([10.0, 0]),
                                              b=np.ones(2), vocab_id="v", dac_scores=np.ones(2, np.float32),
                                              mu_next=None, b_next=np.full(2, 3.0)))
-        timer = ablate.ExtensionTimer()
+        timer = ExtensionTimer()
         plan = plan_frame(Model(), cache, synthetic_frame(1, 0.5), timer)
         assert plan.guidance_mode == "dac" and plan.b[0] == want and len(timer.query_us) == 1
 
@@ -134,7 +135,7 @@ def test_goals_on_a_tiny_dataset(tmp_path: Path, ck: Path) -> None:
 
 
 def test_goal_response_on_a_tiny_dataset(tmp_path: Path, ck: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from training.ablate_goal_response import RESPONSE_B
+    from training.ablations.goal_response import RESPONSE_B
     from world.dataset import write_dataset
 
     data = tmp_path / "ds"

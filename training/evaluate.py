@@ -26,47 +26,54 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing as mp
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fast_planner.step import guidance_sample, plan_frame
+from runtime.goal_cache import GoalCache
+from runtime.stats import NodeStats
+from schemas.features import ego_status_of
+from schemas.geometry import absolute_to_relative
+from schemas.presets import get_preset
+from scoring.pdms import score_trajectory
+from scoring.reference import reference_plan
+from scoring.scene import FUTURE_FRAMES, scene_from_log
+from scoring.tracker import AX, AY, HEADING, VX, X, Y
+from scoring.two_stage import STAGE_STEPS, two_stage_score
+from slow_guidance.step import compute_guidance
+from training.jobs import (
+    EvalJob,
+    closed_stats,
+    episode_jobs,
+    jsonable,
+    load_log,
+    means,
+    run_jobs,
+    spread,
+)
 from training.planners import (
     PLANNER_NAMES,
-    EvalPlanner,
     StepGuidance,
     StepPlanner,
     canonical_name,
-    load_planner_by_name,
+    get_planner,
     safe_plan,
 )
-from world.splits import SCENARIOS, SPLITS, parse_scenarios, parse_seeds
+from world.dataset import episode_samples, sample_steps
+from world.episode import ClosedLoopEpisode
+from world.logs import rollout_episode
+from world.sensors import renderer_for
+from world.splits import SCENARIOS, SPLITS
 
 PROTOCOLS = ("open", "two-stage", "closed")
-_PLANNERS: dict[tuple, EvalPlanner] = {}  # per-process cache: workers load a planner once
-
-
 # ------------------------------------------------------------------------------------------------ helpers
-def get_planner(name: str, checkpoint_dir: str | None, device: str = "cpu") -> EvalPlanner:
-    key = (name, checkpoint_dir, device)
-    if key not in _PLANNERS:
-        _PLANNERS[key] = load_planner_by_name(name, checkpoint_dir, device)
-    return _PLANNERS[key]
-
-
-def _finite_dict(d: dict[str, float]) -> dict[str, float]:
-    return {k: float(v) for k, v in d.items() if v is not None and math.isfinite(float(v))}
-
-
 def sample_from_scene(scene: Any, command: int, spec: Any, geometry: Any) -> dict[str, np.ndarray]:
     """Network inputs rendered at a scoring scene's start state (stage-2 frames have no logged sample)."""
-    from schemas.features import ego_status_of
-    from scoring.tracker import AX, AY, HEADING, VX, X, Y
-    from world.sensors import renderer_for
 
     st = scene.initial_state
     speed = float(st[VX])
@@ -75,40 +82,13 @@ def sample_from_scene(scene: Any, command: int, spec: Any, geometry: Any) -> dic
     return {"camera": sensors["camera"], "lidar_bev": sensors["lidar_bev"], "ego_status": ego_status_of(row, command)}
 
 
-def _episode_log(job: dict[str, Any]) -> tuple[Any, str | None]:
-    """(EpisodeLog, None) or (None, drop reason) for an open / two-stage job."""
-    from world import logs
-
-    if job.get("data"):
-        from world.dataset import SampleReader
-
-        return SampleReader(job["data"]).log(job["episode"]), None
-    try:
-        log = logs.rollout_episode(job["scenario"], job["seed"], job["split"], job["duration_s"], job["density"])
-    except Exception as exc:  # noqa: BLE001 - one broken seed is counted, not fatal
-        return None, f"error:{type(exc).__name__}"
-    return log, (None if log is not None else (logs.last_drop_reason or "rejected"))
-
-
-def _spread(items: list, limit: int | None) -> list:
-    """At most `limit` items evenly spread over the list (all when limit is None)."""
-    if limit is None or len(items) <= limit:
-        return items
-    idx = np.unique(np.linspace(0, len(items) - 1, limit).round().astype(int))
-    return [items[i] for i in idx]
-
-
 # ------------------------------------------------------------------------------------------------ jobs
-def _open_job(job: dict[str, Any]) -> dict[str, Any]:
+def open_job(job: dict[str, Any]) -> dict[str, Any]:
     """Open-loop scores of every (or --max-samples-per-episode spread) sample of one episode."""
-    from schemas.presets import get_preset
-    from scoring.pdms import score_trajectory
-    from scoring.scene import FUTURE_FRAMES, scene_from_log
-    from world.dataset import episode_samples, sample_steps
 
     out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"], "records": [],
                            "counters": {}, "plan_s": 0.0, "score_s": 0.0}
-    log, reason = _episode_log(job)
+    log, reason = load_log(job)
     if log is None:
         out["dropped"] = reason
         return out
@@ -138,7 +118,7 @@ def _open_job(job: dict[str, Any]) -> dict[str, Any]:
             out["plan_s"] += time.perf_counter() - t0
         return plans[step]
 
-    for step in _spread(steps, job["max_samples"]):
+    for step in spread(steps, job["max_samples"]):
         prev = plan_at(step - 5) if step - 5 >= 0 else None
         poses = plan_at(step)
         t0 = time.perf_counter()
@@ -149,13 +129,11 @@ def _open_job(job: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
-    from schemas.presets import get_preset
-    from scoring.two_stage import STAGE_STEPS, two_stage_score
+def two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
 
     out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"], "records": [],
                            "counters": {}, "plan_s": 0.0, "score_s": 0.0}
-    log, reason = _episode_log(job)
+    log, reason = load_log(job)
     if log is None:
         out["dropped"] = reason
         return out
@@ -175,7 +153,7 @@ def _two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
         out["plan_s"] += time.perf_counter() - t0
         return poses
 
-    for step in _spread(steps, job["max_samples"]):
+    for step in spread(steps, job["max_samples"]):
         t0 = time.perf_counter()
         plan_before = out["plan_s"]
         r = two_stage_score(log, step, fn)
@@ -189,20 +167,10 @@ def _two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
+def closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
     """One closed-loop episode, lockstep and in process: the guidance step every k-th frame, the planner step
     (goal cache between) every frame: the same functions the live nodes run. `hook` (a runtime.stats.Instrument,
     default a NodeStats) sees the steps' timings, e.g. the extension latency an ablation reports."""
-    from fast_planner.step import guidance_sample, plan_frame
-    from runtime.goal_cache import GoalCache
-    from runtime.stats import NodeStats
-    from schemas.presets import get_preset
-    from scoring.pdms import score_trajectory
-    from scoring.reference import reference_plan
-    from scoring.scene import FUTURE_FRAMES, scene_from_log
-    from scoring.tracker import absolute_to_relative
-    from slow_guidance.step import compute_guidance
-    from world.episode import ClosedLoopEpisode
 
     out: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"], "records": [],
                            "counters": {}, "plan_s": 0.0, "guide_s": 0.0, "score_s": 0.0}
@@ -219,7 +187,6 @@ def _closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
     hook = hook if hook is not None else NodeStats("eval")
     expert_log = None
     if planner.name == "expert":  # closed-loop expert: follow the expert rollout of the same seed
-        from world.logs import rollout_episode
 
         expert_log = rollout_episode(job["scenario"], job["seed"], job["split"], job["duration_s"] + 4.5,
                                      job["density"])
@@ -266,67 +233,10 @@ def _closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
 
 
 JOBS: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
-    "open": _open_job, "two-stage": _two_stage_job, "closed": _closed_job}
+    "open": open_job, "two-stage": two_stage_job, "closed": closed_job}
 
 
 # ------------------------------------------------------------------------------------------------ running
-def _worker_init() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    try:
-        import cv2
-
-        cv2.setNumThreads(1)
-    except ImportError:  # pragma: no cover - cv2 is a dependency of the world
-        pass
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def run_jobs(fn: Callable[[dict[str, Any]], dict[str, Any]], jobs: list[dict[str, Any]], workers: int,
-             progress: bool = True, desc: str = "eval") -> list[dict[str, Any]]:
-    """Run jobs inline (workers <= 1) or on a spawn pool; results in job order."""
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(jobs), desc=desc, unit="ep", dynamic_ncols=True)
-    results: list[dict[str, Any]] = []
-
-    def each() -> Iterator[dict[str, Any]]:
-        if workers <= 1 or len(jobs) <= 1:
-            for job in jobs:
-                yield fn(job)
-            return
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init) as pool:
-            yield from pool.imap_unordered(fn, jobs, chunksize=1)
-
-    try:
-        for res in each():
-            results.append(res)
-            if bar is not None:
-                done = [r for r in results if r["records"]]
-                if done:
-                    bar.set_postfix(epdms=f"{np.mean([x['epdms'] for r in done for x in r['records']]):.3f}")
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
-    return sorted(results, key=lambda r: r["index"])
-
-
-def _means(records: list[dict[str, Any]], skip: tuple[str, ...] = ("step", "stage2")) -> dict[str, float]:
-    keys = [k for k in records[0] if k not in skip] if records else []
-    out = {}
-    for k in keys:
-        vals = np.array([r[k] for r in records], dtype=np.float64)
-        vals = vals[np.isfinite(vals)]
-        if vals.size:
-            out[k] = float(vals.mean())
-    return out
-
-
 def summarize(protocol: str, planner: str, results: list[dict[str, Any]]) -> dict[str, Any]:
     """The JSON report from per-episode job results."""
     records = [r for res in results for r in res["records"]]
@@ -339,20 +249,20 @@ def summarize(protocol: str, planner: str, results: list[dict[str, Any]]) -> dic
     for res in results:
         for k, v in res["counters"].items():
             counters[k] = counters.get(k, 0) + v
-    means = _means(records)
+    m = means(records)
     report: dict[str, Any] = {
         "planner": planner, "protocol": protocol, "n": len(records), "episodes": len(kept),
-        "dropped": dropped, "pdms": means.get("pdms"), "epdms": means.get("epdms"),
-        "metrics": {k: v for k, v in means.items() if k not in ("pdms", "epdms")}, "counters": counters,
+        "dropped": dropped, "pdms": m.get("pdms"), "epdms": m.get("epdms"),
+        "metrics": {k: v for k, v in m.items() if k not in ("pdms", "epdms")}, "counters": counters,
     }
     per: dict[str, Any] = {}
     for scen in dict.fromkeys(res["scenario"] for res in kept):
         group = [res for res in kept if res["scenario"] == scen]
         recs = [r for res in group for r in res["records"]]
-        m = _means(recs)
-        per[scen] = {"episodes": len(group), "n": len(recs), "pdms": m.get("pdms"), "epdms": m.get("epdms")}
+        ms = means(recs)
+        per[scen] = {"episodes": len(group), "n": len(recs), "pdms": ms.get("pdms"), "epdms": ms.get("epdms")}
         if protocol == "closed":
-            per[scen].update(_closed_stats(group))
+            per[scen].update(closed_stats(group))
     report["per_scenario"] = per
     plan_s = sum(res.get("plan_s", 0.0) + res.get("guide_s", 0.0) for res in results)
     score_s = sum(res.get("score_s", 0.0) for res in results)
@@ -361,28 +271,11 @@ def summarize(protocol: str, planner: str, results: list[dict[str, Any]]) -> dic
                          "score_s_per_sample": score_s / max(len(records), 1)}
     if protocol == "two-stage" and records:
         stage2 = [r["stage2"] for r in records]
-        report["metrics_stage2"] = _means(stage2)
+        report["metrics_stage2"] = means(stage2)
     if protocol == "closed":
-        report.update(_closed_stats(kept))
+        report.update(closed_stats(kept))
         report["timings"]["s_per_episode"] = float(np.mean([res["episode_s"] for res in kept])) if kept else None
     return report
-
-
-def _closed_stats(results: list[dict[str, Any]]) -> dict[str, Any]:
-    eps = [res["episode"] for res in results if "episode" in res]
-    if not eps:
-        return {}
-    km = sum(e["distance_m"] for e in eps) / 1000.0
-    crashes = sum(e["crashed"] for e in eps)
-    modes: dict[str, int] = {}
-    for e in eps:
-        for k, v in e["modes"].items():
-            modes[k] = modes.get(k, 0) + v
-    return {"route_completion": float(np.mean([e["route_completion"] for e in eps])),
-            "collisions": int(crashes), "distance_km": km,
-            "collisions_per_km": crashes / km if km > 0 else (math.inf if crashes else 0.0),
-            "off_road_rate": float(np.mean([e["off_road"] for e in eps])),
-            "guidance_modes": modes}
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -421,7 +314,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 DEFAULT_DURATION = {"open": 20.0, "two-stage": 20.0, "closed": 15.0}
 
 
-def build_jobs(args: argparse.Namespace, planner: str) -> list[dict[str, Any]]:
+def build_jobs(args: argparse.Namespace, planner: str) -> list[EvalJob]:
     """One job per episode from --split/--seeds/--scenarios/--episodes, or from a dataset's episodes."""
     duration = float(args.duration) if args.duration is not None else DEFAULT_DURATION[args.protocol]
     if not math.isfinite(duration) or duration <= 0:
@@ -434,26 +327,10 @@ def build_jobs(args: argparse.Namespace, planner: str) -> list[dict[str, Any]]:
               "preset": args.preset, "split": args.split, "duration_s": duration, "density": float(args.density),
               "max_samples": args.max_samples_per_episode, "two_stage_stride": int(args.two_stage_stride),
               "every_k": int(args.every_k), "extension": args.extension}
-    scenarios = parse_scenarios(args.scenarios)
-    if args.data:
-        if args.protocol == "closed":
-            raise ValueError("--data is for the open and two-stage protocols; closed runs its own episodes")
-        from world.dataset import SampleReader
-
-        reader = SampleReader(args.data)
-        eps = [(i, e) for i, e in enumerate(reader.episodes) if e.get("scenario") in scenarios]
-        if args.episodes is not None:
-            eps = eps[: args.episodes]
-        if not eps:
-            raise ValueError(f"{args.data} has no episodes of scenarios {', '.join(scenarios)}")
-        return [{**common, "index": j, "episode": i, "data": str(args.data), "scenario": e.get("scenario"),
-                 "seed": e.get("seed")} for j, (i, e) in enumerate(eps)]
-    from world.dataset import plan_episodes
-
-    seeds = parse_seeds(args.seeds) if args.seeds else None
-    n = args.episodes if (args.episodes is not None or seeds is not None) else 8
-    plan = plan_episodes(args.split, n, seeds, scenarios)
-    return [{**common, "index": i, "scenario": s, "seed": seed} for i, (s, seed) in enumerate(plan)]
+    if args.data and args.protocol == "closed":
+        raise ValueError("--data is for the open and two-stage protocols; closed runs its own episodes")
+    sources = episode_jobs(args.split, args.seeds, args.scenarios, args.episodes, args.data)
+    return [EvalJob(**{**common, **j}) for j in sources]  # type: ignore[typeddict-item]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -482,11 +359,11 @@ def run(args: argparse.Namespace) -> int:
     report["timings"]["wall_s_per_sample"] = wall / max(report["n"], 1)
     report["episode_results"] = [
         {"index": r["index"], "scenario": r["scenario"], "seed": r["seed"], "dropped": r.get("dropped"),
-         "n": len(r["records"]), **({"epdms": _means(r["records"]).get("epdms")} if r["records"] else {}),
+         "n": len(r["records"]), **({"epdms": means(r["records"]).get("epdms")} if r["records"] else {}),
          **r.get("episode", {})} for r in results]
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(report), indent=1))
+    path.write_text(json.dumps(jsonable(report), indent=1))
     ep = report["epdms"]
     print(f"{planner} {args.protocol}: n={report['n']} episodes={report['episodes']} "
           f"pdms={_fmt(report['pdms'])} epdms={_fmt(ep)} in {wall:.1f} s -> {path}")
@@ -497,19 +374,5 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.4f}"
 
 
-def _jsonable(x: Any) -> Any:
-    """Plain JSON: NaN/inf become null, numpy scalars become Python numbers."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
-__all__ = ["PROTOCOLS", "SCENARIOS", "add_arguments", "run", "summarize", "run_jobs", "sample_from_scene"]
+__all__ = ["PROTOCOLS", "SCENARIOS", "add_arguments", "run", "summarize", "run_jobs", "sample_from_scene",
+           "open_job", "two_stage_job", "closed_job"]

@@ -295,6 +295,17 @@ def checkpoint_paths(name: str, checkpoint_dir: str | Path | None = None) -> lis
     return paths
 
 
+_LOADED: dict[tuple, EvalPlanner] = {}  # per-process cache: workers load a planner once
+
+
+def get_planner(name: str, checkpoint_dir: str | Path | None, device: str = "cpu") -> EvalPlanner:
+    """`load_planner_by_name`, loaded once per process (evaluation and ablation workers reuse it)."""
+    key = (name, None if checkpoint_dir is None else str(checkpoint_dir), device)
+    if key not in _LOADED:
+        _LOADED[key] = load_planner_by_name(name, checkpoint_dir, device)
+    return _LOADED[key]
+
+
 def load_planner_by_name(name: str, checkpoint_dir: str | Path | None = None,
                          device: str = "cpu") -> EvalPlanner:
     """Build the evaluation planner `name` (PLANNER_NAMES); learned ones load their checkpoints from

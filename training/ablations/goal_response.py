@@ -16,7 +16,14 @@ import argparse
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from training.ablations.planners import ALL_PLANNERS
+from training.jobs import spread
+from training.planners import check_poses, get_planner
+from world.dataset import SampleReader
+
+NAME = "goal-response"
 ORACLE_B = 0.5
 RESPONSE_B = (0.5, 1.0, 8.0)
 LAT_SHIFT_M = 5.0
@@ -32,8 +39,6 @@ def _errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 
 def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray) -> dict[str, Any]:
     """ADE goal-free / oracle / guidance and the per-metre end shifts of one sample (see the module docstring)."""
-    from training.planners import check_poses
-
     def plan(goal: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
         return check_poses(pl.plan(sample, None, goal))
 
@@ -70,16 +75,11 @@ def _mean_ci(v: np.ndarray) -> tuple[float, float]:
     return float(v.mean()), float(1.96 * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
 
 
-def table_goal_response(args: argparse.Namespace) -> dict[str, Any]:
-    from training.ablate import _spread
-    from training.evaluate import get_planner
-    from world.dataset import SampleReader
-
+def table(args: argparse.Namespace) -> dict[str, Any]:
     if not args.data:
         raise ValueError("the goal-response table needs --data DIR (a dataset with the logged 4 s trajectory)")
     reader = SampleReader(args.data)
-    idx = _spread(list(range(len(reader))), args.max_samples or 250)
-    from training.ablate import ALL_PLANNERS
+    idx = spread(list(range(len(reader))), args.max_samples or 250)
 
     names = [p.strip() for p in args.planners.split(",") if p.strip()]
     if names == list(ALL_PLANNERS):  # the --planners default is every row; here only the learned diffusion ones
@@ -87,10 +87,8 @@ def table_goal_response(args: argparse.Namespace) -> dict[str, Any]:
     report: dict[str, Any] = {"table": "goal-response", "data": args.data, "checkpoint_dir": args.checkpoint_dir,
                               "oracle_b": ORACLE_B, "response_b": list(RESPONSE_B), "lat_shift_m": LAT_SHIFT_M,
                               "lon_shift_m": LON_SHIFT_M, "rows": {}}
-    from tqdm import tqdm
-
     for name in names:
-        pl = get_planner(name, args.checkpoint_dir)
+        pl = get_planner(name, args.checkpoint_dir, getattr(args, "device", "cpu"))
         if not pl.uses_sample:
             raise ValueError(f"planner {name!r} plans from the privileged scene, not from sensors: no goal to follow")
         recs = []
@@ -119,7 +117,7 @@ def _ci(v: tuple[float, float], digits: int = 2) -> str:
     return f"{v[0]:.{digits}f} ± {v[1]:.{digits}f}"
 
 
-def markdown_goal_response(report: dict[str, Any]) -> str:
+def markdown(report: dict[str, Any]) -> list[str]:
     lines = [f"Goal use on one sampling path ({report['data']}; oracle = logged 4 s position with b = "
              f"{report['oracle_b']} m; ± = 95% interval; ratio interval by paired bootstrap)", "",
              "| planner | error | n | goal-free (m) | oracle (m) | guidance (m) | oracle / goal-free | "
@@ -143,4 +141,4 @@ def markdown_goal_response(report: dict[str, Any]) -> str:
             continue
         cells = [_ci(r[f"resp_{ax}_b{b:g}"]) for ax in ("lat", "lon") for b in bs]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return lines

@@ -1,0 +1,248 @@
+"""The job layer that evaluation (`mimir eval`) and every ablation table share.
+
+A job is one episode's work: a typed dict (`EvalJob`, so it pickles to spawn workers and hashes into a cache
+key as it is), run by `run_jobs` inline or on a worker pool with a progress bar, and optionally cached on disk
+by `cached` under a key of the job, the checkpoints it uses and the scorer's and world's code. Episode sources
+(`episode_jobs`, `load_log`) and the small statistics every report uses (`means`, `ci95`, `paired`) live here
+too, so no table reaches into another module's private functions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, TypedDict
+
+import numpy as np
+
+from training.planners import checkpoint_paths
+from world import logs
+from world.dataset import SampleReader, plan_episodes
+from world.splits import parse_scenarios, parse_seeds
+
+DEFAULT_EPISODES = 8
+
+
+class EvalJob(TypedDict, total=False):
+    """One episode of work. Source: (scenario, seed, split) to roll out, or (data, episode) of a dataset."""
+
+    index: int
+    scenario: str
+    seed: int
+    split: str
+    data: str
+    episode: int
+    # the planner and how it runs
+    planner: str
+    planners: list[str]
+    checkpoint_dir: str | None
+    device: str
+    preset: str
+    duration_s: float
+    density: float
+    every_k: int
+    extension: str
+    use_b_next: bool
+    # protocol / table parameters
+    max_samples: int | None
+    samples_per_episode: int
+    two_stage_stride: int
+    horizons: list[int]
+    extensions: list[str]
+    plan_source: str
+    # cache
+    stamp: str
+    cache_dir: str | None
+
+
+Result = dict[str, Any]
+
+
+def spread(items: list, limit: int | None) -> list:
+    """At most `limit` items evenly spread over the list (all when limit is None)."""
+    if limit is None or len(items) <= limit:
+        return list(items)
+    idx = np.unique(np.linspace(0, len(items) - 1, limit).round().astype(int))
+    return [items[i] for i in idx]
+
+
+def episode_jobs(split: str, seeds: str | None, scenarios: str, episodes: int | None, data: str | None = None,
+                 pick: str = "first") -> list[EvalJob]:
+    """One job per episode: a dataset's episodes of `scenarios` (the first or an evenly `spread` `episodes` of
+    them), or rollouts of `split`/`seeds` (all of --seeds, else `episodes`, else DEFAULT_EPISODES)."""
+    names = parse_scenarios(scenarios)
+    if data:
+        reader = SampleReader(data)
+        eps = [(i, e) for i, e in enumerate(reader.episodes) if e.get("scenario") in names]
+        eps = spread(eps, episodes) if pick == "spread" else (eps if episodes is None else eps[:episodes])
+        if not eps:
+            raise ValueError(f"{data} has no episodes of scenarios {', '.join(names)}")
+        return [EvalJob(index=j, data=str(data), episode=i, scenario=e.get("scenario"), seed=e.get("seed"),
+                        split=split) for j, (i, e) in enumerate(eps)]
+    seed_range = parse_seeds(seeds) if seeds else None
+    n = episodes if (episodes is not None or seed_range is not None) else DEFAULT_EPISODES
+    plan = plan_episodes(split, n, seed_range, names)
+    return [EvalJob(index=i, scenario=s, seed=seed, split=split) for i, (s, seed) in enumerate(plan)]
+
+
+def load_log(job: EvalJob) -> tuple[Any, str | None]:
+    """(EpisodeLog, None), or (None, drop reason) when the expert rollout was dropped or failed."""
+    if job.get("data"):
+        return SampleReader(job["data"]).log(job["episode"]), None
+    try:
+        log = logs.rollout_episode(job["scenario"], job["seed"], job["split"], job.get("duration_s", 20.0),
+                                   job.get("density", 1.0))
+    except Exception as exc:  # noqa: BLE001 - one broken seed is counted, not fatal
+        return None, f"error:{type(exc).__name__}"
+    return log, (None if log is not None else (logs.last_drop_reason or "rejected"))
+
+
+# ------------------------------------------------------------------------------------------------ running
+def _worker_init() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import cv2
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def run_jobs(fn: Callable[[EvalJob], Result], jobs: list[EvalJob], workers: int, progress: bool = True,
+             desc: str = "eval") -> list[Result]:
+    """Run jobs inline (workers <= 1) or on a spawn pool; results in job order."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc=desc, unit="ep", dynamic_ncols=True)
+    results: list[Result] = []
+
+    def each() -> Iterator[Result]:
+        if workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                yield fn(job)
+            return
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init) as pool:
+            yield from pool.imap_unordered(fn, jobs, chunksize=1)
+
+    try:
+        for res in each():
+            results.append(res)
+            if bar is not None:
+                done = [r for r in results if r["records"]]
+                if done:
+                    bar.set_postfix(epdms=f"{np.mean([x['epdms'] for r in done for x in r['records']]):.3f}")
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return sorted(results, key=lambda r: r["index"])
+
+
+# ------------------------------------------------------------------------------------------------ cache
+def job_key(job: EvalJob) -> str:
+    text = json.dumps({k: v for k, v in sorted(job.items()) if k not in ("index", "cache_dir")}, sort_keys=True)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def cached(fn: Callable[[EvalJob], Result], job: EvalJob, prefix: str = "") -> Result:
+    """fn(job), read from / written to job["cache_dir"]/<prefix><key>.json when a cache dir is set."""
+    path = Path(job["cache_dir"]) / f"{prefix}{job_key(job)}.json" if job.get("cache_dir") else None
+    if path is not None and path.is_file():
+        res = json.loads(path.read_text())
+        res["index"] = job["index"]
+        return res
+    res = fn(job)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(jsonable(res)))
+    return res
+
+
+def checkpoint_stamp(planner: str, checkpoint_dir: str | None) -> str:
+    """Names, sizes and mtimes of a planner's checkpoint files: a changed checkpoint invalidates the cache."""
+    parts = []
+    for p in checkpoint_paths(planner, checkpoint_dir):
+        st = p.stat()
+        parts.append(f"{p.name}:{st.st_size}:{int(st.st_mtime)}")
+    return ",".join(parts) + "|" + code_stamp()
+
+
+def code_stamp() -> str:
+    """Hash of the scorer's and the world's source files: a changed scorer or vehicle invalidates the cache."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha1()
+    for folder in ("scoring", "world"):
+        for f in sorted((root / folder).glob("*.py")):
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+def means(records: list[dict[str, Any]], skip: tuple[str, ...] = ("step", "stage2")) -> dict[str, float]:
+    """Mean of every finite numeric field over the records."""
+    keys = [k for k in records[0] if k not in skip] if records else []
+    out = {}
+    for k in keys:
+        vals = np.array([r[k] for r in records], dtype=np.float64)
+        vals = vals[np.isfinite(vals)]
+        if vals.size:
+            out[k] = float(vals.mean())
+    return out
+
+
+def ci95(values: list[Any]) -> float | None:
+    """Half-width of a normal 95% interval of the mean (None below 2 values)."""
+    v = np.array([x for x in values if x is not None and math.isfinite(float(x))], np.float64)
+    if v.size < 2:
+        return None
+    return float(1.96 * v.std(ddof=1) / math.sqrt(v.size))
+
+
+def paired(a: list[float | None], b: list[float | None]) -> dict[str, Any] | None:
+    """Mean and 95% half-width of the paired difference a - b (same episodes / samples)."""
+    d = np.array([x - y for x, y in zip(a, b, strict=False) if x is not None and y is not None], np.float64)
+    if d.size == 0:
+        return None
+    return {"mean": float(d.mean()), "ci95": ci95(list(d)), "n": int(d.size),
+            "wins": int((d > 0).sum()), "losses": int((d < 0).sum())}
+
+
+def closed_stats(results: list[Result]) -> dict[str, Any]:
+    """Route completion, collisions per km, off-road rate and guidance modes of closed-loop episodes."""
+    eps = [res["episode"] for res in results if "episode" in res]
+    if not eps:
+        return {}
+    km = sum(e["distance_m"] for e in eps) / 1000.0
+    crashes = sum(e["crashed"] for e in eps)
+    modes: dict[str, int] = {}
+    for e in eps:
+        for k, v in e["modes"].items():
+            modes[k] = modes.get(k, 0) + v
+    return {"route_completion": float(np.mean([e["route_completion"] for e in eps])),
+            "collisions": int(crashes), "distance_km": km,
+            "collisions_per_km": crashes / km if km > 0 else (math.inf if crashes else 0.0),
+            "off_road_rate": float(np.mean([e["off_road"] for e in eps])),
+            "guidance_modes": modes}
+
+
+def jsonable(x: Any) -> Any:
+    """Plain JSON: NaN/inf become null, numpy scalars become Python numbers."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
