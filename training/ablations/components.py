@@ -17,6 +17,7 @@ from training.ablations.common import (
     fmt,
     header,
     meta,
+    paired_text,
     run,
     source_jobs,
     two_stage_cached_job,
