@@ -1,4 +1,7 @@
-"""`mimir service NODE`: run one node process (what the systemd units and the launcher start)."""
+"""`mimir service NODE`: run one node process (what the systemd units and the launcher start).
+
+The nodes and their modules are schemas.service_table.PROCESSES; nothing here lists them again.
+"""
 
 from __future__ import annotations
 
@@ -6,21 +9,16 @@ import argparse
 import importlib
 import sys
 
-SERVICE_MODULES = {
-    "world": "world.service",
-    "slow_guidance": "slow_guidance.service",
-    "fast_planner": "fast_planner.service",
-    "recorder": "runtime.recorder",
-}
+from schemas.service_table import PROCESSES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="node", metavar="NODE", required=True)
-    for name, module in SERVICE_MODULES.items():
-        p = sub.add_parser(name, help=f"run the {name} node")
+    for name, proc in PROCESSES.items():
+        p = sub.add_parser(name, help=proc.doc)
         if name in sys.argv[1:]:  # import only the chosen node's module (model imports are slow)
-            importlib.import_module(module).add_arguments(p)
+            importlib.import_module(proc.module).add_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
-    return int(importlib.import_module(SERVICE_MODULES[args.node]).run(args) or 0)
+    return int(importlib.import_module(PROCESSES[args.node].module).run(args) or 0)

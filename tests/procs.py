@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from runtime.launcher import stop_process_groups
+from runtime.supervisor import stop_process_groups
 from runtime.transport import free_base_port  # noqa: F401 - re-exported for the tests
 
 REPO = Path(__file__).resolve().parents[1]

@@ -22,11 +22,13 @@ from pathlib import Path
 
 import pytest
 
-from runtime.launcher import DEFAULT_UNITS_DIR, Event, Supervisor, resolve_profile, units_for_profile
 from runtime.node import Node
+from runtime.profiles import resolve_profile, units_for_profile
 from runtime.recording import iter_messages, recover
+from runtime.supervisor import Event, Supervisor
 from runtime.tools.standins import synthetic_frame
 from runtime.transport import LocalNetwork
+from runtime.units import DEFAULT_UNITS_DIR
 from schemas.messages import Plan
 from tests.procs import alive, free_base_port
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from runtime import cli
-from runtime.launcher import Supervisor, load_units
+from runtime.supervisor import Supervisor
+from runtime.units import load_units
 
 TOY = textwrap.dedent(
     """
@@ -249,7 +250,8 @@ def test_shipped_units_run_the_real_stack(tmp_path: Path) -> None:
     """The deploy/ units themselves under the supervisor: vehicle profile with stand-in models drives frames."""
     import subprocess
 
-    from runtime.launcher import DEFAULT_UNITS_DIR, resolve_profile, units_for_profile
+    from runtime.profiles import resolve_profile, units_for_profile
+    from runtime.units import DEFAULT_UNITS_DIR
     from tests.procs import free_base_port
 
     port = free_base_port()
@@ -295,7 +297,8 @@ def test_units_die_with_a_killed_supervisor(toys: Toys, tmp_path: Path) -> None:
     toys.unit("orphan.service")
     pid_file = tmp_path / "orphan.pid"
     code = (
-        "import sys, time\nfrom pathlib import Path\nfrom runtime.launcher import Supervisor, load_units\n"
+        "import sys, time\nfrom pathlib import Path\n"
+        "from runtime.supervisor import Supervisor\nfrom runtime.units import load_units\n"
         f"units = load_units(Path({str(toys.units_dir)!r}), ['orphan.service'])\n"
         f"sup = Supervisor(units, Path({str(tmp_path)!r}) / 'r')\n"
         "assert sup.start(timeout=20)\n"

@@ -14,24 +14,13 @@ from pathlib import Path
 import pytest
 
 from runtime import launcher, sdnotify
-from runtime.launcher import (
-    DEFAULT_UNITS_DIR,
-    Supervisor,
-    load_units,
-    parse_timespan,
-    parse_unit,
-    parse_unit_text,
-    resolve_profile,
-    start_order,
-    units_for_profile,
-)
+from runtime import units as unit_files
+from runtime.profiles import check_processes, resolve_profile, service_node, units_for_profile
+from runtime.supervisor import Supervisor
+from runtime.units import DEFAULT_UNITS_DIR, load_units, parse_timespan, parse_unit, parse_unit_text, start_order
+from schemas.service_table import PROCESSES
 
-SHIPPED_SERVICES = {
-    "mimir-world.service": "world",
-    "mimir-slow-guidance.service": "slow_guidance",
-    "mimir-fast-planner.service": "fast_planner",
-    "mimir-recorder.service": "recorder",
-}
+SHIPPED_SERVICES = {p.unit: p.name for p in PROCESSES.values()}  # the process table names the units
 
 
 def test_timespans() -> None:
@@ -122,9 +111,19 @@ def test_shipped_units_have_the_issue_keys() -> None:
     assert units["mimir-world.service"].requires == ("mimir-fast-planner.service",)
 
 
-def test_shipped_node_names_match_the_service_entry_point() -> None:
-    services = pytest.importorskip("runtime.services")
-    assert set(SHIPPED_SERVICES.values()) <= set(services.SERVICE_MODULES)
+def test_shipped_units_are_the_process_table() -> None:
+    """mimir.target starts exactly the table's units, and each runs `mimir service <its process>`."""
+    units = load_units(DEFAULT_UNITS_DIR, ["mimir.target"])
+    assert {u.name for u in units} == set(SHIPPED_SERVICES)
+    assert {u.name: service_node(u) for u in units} == SHIPPED_SERVICES
+    check_processes(units)
+
+
+def test_a_unit_running_an_unknown_node_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "mimir-ghost.service").write_text(
+        "[Service]\nType=simple\nExecStart=/opt/mimir/.venv/bin/mimir service ghost\n")
+    with pytest.raises(ValueError, match="not a process"):
+        check_processes(load_units(tmp_path, ["mimir-ghost.service"]))
 
 
 def test_profiles_select_units(tmp_path: Path) -> None:
@@ -266,16 +265,16 @@ def test_template_specifiers_and_env_substitution(tmp_path: Path) -> None:
         "[Service]\nExecStart=/bin/echo %i %n ${FOO}-x $BAR $$HOME 100%%\nEnvironment=FOO=f \"BAR=a b\"\n"
         "WorkingDirectory=-/does/not/exist\n"
     )
-    unit = launcher.load_unit(tmp_path, "worker@7.service")
+    unit = unit_files.load_unit(tmp_path, "worker@7.service")
     sup = Supervisor([unit], tmp_path / "run")
     try:
         argv, env, cwd = sup._command(sup._runs["worker@7.service"])
     finally:
         sup.close()
     assert argv == ["/bin/echo", "7", "worker@7.service", "f-x", "a", "b", "$HOME", "100%"]
-    assert "WATCHDOG_USEC" not in env and cwd == str(launcher.REPO_ROOT)
+    assert "WATCHDOG_USEC" not in env and cwd == str(unit_files.REPO_ROOT)
     with pytest.raises(FileNotFoundError):
-        launcher.load_unit(tmp_path, "other@1.service")
+        unit_files.load_unit(tmp_path, "other@1.service")
 
 
 def test_relative_exec_start_fails_the_unit_not_the_supervisor(tmp_path: Path) -> None:

@@ -20,8 +20,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from runtime.launcher import DEFAULT_UNITS_DIR, Supervisor, resolve_profile, units_for_profile
+from runtime.profiles import resolve_profile, units_for_profile
+from runtime.supervisor import Supervisor
 from runtime.transport import NODE_INDEX, LocalNetwork
+from runtime.units import DEFAULT_UNITS_DIR
 from tests.procs import alive, free_base_port, inet_sockets, non_loopback
 
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"

@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from runtime.launcher import stop_process_groups
 from runtime.node import Node
+from runtime.supervisor import stop_process_groups
 from runtime.tools.bench_transport import REPO, free_base_port
 from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork

@@ -97,7 +97,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from perception.checkpoint import SHIPPED_DIR
-    from runtime.launcher import Supervisor, resolve_profile, units_for_profile
+    from runtime.profiles import resolve_profile, units_for_profile
+    from runtime.supervisor import Supervisor
     from runtime.transport import LocalNetwork
     from world.splits import parse_scenarios, parse_seeds
 

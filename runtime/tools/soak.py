@@ -20,8 +20,10 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from runtime.launcher import DEFAULT_UNITS_DIR, Supervisor, resolve_profile, units_for_profile
+from runtime.profiles import resolve_profile, units_for_profile
+from runtime.supervisor import Supervisor
 from runtime.transport import free_base_port
+from runtime.units import DEFAULT_UNITS_DIR
 
 UNITS = ("mimir-recorder.service", "mimir-slow-guidance.service", "mimir-fast-planner.service")
 
