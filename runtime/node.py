@@ -99,7 +99,8 @@ class Node:
         ke = key_expr or key(self.namespace, topic)
         msg_type = message or SERVICE_TABLE[topic].message
         sub = self.session.declare_subscriber(ke, zenoh.handlers.RingChannel(depth))
-        self._spawn(self._pump, sub, lambda sample: self._deliver(sample, msg_type, handler), name=f"sub:{topic}")
+        self._spawn(self._pump, sub, lambda sample: self._deliver(sample, msg_type, handler, topic),
+                    name=f"sub:{topic}")
 
     def watch_peers(self, handler: Callable[[str, bool], None]) -> None:
         """handler(node_name, alive) on every liveliness PUT/DELETE under mimir/<ns>/alive/*."""
@@ -170,7 +171,9 @@ class Node:
                 return
             fn(sample)
 
-    def _deliver(self, sample: zenoh.Sample, msg_type: type[Message], handler: Callable[[Any], None]) -> None:
+    def _deliver(self, sample: zenoh.Sample, msg_type: type[Message], handler: Callable[[Any], None],
+                 topic: str = "") -> None:
+        self.stats.received(topic)
         t0 = time.perf_counter()
         try:
             msg = decode(sample.payload.to_bytes(), msg_type)

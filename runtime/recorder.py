@@ -31,7 +31,7 @@ from runtime.service_base import add_common_arguments, network_from_args, serve,
 from schemas.arrays import MessageError
 from schemas.codec import decode
 from schemas.messages import Plan, Truth
-from schemas.service_table import all_key, json_schema, topic_of_key
+from schemas.service_table import all_key, json_schema, prefix, topic_of_key
 
 log = logging.getLogger("mimir.recorder")
 QUEUE_LIMIT = 20000
@@ -76,7 +76,7 @@ class Recorder:
         self.viz = viz
         self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=QUEUE_LIMIT)
         self._truth: dict[tuple[int, int], Truth] = {}
-        self._viz_prefix = f"mimir/{node.namespace}/"
+        self._viz_prefix = prefix(node.namespace)
         self.written = 0
         self._writer = threading.Thread(target=self._write_loop, name="recorder:writer", daemon=True)
         self._writer.start()
@@ -105,6 +105,8 @@ class Recorder:
     def _write(self, key_expr: str, payload: bytes, log_ns: int) -> None:
         topic = topic_of_key(self.node.namespace, key_expr)
         publish_ns = log_ns
+        if topic is not None and not topic.recorded:  # the table says which topics a recording keeps
+            return
         if topic is None:
             self.mcap.channel(key_expr, "mimir.Unknown", {"type": "object"})
         else:
@@ -188,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
         viz=not args.no_viz,
     )
     try:
-        serve(node, f"recording mimir/{args.namespace}/** to {args.out}")
+        serve(node, f"recording {all_key(args.namespace)} to {args.out}")
     finally:
         recorder.close()
     return 0

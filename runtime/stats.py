@@ -13,6 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from schemas.messages import LatencyStats, ModuleStats
+from schemas.service_table import MIN_RATE_RATIO, expected_rates
 
 MODULES = (
     "perception",
@@ -44,8 +45,13 @@ class NodeStats:
     that pauses between episodes still reports its cost); FPS is the processing rate over the last `window_s`.
     """
 
-    def __init__(self, node: str, window_s: float = 5.0, max_samples: int = 4096) -> None:
+    def __init__(self, node: str, window_s: float = 5.0, max_samples: int = 4096,
+                 expected_hz: Mapping[str, float] | None = None) -> None:
         self.node = node
+        # declared rates of the topics this node subscribes to (default: its row of the process table)
+        self.expected_hz = dict(expected_rates(node) if expected_hz is None else expected_hz)
+        self._received: dict[str, deque[float]] = {}
+        self._first_received: dict[str, float] = {}
         self.window_s = window_s
         self._lock = threading.Lock()
         self._lat: dict[str, deque[tuple[float, float]]] = {}
@@ -79,6 +85,27 @@ class NodeStats:
             self.frames_processed += 1
             self._frames.append(time.monotonic())
 
+    def received(self, topic: str) -> None:
+        """A message of `topic` arrived (the live frequency check compares its rate with the table's)."""
+        if topic not in self.expected_hz:
+            return
+        now = time.monotonic()
+        with self._lock:
+            self._first_received.setdefault(topic, now)
+            self._received.setdefault(topic, deque(maxlen=self._max)).append(now)
+
+    def topic_rates(self, now: float) -> tuple[dict[str, float], list[str]]:
+        """(Hz per received topic over the window, topics below MIN_RATE_RATIO of their declared rate). A topic
+        is judged once it has been received for a whole window, so a node that just started is not flagged."""
+        lo = now - self.window_s
+        hz, slow = {}, []
+        for topic, times in self._received.items():
+            hz[topic] = sum(1 for t in times if t >= lo) / self.window_s
+            if now - self._first_received[topic] >= self.window_s and \
+                    hz[topic] < MIN_RATE_RATIO * self.expected_hz[topic]:
+                slow.append(topic)
+        return hz, sorted(slow)
+
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
             self.counters[name] += n
@@ -102,6 +129,7 @@ class NodeStats:
             recent = [t for t in self._frames if t >= lo]
             span = min(self.window_s, now - recent[0]) if len(recent) > 1 else self.window_s
             fps = (len(recent) - 1) / span if len(recent) > 1 and span > 0 else 0.0
+            topic_hz, slow = self.topic_rates(now)
             return ModuleStats(
                 source=self.node,
                 node=self.node,
@@ -114,6 +142,8 @@ class NodeStats:
                 rejected=dict(self.rejected),
                 counters=dict(self.counters),
                 rss_mb=rss_mb(),
+                topic_hz=topic_hz,
+                slow_topics=slow,
             )
 
 

@@ -131,6 +131,10 @@ class ModuleStats(Message):
     rejected: dict[str, int] = Field(default_factory=dict)
     counters: dict[str, int] = Field(default_factory=dict)
     rss_mb: float = 0.0
+    # the live frequency check: receive rate (Hz) of each subscribed topic with a declared rate, and the
+    # topics received below schemas.service_table.MIN_RATE_RATIO of it over the last window
+    topic_hz: dict[str, float] = Field(default_factory=dict)
+    slow_topics: list[str] = Field(default_factory=list)
 
 
 class Truth(Message):

@@ -47,6 +47,7 @@ from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork
 from schemas.messages import Guidance, ModuleStats, Plan, SensorFrame
 from schemas.presets import get_preset
+from schemas.service_table import key, stats_key
 
 PRESET_ENV = "MIMIR_BENCH_PRESET"
 DEVICE_ENV = "MIMIR_BENCH_DEVICE"
@@ -300,7 +301,7 @@ def run_recorder_check(preset: str, seconds: float, *, standins: bool, env: dict
         try:
             node.subscribe("plan", col.on_plan, depth=256)
             node.subscribe("guidance", col.on_guidance, depth=256)
-            node.subscribe("stats/*", col.on_stats, depth=16, key_expr=f"mimir/{node.namespace}/stats/*",
+            node.subscribe("stats/*", col.on_stats, depth=16, key_expr=stats_key(node.namespace, "*"),
                            message=ModuleStats)
             _wait_peers(node, {"slow_guidance", "fast_planner", "recorder"}, stack, start_timeout_s)
             pub = node.publisher("sensors/frame")
@@ -317,7 +318,7 @@ def run_recorder_check(preset: str, seconds: float, *, standins: bool, env: dict
             node.close()
         stack.stop()  # SIGTERM: the recorder finishes its MCAP
     counts = _mcap_counts(resolve_files(out_dir))
-    recorded = {t: counts.get(f"mimir/default/{t}", 0) for t in sent}
+    recorded = {t: counts.get(key("default", t), 0) for t in sent}
     missing = {t: sent[t] - recorded[t] for t in sent}
     return {
         "rate_hz": rate_hz,

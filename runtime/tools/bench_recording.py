@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.recording import _U32_MAX, McapRecorder, recover
+from schemas.service_table import key
 
 
 def bench_write(
@@ -41,7 +42,7 @@ def bench_write(
     }
 
 
-CRASH_TOPICS = ("mimir/test/sensors/frame", "mimir/test/guidance", "mimir/test/plan")
+CRASH_TOPICS = tuple(key("test", t) for t in ("sensors/frame", "guidance", "plan"))
 
 
 def crash_payload(index: int, size: int) -> bytes:

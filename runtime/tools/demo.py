@@ -23,6 +23,7 @@ from typing import Any
 from runtime.tools.stats import format_stats_table
 from runtime.transport import free_base_port
 from schemas.messages import Episode, ModuleStats
+from schemas.service_table import stats_key
 
 DEFAULT_SCENARIOS = "highway,exit,roundabout,intersection"
 WORLD_UNIT = "mimir-world.service"
@@ -46,7 +47,7 @@ class Monitor:
         self.latest: dict[str, ModuleStats] = {}
         self.episodes: list[Episode] = []
         self._lock = threading.Lock()
-        self.node.subscribe("stats/*", self._on_stats, depth=64, key_expr=f"mimir/{namespace}/stats/*")
+        self.node.subscribe("stats/*", self._on_stats, depth=64, key_expr=stats_key(namespace, "*"))
         self.node.subscribe("episode", self._on_episode, depth=64)
 
     def _on_stats(self, msg: ModuleStats) -> None:

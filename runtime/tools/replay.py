@@ -25,17 +25,35 @@ from runtime.stats import NodeStats
 from schemas.arrays import MessageError
 from schemas.codec import decode
 from schemas.messages import Episode, Guidance, Plan, SensorFrame
+from schemas.service_table import PROCESSES
 from slow_guidance.step import compute_guidance
 
-NODES = ("fast_planner", "slow_guidance")
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """How one process is replayed, as openpilot's process replay: inputs, outputs, what is not compared."""
+
+    node: str
+    pubs: tuple[str, ...]  # topics fed from the recording: the process's subscriptions (schemas.service_table)
+    subs: tuple[str, ...]  # topics compared: the process's publications
+    ignore: tuple[str, ...]  # fields never compared (timing)
+    tolerance: dict[str, float]  # field -> max abs difference of an array field
+    markers: tuple[str, ...] = ("episode",)  # recorded topics read as episode boundaries only
 
 
-@dataclass
-class Tolerances:
-    poses_m: float = 1e-3
-    goal_m: float = 1e-3
-    scale: float = 1e-3
-    dac: float = 2e-3  # float16 on the wire
+def _config(node: str, ignore: tuple[str, ...], tolerance: dict[str, float]) -> ReplayConfig:
+    proc = PROCESSES[node]
+    return ReplayConfig(node, proc.subscribes, proc.publishes, ignore, tolerance)
+
+
+REPLAY_CONFIGS: dict[str, ReplayConfig] = {
+    "fast_planner": _config("fast_planner", ("mono_ns", "latency_ms", "e2e_latency_ms"),
+                            {"poses": 1e-3, "mu": 1e-3, "b": 1e-3, "candidate_scores": 1e-3}),
+    "slow_guidance": _config("slow_guidance", ("mono_ns", "latency_ms"),
+                             {"raw_goal": 1e-3, "mu": 1e-3, "b": 1e-3, "dac_scores": 2e-3,  # float16 on the wire
+                              "mu_next": 1e-3}),
+}
+NODES = tuple(REPLAY_CONFIGS)
 
 
 @dataclass
@@ -65,9 +83,13 @@ def _diff(report: ReplayReport, frame: int, name: str, a: np.ndarray | None, b: 
         report.mismatches.append({"frame": frame, "field": name, "max_abs_diff": d, "tolerance": tol})
 
 
+def _compare(report: ReplayReport, cfg: ReplayConfig, frame: int, recorded: Any, got: Any) -> None:
+    for name, tol in cfg.tolerance.items():
+        _diff(report, frame, name, getattr(recorded, name), getattr(got, name), tol)
+
+
 def replay_planner(path: str | Path, model: Any, every_k: int = 2, extension: str = "dac",
-                   tol: Tolerances | None = None) -> ReplayReport:
-    tol = tol or Tolerances()
+                   cfg: ReplayConfig = REPLAY_CONFIGS["fast_planner"]) -> ReplayReport:
     report = ReplayReport("fast_planner")
     cache = GoalCache(model.vocabulary, model.vocab_id, extension=extension)
     stats = NodeStats("replay")
@@ -99,17 +121,14 @@ def replay_planner(path: str | Path, model: Any, every_k: int = 2, extension: st
                 if got.guidance_mode != recorded.guidance_mode or got.guidance_frame != recorded.guidance_frame:
                     report.mismatches.append({"frame": fid, "field": "guidance_mode",
                                               "recorded": recorded.guidance_mode, "replayed": got.guidance_mode})
-                _diff(report, fid, "poses", recorded.poses, got.poses, tol.poses_m)
-                _diff(report, fid, "mu", recorded.mu, got.mu, tol.goal_m)
-                _diff(report, fid, "b", recorded.b, got.b, tol.scale)
-                _diff(report, fid, "candidate_scores", recorded.candidate_scores, got.candidate_scores, 1e-3)
+                _compare(report, cfg, fid, recorded, got)
         except MessageError as exc:
             report.mismatches.append({"topic": topic, "field": "undecodable", "reason": exc.reason})
     return report
 
 
-def replay_guidance(path: str | Path, model: Any, tol: Tolerances | None = None) -> ReplayReport:
-    tol = tol or Tolerances()
+def replay_guidance(path: str | Path, model: Any,
+                    cfg: ReplayConfig = REPLAY_CONFIGS["slow_guidance"]) -> ReplayReport:
     report = ReplayReport("slow_guidance")
     stats = NodeStats("replay")
     frames: dict[tuple[int, int], SensorFrame] = {}
@@ -132,11 +151,7 @@ def replay_guidance(path: str | Path, model: Any, tol: Tolerances | None = None)
                 fid = recorded.frame_id
                 if got.vocab_id != recorded.vocab_id:
                     report.mismatches.append({"frame": fid, "field": "vocab_id"})
-                _diff(report, fid, "raw_goal", recorded.raw_goal, got.raw_goal, tol.goal_m)
-                _diff(report, fid, "mu", recorded.mu, got.mu, tol.goal_m)
-                _diff(report, fid, "b", recorded.b, got.b, tol.scale)
-                _diff(report, fid, "dac_scores", recorded.dac_scores, got.dac_scores, tol.dac)
-                _diff(report, fid, "mu_next", recorded.mu_next, got.mu_next, tol.goal_m)
+                _compare(report, cfg, fid, recorded, got)
         except MessageError as exc:
             report.mismatches.append({"topic": topic, "field": "undecodable", "reason": exc.reason})
     return report

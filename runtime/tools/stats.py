@@ -11,6 +11,12 @@ from runtime.node import Node
 from runtime.service_base import add_common_arguments, network_from_args
 from runtime.stats import MODULES
 from schemas.messages import ModuleStats
+from schemas.service_table import stats_key
+
+
+def slow_topics(s: ModuleStats) -> str:
+    """The topics a node receives below their declared rate, with the rate it sees (the live frequency check)."""
+    return ", ".join(f"{t}={s.topic_hz.get(t, 0.0):.1f}Hz" for t in s.slow_topics)
 
 
 def format_stats_table(latest: dict[str, ModuleStats], now_mono_ns: int | None = None) -> str:
@@ -26,6 +32,7 @@ def format_stats_table(latest: dict[str, ModuleStats], now_mono_ns: int | None =
         lines.append(
             f"{node:<14}{s.fps:>7.1f}{s.frames_in:>8}{s.frames_processed:>8}{s.frames_dropped:>6}{s.rss_mb:>8.0f}"
             f"  {(now - s.mono_ns) / 1e9:>6.1f}  {mods}" + (f"  rejected={dict(s.rejected)}" if rej else "")
+            + (f"  SLOW {slow_topics(s)}" if s.slow_topics else "")
         )
     return "\n".join(lines)
 
@@ -47,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
 
     node = Node("mimir-stats", args.namespace, network_from_args(args), listen=False, stats_period_s=0)
     node.install_signal_handlers()
-    node.subscribe("stats/*", on_stats, depth=64, key_expr=f"mimir/{args.namespace}/stats/*")
+    node.subscribe("stats/*", on_stats, depth=64, key_expr=stats_key(args.namespace, "*"))
     t_end = time.monotonic() + args.duration if args.duration else None
     interactive = sys.stdout.isatty()
     try:
