@@ -39,6 +39,17 @@ _INHERITED_VARS_TO_DROP = ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "LI
                            "LISTEN_FDNAMES", "INVOCATION_ID")
 
 
+def start_process(argv: Sequence[str], log_path: Path, env: Mapping[str, str] | None = None,
+                  mode: str = "w") -> subprocess.Popen:
+    """Start `python argv...` from the repository in its own session (so `stop_process_groups` reaches its
+    children), unbuffered, one OpenMP thread, output to `log_path`. The one way tools and tests start a
+    process outside the Supervisor."""
+    full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **(env or {})}
+    with open(log_path, mode + "b") as log:  # the child keeps its own descriptor
+        return subprocess.Popen([sys.executable, *argv], cwd=REPO_ROOT, env=full_env, stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+
+
 def stop_process_groups(procs: Sequence[subprocess.Popen], timeout_s: float = 5.0) -> None:
     """SIGTERM every process group (processes started with start_new_session), then SIGKILL what is
     left after `timeout_s`; reap all. For tools and tests that start services without the Supervisor."""

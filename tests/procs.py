@@ -5,21 +5,16 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
-import sys
 from pathlib import Path
 
-from runtime.supervisor import stop_process_groups
+from runtime.supervisor import start_process, stop_process_groups
 from runtime.transport import free_base_port  # noqa: F401 - re-exported for the tests
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def start(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
-    full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **(env or {})}
-    log = open(log_path, "w")  # noqa: SIM115 - closed when the process is reaped
-    return subprocess.Popen(
-        [sys.executable, *args], cwd=REPO, env=full_env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-    )
+    return start_process(args, log_path, env)
 
 
 def mimir(*args: str) -> list[str]:

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -41,8 +40,8 @@ from typing import Any
 import numpy as np
 
 from runtime.node import Node
-from runtime.supervisor import stop_process_groups
-from runtime.tools.bench_transport import REPO, free_base_port
+from runtime.supervisor import start_process, stop_process_groups
+from runtime.tools.bench_transport import free_base_port
 from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork
 from schemas.messages import Guidance, ModuleStats, Plan, SensorFrame
@@ -159,16 +158,13 @@ class Stack:
     def __init__(self, base_port: int, log_dir: Path, env: dict[str, str]) -> None:
         self.base_port = base_port
         self.log_dir = log_dir
-        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **env}
+        self.env = env
         self.procs: list[subprocess.Popen] = []
 
     def start(self, service: str, *args: str) -> None:
-        log = open(self.log_dir / f"{service}.log", "ab")  # noqa: SIM115 - the child owns it
-        cmd = [sys.executable, "-m", "runtime.cli", "service", service, "--base-port", str(self.base_port),
-               "--log-level", "WARNING", *args]
-        self.procs.append(subprocess.Popen(cmd, cwd=REPO, env=self.env, stdout=log, stderr=subprocess.STDOUT,
-                                           start_new_session=True))
-        log.close()
+        cmd = ["-m", "runtime.cli", "service", service, "--base-port", str(self.base_port), "--log-level", "WARNING",
+               *args]
+        self.procs.append(start_process(cmd, self.log_dir / f"{service}.log", self.env, mode="a"))
 
     def check(self) -> None:
         for p in self.procs:

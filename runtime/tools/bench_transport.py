@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import tempfile
 import threading
@@ -24,12 +22,12 @@ from typing import Any
 import numpy as np
 
 from runtime.node import Node
+from runtime.supervisor import start_process, stop_process_groups
 from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork, free_base_port
 from schemas.messages import Guidance, Message, SensorFrame
 from schemas.presets import get_preset
 
-REPO = Path(__file__).resolve().parents[2]
 TOPIC_OF = {"guidance": "guidance", "sensor_frame": "sensors/frame", "sensor_frame_paper": "sensors/frame"}
 
 
@@ -143,12 +141,10 @@ def _one_config(msgs: dict[str, Message], kinds: list[str], shm: bool, n: int, w
     network = LocalNetwork(base_port=base, shared_memory=shm)
     with tempfile.TemporaryDirectory(prefix="mimir-bench-transport-") as tmp:
         out = Path(tmp) / "sub.json"
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
-        cmd = [sys.executable, "-m", "runtime.tools.bench_transport", "--role", "sub", "--base-port", str(base),
+        cmd = ["-m", "runtime.tools.bench_transport", "--role", "sub", "--base-port", str(base),
                "--shm", str(int(shm)), "--kinds", ",".join(kinds), "--n", str(n), "--warmup", str(warmup),
                "--out", str(out), "--timeout", str(timeout_s)]
-        log = open(Path(tmp) / "sub.log", "wb")  # noqa: SIM115 - closed below
-        child = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+        child = start_process(cmd, Path(tmp) / "sub.log")
         node = Node("slow_guidance", network=network, stats_period_s=0)
         try:
             deadline = time.monotonic() + 30.0
@@ -167,11 +163,8 @@ def _one_config(msgs: dict[str, Message], kinds: list[str], shm: bool, n: int, w
                     time.sleep(gap_s)
             child.wait(timeout=timeout_s)
         finally:
-            if child.poll() is None:
-                child.kill()
-                child.wait()
+            stop_process_groups([child])
             node.close()
-            log.close()
         if not out.exists():
             err = (Path(tmp) / "sub.log").read_text(errors="replace")[-400:]
             raise RuntimeError(f"bench transport: subscriber wrote no result ({err.strip()})")
