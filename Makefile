@@ -36,7 +36,7 @@ TRAIN_SCENARIOS := highway,merge,exit,roundabout,intersection,racetrack,two-way
 checkpoint: $(STAMP)
 	$(BIN)/mimir world dataset --out data/train --split train --episodes 860 --workers 2 \
 		--scenarios $(TRAIN_SCENARIOS) --overwrite
-	$(BIN)/python -m training.make_checkpoint --data data/train --out runs/train-tiny --seed 0 \
+	$(BIN)/mimir checkpoint --data data/train --out runs/train-tiny --seed 0 \
 		--guidance-epochs 3 --planner-epochs 2
 
 # Re-record the replay regression recording after the shipped checkpoint changed.

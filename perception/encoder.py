@@ -7,7 +7,7 @@ BEV-semantic heads that make the BEV map mean something.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 import torch
@@ -49,15 +49,9 @@ class PerceptionConfig:
         s = preset.sensors
         common = dict(camera_hw=tuple(s.camera_hw), bev_hw=tuple(s.bev_hw), bev_x_range=tuple(s.bev_x_range),
                       bev_y_range=tuple(s.bev_y_range), width=preset.width, backbone=preset.backbone)
-        if preset.backbone == "tiny":
-            return cls(**common, stage_channels=(16, 32, 64, 128), stage_blocks=(1, 1, 1, 1),
-                       camera_stem_stride=4, lidar_stem_stride=2, cam_anchor_hw=(2, 8), lidar_anchor_hw=(4, 4),
-                       fusion_layers=1, fusion_heads=4, bev_channels=32, decoder_layers=1, decoder_heads=4)
-        if preset.backbone == "resnet34":
-            return cls(**common, stage_channels=(64, 128, 256, 512), stage_blocks=(3, 4, 6, 3),
-                       camera_stem_stride=4, lidar_stem_stride=4, cam_anchor_hw=(8, 32), lidar_anchor_hw=(8, 8),
-                       fusion_layers=2, fusion_heads=4, bev_channels=64, decoder_layers=3, decoder_heads=8)
-        raise ValueError(f"unknown backbone {preset.backbone!r}; expected 'tiny' or 'resnet34'")
+        if preset.backbone not in ("tiny", "resnet34"):
+            raise ValueError(f"unknown backbone {preset.backbone!r}; expected 'tiny' or 'resnet34'")
+        return cls(**common, **{f.name: getattr(preset.encoder, f.name) for f in fields(preset.encoder)})
 
     @classmethod
     def from_dict(cls, d: dict) -> PerceptionConfig:

@@ -22,7 +22,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("training.train", "train guidance, planner or a baseline for a preset"),
     "eval": ("training.evaluate", "score a planner on a protocol and split"),
     "ablate": ("training.ablate", "the paper's ablation tables"),
-    "bench": ("runtime.tools.bench", "per-module FPS, extrapolation, codec and transport latency; --json"),
+    "bench": ("runtime.tools.bench", "per-module FPS, extrapolation, codec, transport, sensor, inference and "
+              "recorder benchmarks; --json"),
+    "soak": ("runtime.tools.soak", "run the full stack with stand-in models for N minutes; RSS, restarts, plans"),
+    "checkpoint": ("training.make_checkpoint", "train the shipped checkpoint (guidance + planner side by side)"),
     "record": ("runtime.recorder", "record a live stack to MCAP"),
     "replay": ("runtime.tools.replay", "replay a recording through one node and compare its outputs"),
     "mcap recover": ("runtime.recording", "salvage an unfinished MCAP file"),

@@ -42,9 +42,9 @@ class GuidanceConfig(PerceptionBackedConfig):
     @classmethod
     def from_preset(cls, preset: Preset, **overrides: object) -> GuidanceConfig:
         per = PerceptionConfig.from_preset(preset)
-        tiny = preset.backbone == "tiny"
-        cfg = dict(perception=per, vocab_size=preset.vocab_size, scorer_dim=32 if tiny else preset.width,
-                   scorer_heads=4 if tiny else 8, unc_layers=1 if tiny else 2, unc_heads=4 if tiny else 8)
+        h = preset.heads
+        cfg = dict(perception=per, vocab_size=preset.vocab_size, scorer_dim=h.scorer_dim, scorer_heads=h.scorer_heads,
+                   unc_layers=h.unc_layers, unc_heads=h.unc_heads)
         cfg.update(overrides)
         return cls(**cfg)  # type: ignore[arg-type]
 

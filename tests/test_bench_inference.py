@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from perception.blocks import WeightCache, attend, project_kv, single_key_attention
-from runtime.tools.bench_multirate import FrameSource, guidance_model, planner_model
+from runtime.tools.bench_multirate import FrameSource, guidance_net, planner_net
 
 
 def test_attention_helpers_match_multihead_attention() -> None:
@@ -42,7 +42,7 @@ def test_fast_paths_match_the_autograd_paths() -> None:
 
 
 def _compare_paths() -> None:
-    g, p = guidance_model("tiny"), planner_model("tiny")
+    g, p = guidance_net("tiny"), planner_net("tiny")
     sample = FrameSource("tiny").frame(3).to_sample()
     fast_g = g.infer(sample)
     fast_p = p.infer(sample, fast_g["mu"], fast_g["b"], seed=2)
@@ -65,7 +65,7 @@ def test_channels_last_keeps_state_dict_and_outputs() -> None:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        g = guidance_model("tiny")  # channels_last, as load_guidance
+        g = guidance_net("tiny")  # channels_last, as load_guidance
         plain = type(g)(g.cfg, g.vocabulary, g.vocab_id).eval()
         plain.load_state_dict(g.state_dict())
         assert {k: v.shape for k, v in plain.state_dict().items()} == {k: v.shape for k, v in g.state_dict().items()}

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
+from runtime.tools.bench_sensors import benchmark_sensors
 from schemas.presets import BEV_CLASSES, SensorSpec, get_preset
 from schemas.world_types import AGENT_FIELDS, MAX_AGENTS
 from world.sensors import (
     SensorRenderer,
     agent_boxes,
-    benchmark_sensors,
     bev_index_of,
     bev_pixel_of,
     ego_xy_of_pixel,

@@ -49,7 +49,7 @@ class MLPBaselineConfig:
 
     @classmethod
     def from_preset(cls, preset: Preset, **overrides: object) -> MLPBaselineConfig:
-        cfg: dict = dict(hidden=256 if preset.backbone == "tiny" else 512, horizon=preset.horizon_poses)
+        cfg: dict = dict(hidden=preset.heads.mlp_hidden, horizon=preset.horizon_poses)
         cfg.update(overrides)
         return cls(**cfg)
 

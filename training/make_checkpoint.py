@@ -18,8 +18,8 @@ from pathlib import Path
 from perception.checkpoint import SHIPPED_DIR
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__)
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = __doc__
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default="tiny")
@@ -27,7 +27,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--guidance-epochs", type=int, default=3)
     p.add_argument("--planner-epochs", type=int, default=2)
     p.add_argument("--no-install", action="store_true", help="do not copy into checkpoints/<preset>/")
-    args = p.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     common = ["--preset", args.preset, "--data", args.data, "--out", str(out), "--seed", str(args.seed),
@@ -59,7 +61,3 @@ def main(argv: list[str] | None = None) -> int:
             shutil.copy2(out / name, dest / name)
         print(f"installed into {dest}")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -23,7 +23,6 @@ Everything is deterministic: numpy and cv2 only, no randomness.
 from __future__ import annotations
 
 import math
-import time
 import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -33,7 +32,7 @@ import numpy as np
 import shapely
 
 from schemas.geometry import absolute_to_relative, wrap_angle
-from schemas.presets import BEV_CLASSES, SensorSpec, get_preset
+from schemas.presets import BEV_CLASSES, SensorSpec
 from schemas.world_types import AGENT_FIELDS, MAX_AGENTS, Lane, RoadGeometry
 
 BG, DRIVABLE, CENTRELINE, BOUNDARY, VEHICLE = (BEV_CLASSES.index(n) for n in BEV_CLASSES)
@@ -564,31 +563,6 @@ def render_sensors(
     return renderer_for(geometry, spec).render(ego_pose, agents)
 
 
-def benchmark_sensors(
-    geometry: RoadGeometry, poses: np.ndarray, agents: np.ndarray, spec: SensorSpec, repeats: int = 1
-) -> dict[str, float]:
-    """Mean milliseconds per frame of each sensor (and the static raster build) over `poses` (T, 3) with
-    `agents` (T, N, len(AGENT_FIELDS)). Returns numbers only; no asserts on speed."""
-    t0 = time.perf_counter()
-    renderer = SensorRenderer(geometry, spec)
-    out = {"static_build_ms": (time.perf_counter() - t0) * 1e3}
-    parts = {
-        "bev_semantic_ms": renderer.bev_semantic,
-        "lidar_ms": renderer.lidar,
-        "camera_ms": renderer.camera,
-        "agent_boxes_ms": lambda p, a: agent_boxes(a, p, spec),
-    }
-    n = len(poses) * repeats
-    for name, fn in parts.items():
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            for pose, ag in zip(poses, agents, strict=True):
-                fn(pose, ag)
-        out[name] = (time.perf_counter() - t0) * 1e3 / max(n, 1)
-    out["total_ms"] = sum(v for k, v in out.items() if k != "static_build_ms")
-    return out
-
-
 def synthetic_lane_geometry(centerline: np.ndarray, n_lanes: int = 3, lane_width_m: float = 4.0) -> RoadGeometry:
     """A road of `n_lanes` parallel lanes to the right of a reference centreline (for tests and benchmarks).
 
@@ -627,34 +601,3 @@ def _resample(pts: np.ndarray, step_m: float) -> np.ndarray:
     n = max(2, math.ceil(s[-1] / step_m) + 1)
     t = np.linspace(0.0, s[-1], n)
     return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
-
-
-def _bench_main() -> None:
-    """`python -m world.sensors`: per-sensor ms per frame on a synthetic 3-lane highway, both presets."""
-    xs = np.arange(0.0, 2000.0, 1.0)
-    geometry = synthetic_lane_geometry(np.stack([xs, 200 * np.sin(xs / 400.0)], axis=1))
-    rng = np.random.default_rng(0)
-    t = 50
-    poses = np.stack([np.linspace(300, 900, t), 200 * np.sin(np.linspace(300, 900, t) / 400.0), np.zeros(t)], 1)
-    poses[:, 2] = np.arctan(0.5 * np.cos(poses[:, 0] / 400.0))
-    agents = np.full((t, 20, _N_AGENT_FIELDS), np.nan)
-    for i in range(20):
-        ax = poses[:, 0] + rng.uniform(-40, 100)
-        agents[:, i] = np.stack(
-            [
-                ax,
-                200 * np.sin(ax / 400.0) - 4.0 * rng.integers(0, 3),
-                poses[:, 2],
-                np.full(t, 25.0),
-                np.full(t, 5.0),
-                np.full(t, 2.0),
-            ],
-            axis=1,
-        )
-    for name in ("tiny", "paper"):
-        res = benchmark_sensors(geometry, poses, agents, get_preset(name).sensors)
-        print(name, {k: round(v, 3) for k, v in res.items()})
-
-
-if __name__ == "__main__":
-    _bench_main()

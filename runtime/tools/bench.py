@@ -16,12 +16,21 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from perception.checkpoint import SHIPPED_DIR
+from runtime.tools import bench_multirate as mr
+from runtime.tools.bench_goal_cache import bench_goal_cache
+from runtime.tools.bench_inference import bench_inference
+from runtime.tools.bench_multirate import bench_multirate
+from runtime.tools.bench_recording import bench_crash_recovery, bench_write
+from runtime.tools.bench_sensors import bench_sensors
+from runtime.tools.bench_transport import bench_transport
 from runtime.tools.standins import random_sensors, synthetic_frame
 from schemas.codec import decode, encode
 from schemas.messages import Episode, Guidance, Message, ModuleStats, Plan, Truth
@@ -94,8 +103,6 @@ def _pct(values: list[float]) -> dict[str, float]:
 
 def resolve_checkpoint_dir(preset: str, checkpoint_dir: str | None) -> str | None:
     """--checkpoint-dir, else the shipped checkpoints of the preset when both exist, else None (untrained)."""
-    from perception.checkpoint import SHIPPED_DIR
-
     if checkpoint_dir:
         for kind in ("guidance", "planner"):
             if not os.path.isfile(os.path.join(checkpoint_dir, f"{kind}.pt")):
@@ -135,22 +142,9 @@ def bench_networks(preset: str, device: str, checkpoint_dir: str | None, n: int)
     """Guidance and planner inference on frames of the preset, one torch thread, one model at a time."""
     import torch
 
-    from runtime import bench_multirate as mr
-
     torch.set_num_threads(1)
-    env = {mr.PRESET_ENV: preset, mr.DEVICE_ENV: device}
-    if checkpoint_dir:
-        env[mr.CKPT_ENV] = checkpoint_dir
-    old = {k: os.environ.get(k) for k in (*env, mr.CKPT_ENV)}
-    os.environ.update(env)
-    try:
-        guidance, planner = mr.guidance_model(), mr.planner_model()
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    guidance = mr.guidance_net(preset, checkpoint_dir=checkpoint_dir, device=device)
+    planner = mr.planner_net(preset, checkpoint_dir=checkpoint_dir, device=device)
     frames = [mr.FrameSource(preset).frame(i).to_sample() for i in range(4)]
     goal = guidance.infer(frames[0])
     it = iter(range(10**9))
@@ -167,14 +161,12 @@ def bench_scaling(preset: str, n: int, vocab_sizes: tuple[int, ...] = (1024, 204
     """Guidance scorer and goal-cache DAC cost against vocabulary size; planner diffusion against anchors."""
     import torch
 
-    from runtime import bench_multirate as mr
-    from runtime.tools.bench_goal_cache import bench_goal_cache
 
     torch.set_num_threads(1)
     frames = [mr.FrameSource(preset).frame(i).to_sample() for i in range(4)]
     vocab: dict[str, Any] = {}
     for k in vocab_sizes:
-        net = mr.guidance_model(preset, vocab_size=k)
+        net = mr.guidance_net(preset, vocab_size=k)
         t = _time_model(lambda net=net: net.infer(frames[0]), n, 3)
         gc = bench_goal_cache(vocab_size=k, n_queries=max(200, 4 * n))
         vocab[str(k)] = {"scorer_ms_p50": t["modules_ms"]["scorer"]["p50"], "guidance_ms_p50": t["ms_p50"],
@@ -183,7 +175,7 @@ def bench_scaling(preset: str, n: int, vocab_sizes: tuple[int, ...] = (1024, 204
     anch: dict[str, Any] = {}
     mu, b = np.array([30.0, 1.0]), np.array([1.0, 0.5])
     for a in anchors:
-        net = mr.planner_model(preset, n_anchors=a)
+        net = mr.planner_net(preset, n_anchors=a)
         t = _time_model(lambda net=net: net.infer(frames[0], mu, b), n, 3)
         anch[str(a)] = {"diffusion_ms_p50": t["modules_ms"]["diffusion"]["p50"], "planner_ms_p50": t["ms_p50"]}
     return {"vocab_size": vocab, "anchors": anch}
@@ -235,14 +227,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint-dir", default=None,
                         help="guidance.pt + planner.pt (default: the shipped ones of the preset, else untrained)")
     parser.add_argument("--standins", action="store_true",
-                        help="multirate: the deterministic stand-in models of tests/ instead of the networks")
+                        help="multirate: the stand-in models of runtime/tools/standins.py instead of the networks")
     parser.add_argument("--frames", type=int, default=None, help="multirate: measured frames per schedule")
     parser.add_argument("--recorder-seconds", type=float, default=None, help="recorder check duration (0: skip)")
     parser.add_argument("--plot", default=None, help="scaling: write the plot PNG here")
 
 
 SECTIONS = ("codec", "goal_cache", "networks", "transport", "multirate")
-ALL_SECTIONS = (*SECTIONS, "scaling")
+ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording")  # the last four only with --only
 
 
 def _progress(text: str) -> None:
@@ -271,7 +263,6 @@ def run(args: argparse.Namespace) -> int:
         result["codec"] = bench_codec(preset, n)
     if "goal_cache" in sections:
         _progress("goal cache")
-        from runtime.tools.bench_goal_cache import bench_goal_cache
 
         result["goal_cache"] = bench_goal_cache(vocab_size=8192, n_queries=n)
     if "networks" in sections:
@@ -279,11 +270,9 @@ def run(args: argparse.Namespace) -> int:
         result.update(bench_networks(preset, args.device, ckpt, 30 if quick else 300))
     if "transport" in sections:
         _progress("transport (two processes over zenoh)")
-        from runtime.tools.bench_transport import bench_transport
 
         result["transport"] = bench_transport(preset, n=50 if quick else 1000)
     if "multirate" in sections:
-        from runtime.tools.bench_multirate import bench_multirate
 
         frames = args.frames or (30 if quick else 200)
         rec_s = args.recorder_seconds if args.recorder_seconds is not None else (3.0 if quick else 10.0)
@@ -294,6 +283,17 @@ def run(args: argparse.Namespace) -> int:
         result["scaling"] = bench_scaling(preset, 10 if quick else 60)
         if args.plot:
             plot_scaling(result["scaling"], args.plot, f"{preset} preset, {args.device}, one thread")
+    if "sensors" in sections:
+        _progress("sensors (ms per frame, synthetic highway)")
+        result["sensors"] = bench_sensors((preset,), 10 if quick else 50)
+    if "inference" in sections:
+        _progress("inference and training step of both networks (untrained, one thread)")
+        result["inference"] = bench_inference(preset, iters=5 if quick else 30)
+    if "recording" in sections:
+        _progress("recorder write cost and crash recovery")
+        with tempfile.TemporaryDirectory(prefix="mimir-bench-recording-") as tmp:
+            result["recording"] = {"write": bench_write(tmp, n_messages=200 if quick else 2000),
+                                   "crash": bench_crash_recovery(tmp, n_messages=500 if quick else 3000)}
     result["load_avg_end"] = list(os.getloadavg())
     text = json.dumps(result, indent=2)
     print(text)

@@ -1,9 +1,8 @@
 """Speed benchmarks of the networks (numbers, not asserts): single-sample inference FPS and training
-samples/s, torch.set_num_threads(threads). Run: python -m runtime.tools.bench_inference [preset]."""
+samples/s, torch.set_num_threads(threads). Run: `mimir bench --only inference`."""
 
 from __future__ import annotations
 
-import sys
 import time
 
 import numpy as np
@@ -77,7 +76,3 @@ def bench_inference(preset: str = "tiny", iters: int = 30, threads: int = 1, tra
             ts.append(time.perf_counter() - t)
         res[f"{name}_train_samples_per_s"] = float(train_batch / np.median(ts[1:]))
     return res
-
-
-if __name__ == "__main__":
-    print(bench_inference(sys.argv[1] if len(sys.argv) > 1 else "tiny"))

@@ -22,9 +22,11 @@ level" speed-up).
 The recorder check runs the stack in realtime at 10 Hz with a recorder process and reads the recorder's own
 stats (frames in / dropped / rejected) and the MCAP it wrote (messages per topic vs. sent).
 
-Models: `--model-factory runtime.tools.bench_multirate:guidance_model|planner_model`, which load the checkpoints in
-$MIMIR_BENCH_CHECKPOINT_DIR if set, else untrained networks of $MIMIR_BENCH_PRESET (same seeded vocabulary on
-both sides), on $MIMIR_BENCH_DEVICE; or the deterministic stand-ins of tests/ (`standins=True`).
+Models: `--model-factory runtime.tools.bench_multirate:guidance_model|planner_model` in the service processes,
+which load the checkpoints in $MIMIR_BENCH_CHECKPOINT_DIR if set, else untrained networks of $MIMIR_BENCH_PRESET
+(same seeded vocabulary on both sides), on $MIMIR_BENCH_DEVICE (the environment is how a child process gets them;
+in this process `guidance_net`/`planner_net` take them as arguments); or the deterministic stand-ins of
+runtime/tools/standins.py (`standins=True`).
 """
 
 from __future__ import annotations
@@ -38,7 +40,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from fast_planner.config import PlannerConfig
+from fast_planner.model import PlannerNet, load_planner
+from perception.checkpoint import array_id
 from runtime.node import Node
 from runtime.supervisor import start_process, stop_process_groups
 from runtime.tools.bench_transport import free_base_port
@@ -47,6 +53,8 @@ from runtime.transport import LocalNetwork
 from schemas.messages import Guidance, ModuleStats, Plan, SensorFrame
 from schemas.presets import get_preset
 from schemas.service_table import key, stats_key
+from slow_guidance.config import GuidanceConfig
+from slow_guidance.model import GuidanceNet, load_guidance
 
 PRESET_ENV = "MIMIR_BENCH_PRESET"
 DEVICE_ENV = "MIMIR_BENCH_DEVICE"
@@ -83,50 +91,48 @@ def bench_anchors(preset: str, n_anchors: int | None = None) -> np.ndarray:
     return anchors
 
 
-def _device() -> str:
-    return os.environ.get(DEVICE_ENV, "cpu")
+def _from_env() -> dict[str, Any]:
+    """The bench's model settings as the service child processes receive them (their only channel)."""
+    return {"preset": os.environ.get(PRESET_ENV, "tiny"), "checkpoint_dir": os.environ.get(CKPT_ENV) or None,
+            "device": os.environ.get(DEVICE_ENV, "cpu")}
 
 
-def guidance_model(preset: str | None = None, vocab_size: int | None = None) -> Any:
-    """The guidance network for the bench: $MIMIR_BENCH_CHECKPOINT_DIR/guidance.pt or untrained, seeded."""
-    import torch
+def guidance_model() -> Any:
+    """`--model-factory` of the bench's guidance process: guidance_net with the settings of its environment."""
+    return guidance_net(**_from_env())
 
-    from perception.checkpoint import array_id
-    from slow_guidance.config import GuidanceConfig
-    from slow_guidance.model import GuidanceNet, load_guidance
 
-    preset = preset or os.environ.get(PRESET_ENV, "tiny")
-    ckpt = os.environ.get(CKPT_ENV)
-    if ckpt:
-        return load_guidance(Path(ckpt) / "guidance.pt", preset=preset, device=_device())
+def planner_model() -> Any:
+    """`--model-factory` of the bench's planner process: planner_net with the settings of its environment."""
+    return planner_net(**_from_env())
+
+
+def guidance_net(preset: str = "tiny", vocab_size: int | None = None, checkpoint_dir: str | None = None,
+                 device: str = "cpu") -> Any:
+    """The guidance network for the bench: checkpoint_dir/guidance.pt, or untrained and seeded."""
+    if checkpoint_dir:
+        return load_guidance(Path(checkpoint_dir) / "guidance.pt", preset=preset, device=device)
     torch.manual_seed(0)
     overrides = {} if vocab_size is None else {"vocab_size": vocab_size}
     cfg = GuidanceConfig.from_preset(get_preset(preset), **overrides)
     vocab = bench_vocabulary(preset) if vocab_size is None else _sized_vocabulary(vocab_size)
     net = GuidanceNet(cfg, vocab, array_id(vocab))
     net.perception.channels_last_()  # as load_guidance does
-    return net.to(_device()).eval()
+    return net.to(device).eval()
 
 
-def planner_model(preset: str | None = None, n_anchors: int | None = None) -> Any:
-    """The planner network for the bench: $MIMIR_BENCH_CHECKPOINT_DIR/planner.pt or untrained, seeded."""
-    import torch
-
-    from fast_planner.config import PlannerConfig
-    from fast_planner.model import PlannerNet, load_planner
-    from perception.checkpoint import array_id
-
-    preset = preset or os.environ.get(PRESET_ENV, "tiny")
-    ckpt = os.environ.get(CKPT_ENV)
-    if ckpt:
-        return load_planner(Path(ckpt) / "planner.pt", preset=preset, device=_device())
+def planner_net(preset: str = "tiny", n_anchors: int | None = None, checkpoint_dir: str | None = None,
+                device: str = "cpu") -> Any:
+    """The planner network for the bench: checkpoint_dir/planner.pt, or untrained and seeded."""
+    if checkpoint_dir:
+        return load_planner(Path(checkpoint_dir) / "planner.pt", preset=preset, device=device)
     torch.manual_seed(1)
     overrides = {} if n_anchors is None else {"n_anchors": n_anchors}
     cfg = PlannerConfig.from_preset(get_preset(preset), **overrides)
     vocab = bench_vocabulary(preset)
     net = PlannerNet(cfg, bench_anchors(preset, n_anchors), array_id(vocab))
     net.perception.channels_last_()  # as load_planner does
-    net = net.to(_device()).eval()
+    net = net.to(device).eval()
     net.vocabulary = vocab
     return net
 

@@ -1,7 +1,7 @@
 """Calibration table: PDMS / EPDMS of the expert, the PDM-Closed-like reference, CV and stop, per scenario.
 
 If the scorer and the world are right, the expert and the reference score highest and the baselines far
-lower. Run: `python -m runtime.tools.calibrate --split test --episodes N` (wired as `mimir world calibrate`).
+lower. Run: `mimir world calibrate --split test --episodes N`.
 """
 
 from __future__ import annotations
@@ -119,18 +119,3 @@ def run(args: argparse.Namespace) -> int:
     if args.markdown:
         Path(args.markdown).write_text(table + "\n")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m runtime.tools.calibrate", description=__doc__)
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

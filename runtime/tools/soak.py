@@ -2,10 +2,10 @@
 a synthetic realtime world for N minutes; reports RSS (VmRSS from /proc/<pid>/status) of every process at start
 and end, restarts, plans received and guidance modes.
 
-    python -m runtime.tools.soak --minutes 5 [--rate 8] [--json PATH]
+    mimir soak --minutes 5 [--rate 8] [--json PATH]
 
-The stand-in models come from `runtime.tools.standins` (a repository checkout is needed); the world is this process,
-publishing `runtime.tools.frame_source.make_frame` frames at --rate Hz, so the stack runs exactly as in the fault tests.
+The stand-in models come from `runtime.tools.standins`; the world is this process, publishing
+`runtime.tools.standins.synthetic_frame` frames at --rate Hz, so the stack runs exactly as in the fault tests.
 """
 
 from __future__ import annotations
@@ -125,24 +125,20 @@ def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, prog
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m runtime.tools.soak", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=float, default=5.0)
     p.add_argument("--rate", type=float, default=8.0, help="frames per second")
     p.add_argument("--run-dir", default=None, help="where logs and the recording go (default: a temp dir)")
     p.add_argument("--json", default=None, help="also write the report to this file")
-    args = p.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
     try:
         result = soak(args.minutes, args.rate, Path(args.run_dir) if args.run_dir else None)
-    except (ValueError, RuntimeError) as exc:
-        print(f"soak: error: {exc}", file=sys.stderr)
-        return 2
+    except RuntimeError as exc:
+        raise ValueError(str(exc)) from None  # the CLI prints it as one line
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:
         Path(args.json).write_text(text + "\n")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
