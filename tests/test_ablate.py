@@ -11,14 +11,13 @@ import numpy as np
 import pytest
 
 from runtime.cli import main as cli_main
-from tests.test_eval_planners import write_fake_checkpoints
 from training import ablate
 from training.ablations.common import ExtensionTimer
 
 
 @pytest.fixture(scope="module")
-def ck(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_fake_checkpoints(tmp_path_factory.mktemp("ck"))
+def ck(fake_checkpoints: Path) -> Path:
+    return fake_checkpoints
 
 
 def _ablate(tmp_path: Path, *args: str, name: str = "out.json", progress: bool = False) -> tuple[dict, str]:

@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 
 from runtime.cli import main as cli_main
-from tests.test_eval_planners import write_fake_checkpoints
 from training.evaluate import summarize
 
 REQUIRED = {"planner", "protocol", "n", "pdms", "epdms", "metrics", "per_scenario", "timings", "episodes"}
@@ -33,9 +32,9 @@ def test_open_cv_one_sample(tmp_path: Path) -> None:
     assert r["timings"]["score_s_per_sample"] > 0
 
 
-def test_closed_mimir_goal_cache_modes(tmp_path: Path) -> None:
+def test_closed_mimir_goal_cache_modes(tmp_path: Path, fake_checkpoints: Path) -> None:
     """Guidance every 2nd frame, DAC-KE between: half the frames fresh, half dac (too short to score)."""
-    ck = write_fake_checkpoints(tmp_path / "ck")
+    ck = fake_checkpoints
     r = _eval(tmp_path, "--planner", "mimir", "--protocol", "closed", "--checkpoint-dir", str(ck), "--seeds",
               "200000:200001", "--scenarios", "highway", "--duration", "3", "--workers", "1")
     assert r["guidance_modes"] == {"fresh": 3, "dac": 3}

@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from fast_planner.config import PlannerConfig
-from fast_planner.model import PLANNER_KIND, PlannerNet
 from schemas.presets import get_preset
-from slow_guidance.config import GuidanceConfig
-from slow_guidance.model import GUIDANCE_KIND, GuidanceNet
-from training.baselines import BaselineStep, baseline_kind, build_baseline, load_baseline
-from training.checkpoint import save_checkpoint
+from training.baselines import BaselineStep, build_baseline, load_baseline
 from training.data import make_fake_arrays
 from training.planners import (
     LEARNED_PLANNERS,
@@ -24,46 +19,15 @@ from training.planners import (
     checkpoint_paths,
     load_planner_by_name,
 )
-from training.vocabulary import build_vocabulary
 
 torch.set_num_threads(1)
 PRESET = get_preset("tiny")
 VOCAB = 32
 
 
-def write_fake_checkpoints(root: Path) -> Path:
-    """Untrained but well-formed checkpoints of every learned planner (one shared vocabulary)."""
-    torch.manual_seed(0)
-    arrays = make_fake_arrays(64, PRESET, seed=1)
-    voc = build_vocabulary(arrays["trajectory"], VOCAB, PRESET.n_anchors, seed=0)
-    common = dict(preset=PRESET.name, vocab_id=voc.vocab_id, vocabulary=voc.goals, anchors=voc.anchors,
-                  manifest_hash=None)
-
-    def guidance(fname: str, **over: object) -> None:
-        cfg = GuidanceConfig.from_preset(PRESET, vocab_size=VOCAB, **over)
-        save_checkpoint(root / fname, kind=GUIDANCE_KIND, config=cfg.to_dict(),
-                        model=GuidanceNet(cfg, voc.goals, voc.vocab_id), **common)
-
-    def planner(fname: str, **over: object) -> None:
-        cfg = PlannerConfig.from_preset(PRESET, **over)
-        save_checkpoint(root / fname, kind=PLANNER_KIND, config=cfg.to_dict(),
-                        model=PlannerNet(cfg, voc.anchors, voc.vocab_id), **common)
-
-    guidance("guidance.pt")
-    guidance("baseline_mimir-gaussian.pt", distribution="gaussian")
-    planner("planner.pt")
-    planner("baseline_diffusiondrive.pt", guidance="none")
-    planner("baseline_goalflow.pt", guidance="deterministic")
-    for name in ("mlp", "transfuser"):
-        cfg, net = build_baseline(name, PRESET)
-        save_checkpoint(root / f"baseline_{name}.pt", kind=baseline_kind(name), config=cfg.to_dict(), model=net,
-                        **common)
-    return root
-
-
 @pytest.fixture(scope="module")
-def ckpt_dir(tmp_path_factory) -> Path:
-    return write_fake_checkpoints(tmp_path_factory.mktemp("ckpt"))
+def ckpt_dir(fake_checkpoints: Path) -> Path:
+    return fake_checkpoints
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ from schemas.service_table import (
     expected_rates,
     stats_key,
 )
-from tests.test_security import json5_load
+from tests.conftest import json5_load
 
 ROUTER = Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "router.json5"
 

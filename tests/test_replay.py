@@ -20,9 +20,7 @@ from runtime.tools.replay import replay_guidance, replay_planner
 RECORDING = Path(__file__).parent / "data" / "replay_session.mcap"
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> None:
-    torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_recording_is_small_and_complete() -> None:

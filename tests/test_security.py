@@ -24,6 +24,7 @@ from runtime.profiles import resolve_profile, units_for_profile
 from runtime.supervisor import Supervisor
 from runtime.transport import NODE_INDEX, LocalNetwork
 from runtime.units import DEFAULT_UNITS_DIR
+from tests.conftest import json5_load
 from tests.procs import alive, free_base_port, inet_sockets, non_loopback
 
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
@@ -65,19 +66,6 @@ def test_default_profiles_stay_on_loopback(tmp_path: Path, profile_name: str) ->
     assert non_loopback(sockets) == [], "no socket on a non-loopback address, no UDP"
     ports = {int(local.rsplit(":", 1)[1]) for _proto, local, _remote, state in listening}
     assert ports <= set(range(port, port + len(NODE_INDEX))), ports
-
-
-def json5_load(path: Path) -> dict:
-    """Our json5 files use only comments, unquoted keys and trailing commas: zenoh parses them for us."""
-    cfg = zenoh.Config.from_file(str(path))
-    keys = ("mode", "scouting", "listen", "connect", "transport", "adminspace", "access_control")
-    out = {}
-    for k in keys:
-        try:
-            out[k] = json.loads(cfg.get_json(k))
-        except Exception:  # noqa: BLE001 - a key the file does not set
-            continue
-    return out
 
 
 def test_peer_config_files_match_the_code() -> None:
