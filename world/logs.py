@@ -20,7 +20,7 @@ from schemas.world_types import AGENT_FIELDS, COMMANDS, EGO_FIELDS, EpisodeLog
 from world.geometry import road_geometry
 from world.scenarios import build_scenario, get_spec
 from world.sim import DT_S, WorldSim
-from world.splits import SPLITS, split_of_seed
+from world.splits import SPLITS, parse_scenarios, parse_seeds, split_of_seed
 
 FORMAT_VERSION = 1
 DROP_COUNTS: Counter[str] = Counter()  # reason -> number of dropped episodes in this process
@@ -190,8 +190,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """`mimir world expert`: per scenario, dropped episodes by reason and the expert's comfort (p99 / max)."""
-    from world.splits import parse_scenarios, parse_seeds
-
     table = benchmark_rollouts(parse_scenarios(args.scenarios), parse_seeds(args.seeds), args.split, args.duration)
     cols = ["kept", "drop_rate", "p99_abs_lat_acc", "p99_abs_yaw_rate", "p99_abs_jerk", "p01_lon_acc", "p99_lon_acc",
             "min_speed", "kept_steps_per_s"]

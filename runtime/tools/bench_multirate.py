@@ -46,6 +46,7 @@ from fast_planner.config import PlannerConfig
 from fast_planner.model import PlannerNet, load_planner
 from perception.checkpoint import array_id
 from runtime.node import Node
+from runtime.recording import resolve_files
 from runtime.supervisor import start_process, stop_process_groups
 from runtime.tools.bench_transport import free_base_port
 from runtime.tools.standins import random_sensors, synthetic_frame
@@ -289,8 +290,6 @@ def run_schedule(name: str, preset: str, frames: int, warmup: int, *, standins: 
 def run_recorder_check(preset: str, seconds: float, *, standins: bool, env: dict[str, str], log_dir: Path,
                        rate_hz: float = 10.0, start_timeout_s: float = 120.0) -> dict[str, Any]:
     """Realtime stack (k = 2) + recorder at `rate_hz` frames; the recorder's stats and its MCAP vs. what was sent."""
-    from runtime.recording import resolve_files
-
     base = free_base_port()
     source = FrameSource(preset)
     out_dir = log_dir / "recording"

@@ -25,6 +25,7 @@ from runtime.node import Node
 from runtime.supervisor import start_process, stop_process_groups
 from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork, free_base_port
+from schemas.codec import encode
 from schemas.messages import Guidance, Message, SensorFrame
 from schemas.presets import get_preset
 
@@ -130,8 +131,6 @@ def bench_transport(preset: str = "tiny", n: int = 500, warmup: int = 20, gap_s:
 
 
 def _encoded(msg: Message) -> bytes:
-    from schemas.codec import encode
-
     return encode(msg)
 
 

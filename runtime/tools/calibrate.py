@@ -19,6 +19,8 @@ import numpy as np
 from scoring.pdms import score_trajectory
 from scoring.reference import constant_velocity_plan, expert_plan, reference_plan, stop_plan
 from scoring.scene import ScoringScene, scene_from_log
+from world.logs import rollout_episode
+from world.splits import SPLITS, parse_scenarios, parse_seeds, seed_range
 
 PLANNERS: dict[str, Callable[[ScoringScene], np.ndarray]] = {
     "expert": expert_plan, "reference": reference_plan, "cv": constant_velocity_plan, "stop": stop_plan,
@@ -41,8 +43,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def score_episode(job: tuple[str, int, str, float]) -> list[dict[str, object]]:
     """Every planner on every sampled scene of one expert episode (empty if the episode is dropped)."""
-    from world.logs import rollout_episode
-
     scenario, seed, split, duration = job
     log = rollout_episode(scenario, seed, split, duration_s=duration)
     if log is None:
@@ -87,8 +87,6 @@ def markdown(summary: dict[str, dict[str, dict[str, float]]]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from world.splits import SPLITS, parse_scenarios, parse_seeds, seed_range
-
     if args.split not in SPLITS:
         raise ValueError(f"unknown split {args.split!r}; choose one of {', '.join(SPLITS)}")
     if args.episodes < 1:

@@ -20,10 +20,18 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from perception.checkpoint import SHIPPED_DIR
+from runtime.node import Node
+from runtime.profiles import resolve_profile, units_for_profile
+from runtime.recording import iter_messages, summary
+from runtime.supervisor import Supervisor
 from runtime.tools.stats import format_stats_table
-from runtime.transport import free_base_port
+from runtime.tools.viz import render_recording
+from runtime.transport import LocalNetwork, free_base_port
+from schemas.codec import MessageError, decode
 from schemas.messages import Episode, ModuleStats
 from schemas.service_table import stats_key
+from world.splits import parse_scenarios, parse_seeds
 
 DEFAULT_SCENARIOS = "highway,exit,roundabout,intersection"
 WORLD_UNIT = "mimir-world.service"
@@ -41,8 +49,6 @@ class Monitor:
     """Collects the latest ModuleStats per node and the episode events, as a connect-only zenoh tool."""
 
     def __init__(self, namespace: str, network: Any) -> None:
-        from runtime.node import Node
-
         self.node = Node("mimir-demo", namespace, network, listen=False, stats_period_s=0)
         self.latest: dict[str, ModuleStats] = {}
         self.episodes: list[Episode] = []
@@ -97,12 +103,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from perception.checkpoint import SHIPPED_DIR
-    from runtime.profiles import resolve_profile, units_for_profile
-    from runtime.supervisor import Supervisor
-    from runtime.transport import LocalNetwork
-    from world.splits import parse_scenarios, parse_seeds
-
     scenarios = parse_scenarios(args.scenarios)
     seeds = parse_seeds(args.seeds)
     if args.episodes <= 0 or args.episodes > len(seeds):
@@ -191,9 +191,6 @@ def recorded_stats(path: Path) -> dict[str, ModuleStats]:
     The demo's monitor only connects out, with zenoh's retry back-off; a node that starts late and lives a few
     seconds (the world in a short lockstep run) can be gone before the monitor reaches it, while every node
     connects to the already listening recorder itself."""
-    from runtime.recording import iter_messages
-    from schemas.codec import MessageError, decode
-
     out: dict[str, ModuleStats] = {}
     try:
         for topic, _log, _pub, payload in iter_messages(path):
@@ -211,9 +208,6 @@ def recorded_stats(path: Path) -> dict[str, ModuleStats]:
 
 def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleStats], episodes: list[Episode],
                  wall_s: float) -> dict[str, Any]:
-    from runtime.recording import summary
-    from runtime.tools.viz import render_recording
-
     for node, s in recorded_stats(out / "session.mcap").items():
         if node not in latest or s.frames_processed > latest[node].frames_processed:
             latest = {**latest, node: s}  # a later snapshot than the live one, or the only one

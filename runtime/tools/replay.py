@@ -18,7 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from fast_planner.model import load_planner
 from fast_planner.step import guidance_sample, plan_frame
+from perception.checkpoint import shipped_checkpoint
 from runtime.goal_cache import GoalCache
 from runtime.recording import iter_messages
 from runtime.stats import NodeStats
@@ -26,6 +28,7 @@ from schemas.arrays import MessageError
 from schemas.codec import decode
 from schemas.messages import Episode, Guidance, Plan, SensorFrame
 from schemas.service_table import PROCESSES
+from slow_guidance.model import load_guidance
 from slow_guidance.step import compute_guidance
 
 
@@ -170,17 +173,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from perception.checkpoint import shipped_checkpoint
 
     torch.set_num_threads(1)
     if args.node == "fast_planner":
-        from fast_planner.model import load_planner
-
         model = load_planner(args.checkpoint or shipped_checkpoint("planner", args.preset), preset=args.preset)
         report = replay_planner(args.file, model, args.every_k, args.extension)
     else:
-        from slow_guidance.model import load_guidance
-
         model = load_guidance(args.checkpoint or shipped_checkpoint("guidance", args.preset), preset=args.preset)
         report = replay_guidance(args.file, model)
     result = report.as_dict()

@@ -20,10 +20,13 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from runtime.node import Node
 from runtime.profiles import resolve_profile, units_for_profile
 from runtime.supervisor import Supervisor
-from runtime.transport import free_base_port
+from runtime.tools.standins import synthetic_frame
+from runtime.transport import LocalNetwork, free_base_port
 from runtime.units import DEFAULT_UNITS_DIR
+from schemas.messages import Plan
 
 UNITS = ("mimir-recorder.service", "mimir-slow-guidance.service", "mimir-fast-planner.service")
 
@@ -42,11 +45,6 @@ def vm_rss_kb(pid: int) -> int | None:
 
 def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, progress: bool = True) -> dict[str, Any]:
     """Run the stack for `minutes`; returns RSS per process at start/end, restarts, plan counts and modes."""
-    from runtime.node import Node
-    from runtime.tools.standins import synthetic_frame
-    from runtime.transport import LocalNetwork
-    from schemas.messages import Plan
-
     if not minutes > 0 or not rate_hz > 0:
         raise ValueError("minutes and rate must be > 0")
     run_dir = Path(run_dir or tempfile.mkdtemp(prefix="mimir-soak-"))

@@ -19,6 +19,7 @@ from schemas.arrays import MessageError
 from schemas.codec import decode
 from schemas.messages import Episode, Guidance, Plan, Truth
 from world.pictures import VizFrame, draw_frame
+from world.sim import WorldSim
 
 
 def frames_of_recording(path: str | Path) -> Iterator[VizFrame]:
@@ -62,8 +63,6 @@ class RoadCache:
     def get(self, scenario: str, seed: int) -> Any:
         key = (scenario, seed)
         if key not in self._cache:
-            from world.sim import WorldSim
-
             self._cache[key] = WorldSim(scenario, seed).geometry
         return self._cache[key]
 

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.messages import Guidance, Plan, Truth
 from training.ablations.common import (
     STRIDE,
     fmt,
@@ -22,6 +23,7 @@ from training.jobs import (
 )
 from training.planners import get_planner
 from world.dataset import SampleReader
+from world.pictures import VizFrame, draw_frame
 
 NAME = "goals"
 
@@ -102,9 +104,6 @@ def _bev_examples(reader: Any, meta: list, b: np.ndarray, e: np.ndarray, out_dir
                   plan_fn: Callable[[dict[str, np.ndarray], dict[str, Any]], np.ndarray]) -> list[dict[str, Any]]:
     """BEV pictures (world.pictures.draw_frame) of the samples with a wrong goal (top 10% error) and a high b,
     and of wrong goals with the lowest b (confidently wrong); the plan drawn is the planner's with that goal."""
-    from schemas.messages import Guidance, Plan, Truth
-    from world.pictures import VizFrame, draw_frame
-
     if k <= 0:
         return []
     wrong = e >= np.quantile(e, 0.9)
