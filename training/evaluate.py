@@ -62,9 +62,10 @@ from training.planners import (
     StepPlanner,
     canonical_name,
     get_planner,
+    plan_single_rate,
     safe_plan,
 )
-from world.dataset import episode_samples, sample_steps
+from world.dataset import episode_samples, log_frame, sample_steps
 from world.episode import ClosedLoopEpisode
 from world.logs import rollout_episode
 from world.sensors import renderer_for
@@ -102,6 +103,7 @@ def open_job(job: dict[str, Any]) -> dict[str, Any]:
             samples[int(s)] = {f: arrays[f][k] for f in ("camera", "lidar_bev", "ego_status")}
     plans: dict[int, np.ndarray] = {}
     scenes: dict[int, Any] = {}
+    hook = NodeStats("eval")
 
     def scene_at(step: int) -> Any:  # one ScoringScene per step: the planner and the scorer share it
         if step not in scenes:
@@ -113,8 +115,10 @@ def open_job(job: dict[str, Any]) -> dict[str, Any]:
             if planner.uses_sample and step not in samples:
                 return None
             scene = scene_at(step) if planner.uses_scene else None
+            smp = samples.get(step)
+            frame = None if smp is None else log_frame(log, step, smp["camera"], smp["lidar_bev"])
             t0 = time.perf_counter()
-            plans[step] = safe_plan(out["counters"], planner.plan_frame, samples.get(step), scene)
+            plans[step] = plan_single_rate(planner, frame, scene, out["counters"], hook)
             out["plan_s"] += time.perf_counter() - t0
         return plans[step]
 

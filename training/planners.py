@@ -36,8 +36,13 @@ from typing import Any
 import numpy as np
 
 from fast_planner.config import NOISE_KINDS
+from fast_planner.step import guidance_sample, plan_frame
 from perception.checkpoint import SHIPPED_DIR
+from runtime.goal_cache import GoalCache
+from runtime.stats import Instrument
+from schemas.messages import SensorFrame
 from schemas.presets import PRESETS
+from slow_guidance.step import compute_guidance
 
 Goal = tuple[np.ndarray, np.ndarray]
 Sample = dict[str, np.ndarray]
@@ -385,3 +390,19 @@ class StepGuidance:
         if out is None:
             raise ValueError(f"planner {self.planner.name!r} returned no guidance")
         return out
+
+
+def plan_single_rate(planner: EvalPlanner, frame: SensorFrame | None, scene: Any | None, counters: dict[str, int],
+                     hook: Instrument) -> np.ndarray:
+    """Single-rate planning of one frame through the services' steps: the guidance step on this very frame,
+    its goal through a fresh goal cache (mode `fresh`), the planner step. Rule-based planners (no sensors) plan
+    from the scene. The open-loop protocols and tables call this instead of the networks directly."""
+    if not planner.uses_sample or frame is None:
+        return safe_plan(counters, planner.plan, None, scene, None)
+    model = StepPlanner(planner, counters)
+    model.scene = scene
+    cache = None
+    if planner.guided and planner.vocabulary is not None:
+        cache = GoalCache(planner.vocabulary, planner.vocab_id)
+        cache.update_guidance(guidance_sample(compute_guidance(StepGuidance(planner), frame, hook)))
+    return np.asarray(plan_frame(model, cache, frame, hook, source="eval").poses, np.float64)

@@ -33,8 +33,9 @@ from typing import Any
 
 import numpy as np
 
-from schemas.features import ego_status_of
+from schemas.features import ego_motion, ego_status_of
 from schemas.geometry import absolute_to_relative
+from schemas.messages import SensorFrame
 from schemas.presets import Preset, get_preset
 from schemas.world_types import AGENT_FIELDS, EGO_FIELDS, MAX_AGENTS, EpisodeLog, sample_fields
 from world.sensors import agents_in_ego_frame, nearest_agent_rows, renderer_for
@@ -57,6 +58,17 @@ def dataset_fields(preset: Preset) -> dict[str, tuple[str, tuple[int, ...]]]:
 
 
 # ---------------------------------------------------------------------------------------------- samples
+def log_frame(log: EpisodeLog, step: int, camera: np.ndarray, lidar_bev: np.ndarray) -> SensorFrame:
+    """The SensorFrame the live world would publish at 10 Hz log step `step` (2 Hz frame id), with the sensors
+    rendered for it: how open-loop evaluation feeds logged samples through the services' steps."""
+    stride = int(round(SAMPLE_DT_S / log.dt_s))
+    velocity, acceleration = ego_motion(log.ego[step])
+    return SensorFrame(stamp_ns=int(round(step * float(log.dt_s) * 1e9)), frame_id=step // stride, source="world",
+                       ego_pose=np.asarray(log.ego[step, [_IX, _IY, _IH]], np.float64), ego_velocity=velocity,
+                       ego_acceleration=acceleration, command=int(log.commands[step]), camera=camera,
+                       lidar_bev=lidar_bev, scenario=log.scenario)
+
+
 def sample_steps(log: EpisodeLog, preset: Preset) -> np.ndarray:
     """10 Hz log steps that get a sample: every 0.5 s with full history and future inside the log."""
     stride = int(round(SAMPLE_DT_S / log.dt_s))

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.features import ego_motion, ego_status_of
+from schemas.features import ego_status_of
 from schemas.messages import SensorFrame
 from scoring.scene import FUTURE_FRAMES, scene_from_log
 from training import evaluate
@@ -24,7 +24,7 @@ from training.jobs import (
     means,
     run_jobs,
 )
-from world.dataset import plan_episodes, sample_steps
+from world.dataset import log_frame, plan_episodes, sample_steps
 from world.sensors import renderer_for
 from world.splits import parse_scenarios, parse_seeds
 
@@ -57,13 +57,8 @@ class Frames:
 
     def frame(self, step: int) -> SensorFrame:
         """The SensorFrame the live world would publish at log step `step` (2 Hz frame id step // STRIDE)."""
-        log = self.log
         sample = self.sample(step)
-        velocity, acceleration = ego_motion(log.ego[step])
-        return SensorFrame(stamp_ns=int(round(step * float(log.dt_s) * 1e9)), frame_id=step // STRIDE,
-                           source="world", ego_pose=self.pose(step), ego_velocity=velocity,
-                           ego_acceleration=acceleration, command=int(log.commands[step]),
-                           camera=sample["camera"], lidar_bev=sample["lidar_bev"], scenario=log.scenario)
+        return log_frame(self.log, step, sample["camera"], sample["lidar_bev"])
 
     def scene(self, step: int) -> Any:
         if step not in self._scenes:

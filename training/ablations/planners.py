@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.stats import NodeStats
 from schemas.presets import get_preset
 from scoring.pdms import score_trajectory
 from training.ablations.common import (
@@ -33,7 +34,7 @@ from training.jobs import (
     paired,
     spread,
 )
-from training.planners import canonical_name, get_planner, safe_plan
+from training.planners import canonical_name, get_planner, plan_single_rate
 
 NAME = "planners"
 ALL_PLANNERS = ("cv", "mlp", "transfuser", "diffusiondrive", "goalflow", "mimir-gauss", "mimir", "expert",
@@ -56,12 +57,13 @@ def planners_job(job: dict[str, Any]) -> dict[str, Any]:
     preset = get_preset(next((pl.preset for pl in planners.values() if pl.preset), None) or "tiny")
     frames = Frames(log, preset)
     steps = spread(scorable_steps(log, preset, 1), job["samples_per_episode"])
+    hook = NodeStats("ablate")
     for step in steps:
         for name, pl in planners.items():
             def plan(s: int, pl: Any = pl) -> np.ndarray:
-                sample = frames.sample(s) if pl.uses_sample else None
+                frame = frames.frame(s) if pl.uses_sample else None
                 scene = frames.scene(s) if pl.uses_scene else None
-                return safe_plan(out["counters"], lambda: pl.plan_frame(sample, scene))
+                return plan_single_rate(pl, frame, scene, out["counters"], hook)
 
             t0 = time.perf_counter()
             prev, poses = plan(step - STRIDE), plan(step)
