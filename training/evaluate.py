@@ -34,18 +34,18 @@ from typing import Any
 
 import numpy as np
 
-from fast_planner.step import guidance_sample, plan_frame
+from fast_planner.step import plan_frame
 from runtime.goal_cache import GoalCache
 from runtime.stats import NodeStats
-from schemas.features import ego_status_of
+from schemas.features import ego_motion
 from schemas.geometry import absolute_to_relative
+from schemas.messages import SensorFrame
 from schemas.presets import get_preset
 from scoring.pdms import score_trajectory
 from scoring.reference import reference_plan
 from scoring.scene import FUTURE_FRAMES, scene_from_log
 from scoring.tracker import AX, AY, HEADING, VX, X, Y
 from scoring.two_stage import STAGE_STEPS, two_stage_score
-from slow_guidance.step import compute_guidance
 from training.jobs import (
     EvalJob,
     closed_stats,
@@ -58,12 +58,11 @@ from training.jobs import (
 )
 from training.planners import (
     PLANNER_NAMES,
-    StepGuidance,
     StepPlanner,
     canonical_name,
     get_planner,
+    guide_step,
     plan_single_rate,
-    safe_plan,
 )
 from world.dataset import episode_samples, log_frame, sample_steps
 from world.episode import ClosedLoopEpisode
@@ -73,14 +72,23 @@ from world.splits import SCENARIOS, SPLITS
 
 PROTOCOLS = ("open", "two-stage", "closed")
 # ------------------------------------------------------------------------------------------------ helpers
-def sample_from_scene(scene: Any, command: int, spec: Any, geometry: Any) -> dict[str, np.ndarray]:
-    """Network inputs rendered at a scoring scene's start state (stage-2 frames have no logged sample)."""
-
+def frame_from_scene(scene: Any, command: int, spec: Any, geometry: Any) -> SensorFrame:
+    """The frame a world would publish at a scoring scene's start state, sensors rendered there (stage-2 frames
+    have no logged sample)."""
     st = scene.initial_state
     speed = float(st[VX])
     row = np.array([st[X], st[Y], st[HEADING], speed, st[AX], st[AY] / speed if abs(speed) > 0.1 else 0.0, 0.0])
     sensors = renderer_for(geometry, spec).render(st[[X, Y, HEADING]], scene.agents[0])
-    return {"camera": sensors["camera"], "lidar_bev": sensors["lidar_bev"], "ego_status": ego_status_of(row, command)}
+    velocity, acceleration = ego_motion(row)
+    step = int(scene.meta.get("step", 0))
+    return SensorFrame(frame_id=max(step, 0) // 5, source="world", ego_pose=np.asarray(st[[X, Y, HEADING]], np.float64),
+                       ego_velocity=velocity, ego_acceleration=acceleration, command=command,
+                       camera=sensors["camera"], lidar_bev=sensors["lidar_bev"])
+
+
+def sample_from_scene(scene: Any, command: int, spec: Any, geometry: Any) -> dict[str, np.ndarray]:
+    """Network inputs rendered at a scoring scene's start state."""
+    return frame_from_scene(scene, command, spec, geometry).to_sample()
 
 
 # ------------------------------------------------------------------------------------------------ jobs
@@ -146,14 +154,16 @@ def two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
     first = 20  # HISTORY_STEPS + 5: history and the previous frame must exist
     steps = list(range(first, log.n_steps - 2 * STAGE_STEPS, job["two_stage_stride"]))
 
+    hook = NodeStats("eval")
+
     def fn(scene: Any) -> np.ndarray:
         t0 = time.perf_counter()
-        sample = None
+        frame = None
         if planner.uses_sample:
             step = int(scene.meta.get("step", 0))
             command = int(log.commands[min(max(step, 0), log.n_steps - 1)])
-            sample = sample_from_scene(scene, command, spec, log.geometry)
-        poses = safe_plan(out["counters"], planner.plan_frame, sample, scene)
+            frame = frame_from_scene(scene, command, spec, log.geometry)
+        poses = plan_single_rate(planner, frame, scene, out["counters"], hook)
         out["plan_s"] += time.perf_counter() - t0
         return poses
 
@@ -183,23 +193,21 @@ def closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
     t_start = time.perf_counter()
     ep = ClosedLoopEpisode(job["scenario"], job["seed"], spec, job["duration_s"], job["density"], episode=job["index"])
     model = StepPlanner(planner, out["counters"])
-    guidance = StepGuidance(planner) if planner.guided and planner.vocabulary is not None else None
     cache = None
-    if guidance is not None:
+    if planner.guided and planner.vocabulary is not None:
         cache = GoalCache(planner.vocabulary, planner.vocab_id, extension=job["extension"],
                           use_b_next=bool(job.get("use_b_next", True)))
     hook = hook if hook is not None else NodeStats("eval")
     expert_log = None
     if planner.name == "expert":  # closed-loop expert: follow the expert rollout of the same seed
-
         expert_log = rollout_episode(job["scenario"], job["seed"], job["split"], job["duration_s"] + 4.5,
                                      job["density"])
     k = max(int(job["every_k"]), 1)
     while not ep.done:
         frame, _truth = ep.frame_messages()
-        if guidance is not None and cache is not None and frame.frame_id % k == 0:
+        if cache is not None and frame.frame_id % k == 0:
             t0 = time.perf_counter()
-            cache.update_guidance(guidance_sample(compute_guidance(guidance, frame, hook)))
+            guide_step(cache, planner, frame, out["counters"], hook)
             out["guide_s"] += time.perf_counter() - t0
         model.scene = None
         if planner.uses_scene:

@@ -404,5 +404,15 @@ def plan_single_rate(planner: EvalPlanner, frame: SensorFrame | None, scene: Any
     cache = None
     if planner.guided and planner.vocabulary is not None:
         cache = GoalCache(planner.vocabulary, planner.vocab_id)
-        cache.update_guidance(guidance_sample(compute_guidance(StepGuidance(planner), frame, hook)))
+        guide_step(cache, planner, frame, counters, hook)
     return np.asarray(plan_frame(model, cache, frame, hook, source="eval").poses, np.float64)
+
+
+def guide_step(cache: GoalCache, planner: EvalPlanner, frame: SensorFrame, counters: dict[str, int],
+               hook: Instrument) -> None:
+    """The guidance step on `frame` into the cache; guidance that fails validation (as a live planner would
+    reject it) is counted `invalid_guidance` and the frame is served by the cache as it is."""
+    try:
+        cache.update_guidance(guidance_sample(compute_guidance(StepGuidance(planner), frame, hook)))
+    except ValueError:
+        counters["invalid_guidance"] = counters.get("invalid_guidance", 0) + 1
