@@ -22,7 +22,7 @@ from scoring.polyline import Polyline
 from scoring.reference import constant_velocity_plan, reference_plan, stop_plan
 from scoring.scene import agent_corners, scene_from_log
 from scoring.tracker import VX, reference_from_plan, simulate
-from tests.test_scoring_world import curved_log, curved_road, straight_log, straight_road
+from tests.conftest import curved_log, curved_road, straight_log, straight_road
 
 T = 0.5 * np.arange(1, 9)
 GOLDEN = {

@@ -10,7 +10,7 @@ from scoring.pdms import score_many, score_trajectory, simulate_plans
 from scoring.reference import constant_velocity_plan, reference_plan, stop_plan
 from scoring.scene import scene_from_log
 from scoring.tracker import VX, reference_from_center_plan, reference_from_plan, simulate
-from tests.test_scoring_world import curved_log, straight_log
+from tests.conftest import curved_log, straight_log
 
 T = 0.5 * np.arange(1, 9)
 

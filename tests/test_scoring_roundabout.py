@@ -62,7 +62,7 @@ def test_history_is_interpolated_from_2hz_states() -> None:
 
 
 def test_scene_history_uses_the_interpolation() -> None:
-    from tests.test_scoring_world import curved_log
+    from tests.conftest import curved_log
 
     log = curved_log()
     scene = scene_from_log(log, 40)

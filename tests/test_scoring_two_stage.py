@@ -7,7 +7,7 @@ import pytest
 
 from scoring.reference import constant_velocity_plan, stop_plan
 from scoring.two_stage import gaussian_weights, two_stage_score
-from tests.test_scoring_world import straight_log
+from tests.conftest import straight_log
 
 
 def test_gaussian_weights_pick_the_nearest_start_and_fall_back_to_uniform() -> None:
