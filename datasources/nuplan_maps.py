@@ -25,7 +25,7 @@ import shapely
 import shapely.affinity
 from shapely.geometry.base import BaseGeometry
 
-from world.types import Lane, RoadGeometry
+from schemas.world_types import Lane, RoadGeometry
 
 MAP_VERSION = "nuplan-maps-v1.0"
 DRIVABLE_LAYERS = ("lanes_polygons", "gen_lane_connectors_scaled_width_polygons", "intersections", "carpark_areas")

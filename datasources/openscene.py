@@ -44,18 +44,18 @@ import numpy as np
 
 from datasources import navsim_agent
 from datasources.pcd import PcdError, read_pcd
+from schemas.geometry import absolute_to_relative
 from schemas.messages import SensorFrame
 from schemas.presets import Preset, get_preset
+from schemas.world_types import MAX_AGENTS
 from world.dataset import (
     FORMAT_VERSION,
     MANIFEST,
     SHARD_SIZE,
     _ShardWriter,
     dataset_fields,
-    poses_in_frame,
     prepare_dataset_dir,
 )
-from world.types import MAX_AGENTS
 
 FORMAT = "mimir.navsim.dataset"
 CAMERA_KEYS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
@@ -275,7 +275,8 @@ def agent_targets(window: list[dict[str, Any]], h: int, poses_now: np.ndarray, p
 
 
 def world_agents(frame: dict[str, Any], pose: np.ndarray) -> np.ndarray:
-    """The frame's `vehicle` boxes as world rows of world.types.AGENT_FIELDS (x, y, heading, speed, length, width)."""
+    """The frame's `vehicle` boxes as world rows of schemas.world_types.AGENT_FIELDS (x, y, heading, speed,
+    length, width)."""
     boxes, names, _ = _boxes(frame)
     boxes = boxes[names == "vehicle"]
     rows = np.zeros((len(boxes), 6))
@@ -301,8 +302,8 @@ def scene_sample(window: list[dict[str, Any]], flt: SceneFilter, blobs: Path, pr
         local = origin - np.array([map_origin[0], map_origin[1], 0.0])
         sample["bev_semantic"] = renderer_for(road, preset.sensors).bev_semantic(
             local, world_agents(window[h - 1], local))
-    hist = poses_in_frame(poses[h - preset.history_frames : h], origin)
-    future = poses_in_frame(poses[h : h + preset.horizon_poses], origin)
+    hist = absolute_to_relative(origin, poses[h - preset.history_frames : h])
+    future = absolute_to_relative(origin, poses[h : h + preset.horizon_poses])
     sample["ego_history"] = hist.astype(np.float32)
     sample["trajectory"] = future.astype(np.float32)
     sample.update(agent_targets(window, h, future, preset, preset.horizon_poses))

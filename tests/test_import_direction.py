@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PROJECT = ("schemas", "runtime", "perception", "slow_guidance", "fast_planner", "world", "scoring", "training",
-           "deploy", "tests")
+PROJECT = ("schemas", "runtime", "perception", "slow_guidance", "fast_planner", "world", "scoring", "datasources",
+           "training", "deploy", "tests")
 # layer -> the project packages it may import (besides itself). The tools wing and the CLI may import all.
 ALLOWED: dict[str, set[str]] = {
     "schemas": set(),
@@ -24,7 +24,9 @@ ALLOWED: dict[str, set[str]] = {
     "fast_planner": {"schemas", "runtime", "perception"},
     "scoring": {"schemas"},
     "world": {"schemas", "runtime", "scoring"},
-    "training": {"schemas", "runtime", "perception", "slow_guidance", "fast_planner", "world", "scoring"},
+    "datasources": {"schemas", "runtime", "scoring", "world"},  # adapters of outside datasets, beside world/
+    "training": {"schemas", "runtime", "perception", "slow_guidance", "fast_planner", "world", "scoring",
+                 "datasources"},
     "runtime.tools": set(PROJECT) - {"tests"},
     "runtime.cli": set(PROJECT) - {"tests"},
     "deploy": set(),

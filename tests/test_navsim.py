@@ -22,8 +22,9 @@ import pytest
 
 from datasources import navsim_agent, openscene, openscene_fixture
 from runtime import cli
+from schemas.geometry import absolute_to_relative
 from tests.procs import REPO, alive, free_base_port
-from world.dataset import SampleReader, poses_in_frame
+from world.dataset import SampleReader
 
 AGENT_FILE = REPO / "datasources" / "navsim_agent.py"
 PY39_FILES = [AGENT_FILE, REPO / "datasources" / "pcd.py", REPO / "tests" / "navsim_standins.py",
@@ -79,9 +80,9 @@ def test_reader_round_trip_matches_the_world_truth(tree: dict) -> None:
             f = w["tokens"].index(token)
             seen.append(token)
             assert s["episode"] == e and s["step"] == f
-            want = poses_in_frame(truth[f + 1 : f + 9, :3], truth[f, :3])
+            want = absolute_to_relative(truth[f, :3], truth[f + 1 : f + 9, :3])
             np.testing.assert_allclose(s["trajectory"], want, atol=1e-4)
-            np.testing.assert_allclose(s["ego_history"], poses_in_frame(truth[f - 3 : f + 1, :3], truth[f, :3]),
+            np.testing.assert_allclose(s["ego_history"], absolute_to_relative(truth[f, :3], truth[f - 3 : f + 1, :3]),
                                        atol=1e-4)
             np.testing.assert_allclose(s["ego_status"][4:], truth[f, 3:7], rtol=1e-6, atol=1e-5)
             command = int(w["log"].commands[w["steps"][f]])
@@ -92,7 +93,6 @@ def test_reader_round_trip_matches_the_world_truth(tree: dict) -> None:
 
 
 def test_agents_are_the_logged_vehicles_in_the_ego_frame(tree: dict) -> None:
-    from scoring.tracker import absolute_to_relative
 
     reader = SampleReader(tree["out"])
     ep = reader.episodes[0]
@@ -310,7 +310,9 @@ def test_agent_without_a_stack_fails_clearly_and_in_bounded_time(tree: dict, tmp
 def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
     """The harness calls the agent as run_pdm_score does; the stack is the `navsim` launch profile (guidance +
     planner with the shipped checkpoints, lockstep) on free loopback ports; every process is reaped by PID."""
-    from runtime.launcher import DEFAULT_UNITS_DIR, Supervisor, resolve_profile, units_for_profile
+    from runtime.profiles import resolve_profile, units_for_profile
+    from runtime.supervisor import Supervisor
+    from runtime.units import DEFAULT_UNITS_DIR
 
     py = navsim_python() or sys.executable
     port = free_base_port()

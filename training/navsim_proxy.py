@@ -62,7 +62,8 @@ def sample_scores(plan: np.ndarray, sample: dict[str, np.ndarray]) -> dict[str, 
 
 def run_proxy(args: argparse.Namespace, planner_name: str) -> int:
     """`mimir eval --protocol open --data <navsim dataset>`: proxy scores to --json, a one-line summary."""
-    from training.evaluate import _jsonable, _safe_plan, _spread, get_planner
+    from training.jobs import jsonable, spread
+    from training.planners import get_planner, safe_plan
     from world.dataset import SampleReader
 
     if args.protocol != "open":
@@ -82,9 +83,9 @@ def run_proxy(args: argparse.Namespace, planner_name: str) -> int:
     records: list[dict[str, Any]] = []
     for e in episodes:
         idx = list(range(e["first_sample"], e["first_sample"] + e["n_samples"]))
-        for i in _spread(idx, args.max_samples_per_episode):
+        for i in spread(idx, args.max_samples_per_episode):
             s = reader[i]
-            plan = _safe_plan(counters, planner.plan_frame, {k: s[k] for k in ("camera", "lidar_bev", "ego_status")},
+            plan = safe_plan(counters, planner.plan_frame, {k: s[k] for k in ("camera", "lidar_bev", "ego_status")},
                               None)
             records.append({"token": e["tokens"][i - e["first_sample"]], **sample_scores(plan, s)})
     wall = time.perf_counter() - t0
@@ -98,7 +99,7 @@ def run_proxy(args: argparse.Namespace, planner_name: str) -> int:
               "records": records}
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(report), indent=1))
+    path.write_text(json.dumps(jsonable(report), indent=1))
     shown = " ".join(f"{k}={v:.3f}" for k, v in means.items() if math.isfinite(v))
     print(f"{planner_name} open on {args.data}: n={len(records)} UNOFFICIAL proxy (not a PDMS: no metric cache "
           f"from nuPlan maps here; NAVSIM's run_pdm_score gives the official one): "

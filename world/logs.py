@@ -113,7 +113,7 @@ def load_log(path: str | Path) -> EpisodeLog:
     if header.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{js}: unsupported log format {header.get('format_version')!r}")
     if tuple(header["ego_fields"]) != EGO_FIELDS or tuple(header["agent_fields"]) != AGENT_FIELDS:
-        raise ValueError(f"{js}: field layout differs from world.types (EGO_FIELDS / AGENT_FIELDS changed?)")
+        raise ValueError(f"{js}: field layout differs from schemas.world_types (EGO_FIELDS / AGENT_FIELDS changed?)")
     with np.load(npz, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
     meta = dict(header.get("meta", {}))
