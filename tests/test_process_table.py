@@ -4,6 +4,7 @@ the live frequency check."""
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
@@ -16,7 +17,9 @@ from schemas.service_table import (
     NODES,
     PROCESSES,
     SERVICE_TABLE,
+    alive_key,
     expected_rates,
+    key,
     stats_key,
 )
 from tests.conftest import json5_load
@@ -87,3 +90,14 @@ def test_live_frequency_check_flags_a_slow_topic() -> None:
     assert "guidance" not in snap.slow_topics
     assert "SLOW sensors/frame=0.0Hz" in format_stats_table({"fast_planner": snap})
     assert NodeStats("fast_planner").expected_hz == expected_rates("fast_planner")
+
+
+def test_the_standalone_navsim_agent_spells_the_tables_keys() -> None:
+    """datasources/navsim_agent.py is copied into a NAVSIM checkout and imports nothing of Mimir, so it is the one
+    file that spells key expressions itself: they must be the table's (it plays the world)."""
+    text = (Path(__file__).resolve().parents[1] / "datasources" / "navsim_agent.py").read_text()
+    spelled = set(re.findall(r'prefix \+ "([a-z/]+)"', text))
+    assert spelled == {"sensors/frame", "plan"}
+    assert "sensors/frame" in PROCESSES["world"].publishes and "plan" in PROCESSES["world"].subscribes
+    assert '"mimir/%s/"' in text and '"mimir/%s/alive/"' in text
+    assert alive_key("x", "fast_planner") == "mimir/x/alive/fast_planner" and key("x", "plan") == "mimir/x/plan"
