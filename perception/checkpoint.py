@@ -1,22 +1,40 @@
 """The checkpoint file format, shared by the services (loading) and training (saving).
 
-Lives here, not in training/, because services must not import training. A checkpoint is one torch.save'd
-dict: format tag, kind ("guidance", "planner", "baseline:<name>"), preset name, model config, vocabulary id
-and arrays, dataset manifest hash, weights, and (for resume) optimizer/epoch/RNG state.
+Lives here, not in training/, because services must not import training. A checkpoint is one dict: format
+tag, kind ("guidance", "planner", "baseline:<name>"), preset name, model config, vocabulary id and arrays,
+dataset manifest hash, weights, and (for resume) optimizer/epoch/RNG state.
+
+On disk (format `mimir-checkpoint/2`) it is a safetensors file, so loading never unpickles and never runs
+code: every tensor and numpy array is a safetensors tensor, and the rest of the dict is a JSON tree in the
+header metadata that points at them (`{"$t": name}`, `{"$np": name, ...}`, `{"$tuple": [...]}`, `{"$d": [[k,
+v], ...]}` for dicts with non-string keys). The metadata also carries a sha256 over every tensor's name,
+dtype, shape and bytes, so a flipped bit or a spliced tensor is reported as tampering, not loaded. The file
+name stays `<kind>.pt` so every path in the project keeps working; the format is told by the content.
+Legacy `mimir-checkpoint/1` files (torch.save pickles) are refused with a pointer to `mimir checkpoint
+convert` (training/checkpoint_cli.py), the only code that reads them.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import os
+import struct
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
 
-CHECKPOINT_FORMAT = "mimir-checkpoint/1"
+CHECKPOINT_FORMAT = "mimir-checkpoint/2"
+LEGACY_FORMAT = "mimir-checkpoint/1"
 # The checkpoints `mimir demo` and the services load when none is given: checkpoints/<preset>/<kind>.pt.
 SHIPPED_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
+_MAX_HEADER = 64 * 1024 * 1024  # a larger safetensors header is corruption, not a checkpoint
+_ZIP_MAGIC = b"PK\x03\x04"  # torch.save (zip container, a pickle inside)
+_PICKLE_MAGIC = b"\x80"  # torch.save with the legacy non-zip serialization
 
 
 def shipped_checkpoint(kind: str, preset: str = "tiny") -> Path:
@@ -29,6 +47,128 @@ def array_id(array: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(array, dtype=np.float32).tobytes()).hexdigest()[:16]
 
 
+# -- the JSON tree <-> tensors encoding -------------------------------------------------------------------
+def _encode(obj: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    """JSON-able tree for `obj`; tensors and arrays go into `tensors` under generated names."""
+    if isinstance(obj, torch.Tensor):
+        name = f"t{len(tensors)}"
+        tensors[name] = obj.detach().cpu().contiguous().clone()
+        return {"$t": name}
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.hasobject:
+            raise TypeError("object arrays cannot be stored in a checkpoint")
+        name = f"t{len(tensors)}"
+        raw = np.ascontiguousarray(obj).tobytes()
+        empty = torch.zeros(0, dtype=torch.uint8)
+        tensors[name] = torch.frombuffer(bytearray(raw), dtype=torch.uint8) if raw else empty
+        return {"$np": name, "dtype": obj.dtype.str, "shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        if all(isinstance(k, str) and not k.startswith("$") for k in obj):
+            return {k: _encode(v, tensors) for k, v in obj.items()}
+        return {"$d": [[_encode(k, tensors), _encode(v, tensors)] for k, v in obj.items()]}
+    if isinstance(obj, tuple):
+        return {"$tuple": [_encode(v, tensors) for v in obj]}
+    if isinstance(obj, list):
+        return [_encode(v, tensors) for v in obj]
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"a {type(obj).__name__} cannot be stored in a checkpoint")
+
+
+def _decode(node: Any, tensors: dict[str, torch.Tensor]) -> Any:
+    if isinstance(node, list):
+        return [_decode(v, tensors) for v in node]
+    if not isinstance(node, dict):
+        return node
+    if "$t" in node:
+        return tensors[node["$t"]]
+    if "$np" in node:
+        dtype = np.dtype(node["dtype"])
+        if dtype.hasobject:
+            raise ValueError("object dtype")
+        raw = tensors[node["$np"]].numpy().tobytes()
+        return np.frombuffer(raw, dtype=dtype).reshape(node["shape"]).copy()
+    if "$tuple" in node:
+        return tuple(_decode(v, tensors) for v in node["$tuple"])
+    if "$d" in node:
+        return {_decode(k, tensors): _decode(v, tensors) for k, v in node["$d"]}
+    return {k: _decode(v, tensors) for k, v in node.items()}
+
+
+def _tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        if t.numel():
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def encode_checkpoint(payload: dict[str, Any]) -> bytes:
+    """The safetensors bytes of a checkpoint dict (no pickle anywhere)."""
+    tensors: dict[str, torch.Tensor] = {}
+    tree = _encode({**payload, "format": CHECKPOINT_FORMAT}, tensors)
+    meta = {"format": CHECKPOINT_FORMAT, "tree": json.dumps(tree, separators=(",", ":")),
+            "sha256": _tensor_digest(tensors)}
+    return st_save(tensors, metadata=meta)
+
+
+def write_checkpoint_file(path: str | Path, payload: dict[str, Any]) -> Path:
+    """Atomic write (tmp + fsync + rename) so an interrupted run never leaves a truncated checkpoint."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = encode_checkpoint(payload)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def is_legacy_file(path: str | Path) -> bool:
+    """True for a torch.save pickle (zip or legacy serialization): the old, code-executing format."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    return head == _ZIP_MAGIC or head[:1] == _PICKLE_MAGIC
+
+
+def decode_checkpoint(data: bytes, path: str | Path) -> dict[str, Any]:
+    """Parse and verify safetensors bytes; one-line ValueError naming `path` and what is wrong."""
+    if data[:4] == _ZIP_MAGIC or data[:1] == _PICKLE_MAGIC:
+        raise ValueError(f"{path} is a legacy pickle checkpoint ({LEGACY_FORMAT}), which can run code when "
+                         f"loaded; if you trust where it came from, convert it: mimir checkpoint convert {path}")
+    if len(data) < 8:
+        raise ValueError(f"{path} is truncated or not a checkpoint ({len(data)} bytes)")
+    (n,) = struct.unpack("<Q", data[:8])
+    if n > _MAX_HEADER or 8 + n > len(data):
+        raise ValueError(f"{path} is truncated or not a checkpoint (header of {n} bytes, file of {len(data)})")
+    try:
+        header = json.loads(data[8:8 + n])
+        meta = header.get("__metadata__") or {}
+    except (ValueError, AttributeError):
+        raise ValueError(f"{path} is corrupt: its header is not JSON") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint (format {meta.get('format')!r})")
+    try:
+        tensors = st_load(data)
+    except Exception as exc:  # noqa: BLE001 - safetensors raises its own error types
+        raise ValueError(f"{path} is truncated or corrupt: {str(exc).splitlines()[0] if str(exc) else exc}") from None
+    if _tensor_digest(tensors) != meta.get("sha256"):
+        raise ValueError(f"{path} has been modified or corrupted: its tensors do not match the stored sha256")
+    try:
+        ckpt = _decode(json.loads(meta["tree"]), tensors)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path} is corrupt: bad metadata tree ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{path} is corrupt: the metadata tree is not a dict")
+    return ckpt
+
+
 def read_checkpoint(path: str | Path, kind: str, preset: str | None = None,
                     vocab_id: str | None = None) -> dict[str, Any]:
     """Load and validate a checkpoint dict; one-line FileNotFoundError / ValueError on any mismatch."""
@@ -36,17 +176,19 @@ def read_checkpoint(path: str | Path, kind: str, preset: str | None = None,
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is one user error
-        raise ValueError(f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read checkpoint {path}: {exc.strerror or exc}") from None
+    ckpt = decode_checkpoint(data, path)
     if ckpt.get("kind") != kind:
         raise ValueError(f"{path} holds a {ckpt.get('kind')!r} model, expected {kind!r}")
     if preset is not None and ckpt.get("preset") != preset:
         raise ValueError(f"{path} was trained for preset {ckpt.get('preset')!r}, not {preset!r}")
     if vocab_id is not None and ckpt.get("vocab_id") != vocab_id:
         raise ValueError(f"{path} uses vocabulary {ckpt.get('vocab_id')!r}, expected {vocab_id!r}")
+    voc = ckpt.get("vocabulary")
+    if voc is not None and array_id(voc) != ckpt.get("vocab_id"):
+        raise ValueError(f"{path}: its vocabulary array does not match its vocab_id {ckpt.get('vocab_id')!r}")
     return ckpt
 
 
@@ -54,7 +196,7 @@ def load_weights(net: torch.nn.Module, ckpt: dict[str, Any], path: str | Path) -
     """Load a checkpoint's weights into `net`; a shape/name mismatch is one ValueError line, not a traceback."""
     try:
         net.load_state_dict(ckpt["state_dict"])
-    except RuntimeError as exc:
+    except (RuntimeError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: weights do not match the stored config ({str(exc).splitlines()[0]})") from None
 
 

@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("runtime.recorder", "record a live stack to MCAP"),
     "replay": ("runtime.replay", "replay a recording through one node and compare its outputs"),
     "mcap recover": ("runtime.recording", "salvage an unfinished MCAP file"),
+    "checkpoint convert": ("training.checkpoint_cli", "rewrite trusted legacy pickle checkpoints as safetensors"),
+    "checkpoint check": ("training.checkpoint_cli", "verify checkpoint files (format, digest, vocabulary)"),
     "stats": ("runtime.stats", "live per-module FPS/latency table from the stats topics"),
     "viz": ("runtime.viz", "BEV pictures from a recording"),
     "service": ("runtime.services", "run one node process (world, slow_guidance, fast_planner, recorder)"),

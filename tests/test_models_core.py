@@ -162,7 +162,7 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path, data, vocab) -> None:
     with pytest.raises(FileNotFoundError):
         load_guidance(tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match="truncated or not a checkpoint"):
         load_guidance(tmp_path / "junk.pt")
 
 

@@ -15,7 +15,7 @@ import torch
 from fast_planner.config import PlannerConfig
 from fast_planner.loss import trajectory_loss
 from fast_planner.model import PlannerNet, load_planner
-from perception.checkpoint import array_id
+from perception.checkpoint import array_id, read_checkpoint
 from perception.encoder import prepare_inputs
 from runtime.cli import main as cli_main
 from schemas.presets import get_preset
@@ -99,7 +99,7 @@ def test_train_cli_guidance_planner_and_resume(tmp_path, dataset, capsys) -> Non
     assert cli_main(["train", "guidance", "--epochs", "1", *common]) == 0
     assert cli_main(["train", "guidance", "--epochs", "2", "--resume", *common]) == 0
     assert "guidance epoch 2" in capsys.readouterr().out
-    assert torch.load(out / "guidance_last.pt", weights_only=False)["epoch"] == 2
+    assert read_checkpoint(out / "guidance_last.pt", "guidance")["epoch"] == 2
     assert cli_main(["train", "planner", "--epochs", "1", *common]) == 0
     g = load_guidance(out / "guidance.pt", preset="tiny")
     p = load_planner(out / "planner.pt", preset="tiny", vocab_id=g.vocab_id)
@@ -129,5 +129,5 @@ def _run_ddp(dataset: Path, out: Path, timeout_s: float) -> subprocess.Completed
 def test_ddp_two_process_gloo(tmp_path, dataset) -> None:
     res = _run_ddp(dataset, tmp_path / "ddp", timeout_s=240)
     assert res.returncode == 0, res.stdout[-2000:]
-    ck = torch.load(tmp_path / "ddp" / "baseline_diffusiondrive.pt", weights_only=False)
+    ck = read_checkpoint(tmp_path / "ddp" / "baseline_diffusiondrive.pt", "planner")
     assert ck["config"]["guidance"] == "none" and np.isfinite(ck["metrics"]["loss"])

@@ -1,8 +1,8 @@
-"""Saving checkpoints in the format the services load (perception.checkpoint), plus resume state."""
+"""Saving checkpoints in the format the services load (perception.checkpoint: safetensors, no pickle), plus
+resume state (optimizer, scheduler, RNG) in the same file."""
 
 from __future__ import annotations
 
-import os
 import random
 from pathlib import Path
 from typing import Any
@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from perception.checkpoint import checkpoint_payload, read_checkpoint
+from perception.checkpoint import checkpoint_payload, read_checkpoint, write_checkpoint_file
 
 
 def save_checkpoint(path: str | Path, *, kind: str, preset: str, config: dict, model: torch.nn.Module,
@@ -18,8 +18,6 @@ def save_checkpoint(path: str | Path, *, kind: str, preset: str, config: dict, m
                     manifest_hash: str | None, optimizer: torch.optim.Optimizer | None = None,
                     scheduler: Any | None = None, epoch: int = 0, metrics: dict | None = None) -> Path:
     """Atomic write (tmp + rename) so an interrupted run never leaves a truncated checkpoint."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     extra: dict[str, Any] = {"epoch": epoch, "metrics": metrics or {}}
     if optimizer is not None:
         extra["optimizer"] = optimizer.state_dict()
@@ -27,10 +25,7 @@ def save_checkpoint(path: str | Path, *, kind: str, preset: str, config: dict, m
         extra["scheduler"] = scheduler.state_dict()
     extra["rng"] = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
     payload = checkpoint_payload(kind, preset, config, model, vocab_id, vocabulary, anchors, manifest_hash, **extra)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-    return path
+    return write_checkpoint_file(path, payload)
 
 
 def load_resume(path: str | Path, kind: str, preset: str, vocab_id: str) -> dict[str, Any]:
