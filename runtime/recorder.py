@@ -61,6 +61,7 @@ class Recorder:
         split_bytes: int | None = None,
         split_seconds: float | None = None,
         viz: bool = True,
+        wal: bool = True,
     ) -> None:
         self.node = node
         out = Path(out)
@@ -71,7 +72,7 @@ class Recorder:
         meta = {"commit": git_commit(), "namespace": node.namespace, **(metadata or {})}
         self.mcap = McapRecorder(
             out, meta, chunk_size=chunk_size, split_bytes=split_bytes, split_seconds=split_seconds,
-            flush_interval_s=1.0,
+            flush_interval_s=1.0, wal=wal,
         )
         self.viz = viz
         self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=QUEUE_LIMIT)
@@ -167,6 +168,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split-s", type=float, default=None, help="start a new file after this many seconds")
     parser.add_argument("--chunk-kb", type=int, default=64, help="MCAP chunk size (a kill loses <= one chunk)")
     parser.add_argument("--no-viz", action="store_true", help="skip the Foxglove visualisation channels")
+    parser.add_argument("--no-wal", action="store_true",
+                        help="no write-ahead side file (a SIGKILL then loses the open chunk, up to ~1 s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -186,6 +189,7 @@ def run(args: argparse.Namespace) -> int:
         split_bytes=int(args.split_mb * 1e6) if args.split_mb else None,
         split_seconds=args.split_s,
         viz=not args.no_viz,
+        wal=not args.no_wal,
     )
     try:
         serve(node, f"recording mimir/{args.namespace}/** to {args.out}")

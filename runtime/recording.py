@@ -36,6 +36,8 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from runtime.wal import WalChannel, WalWriter, read_wal, wal_path
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 METADATA_NAME = "mimir"
 FILE_METADATA_NAME = "mimir.file"
@@ -128,6 +130,7 @@ class McapRecorder:
         fsync_chunks: bool = False,
         compression: str = "zstd",
         overwrite: bool = False,
+        wal: bool = False,
     ) -> None:
         if not isinstance(chunk_size, int) or chunk_size <= 0:
             raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
@@ -157,6 +160,10 @@ class McapRecorder:
         self._fsync = fsync_chunks
         self._compression = compressions[compression]
         self._overwrite = overwrite
+        self._use_wal = wal  # write-ahead side file (runtime/wal.py): a SIGKILL loses no written message
+        self._wal: WalWriter | None = None
+        self.wal_bytes_written = 0
+        self.wal_peak_bytes = 0
         self._lock = threading.Lock()
         # topic -> (channel id, schema key, message encoding); schema key -> schema id. Kept in registration
         # order so a split file re-registers them with the same ids.
@@ -199,6 +206,10 @@ class McapRecorder:
             self._writer.register_schema(name=name, encoding=SCHEMA_ENCODING, data=data)
         for topic, (_cid, key, encoding) in self._channels.items():
             self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=self._schemas[key])
+        if self._use_wal:
+            self._wal = WalWriter(wal_path(path), fsync=self._fsync)
+            for topic, (cid, key, encoding) in self._channels.items():
+                self._wal.channel(WalChannel(cid, topic, key[0], SCHEMA_ENCODING, key[1], encoding))
         self.files.append(path)
         self._messages_in_file = 0
         self._file_first_log_ns = None
@@ -210,6 +221,11 @@ class McapRecorder:
             self._stream.fsync()
         self._bytes_in_closed_files += self._stream.tell()
         self._stream.close()
+        if self._wal is not None:  # the file is finished: nothing left to recover
+            self.wal_bytes_written += self._wal.bytes_written
+            self.wal_peak_bytes = max(self.wal_peak_bytes, self._wal.peak_bytes)
+            self._wal.close(delete=True)
+            self._wal = None
         self.durable_messages = sum(self.messages_per_topic.values())
         self._writer = None
         self._stream = None
@@ -263,6 +279,8 @@ class McapRecorder:
                 topic=topic, message_encoding=message_encoding, schema_id=self._schemas[key]
             )
             self._channels[topic] = (cid, key, message_encoding)
+            if self._wal is not None:
+                self._wal.channel(WalChannel(cid, topic, schema_name, SCHEMA_ENCODING, key[1], message_encoding))
             return cid
 
     def write(self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0) -> None:
@@ -281,6 +299,9 @@ class McapRecorder:
             self._maybe_split(log_time_ns)
             assert self._writer is not None and self._stream is not None
             before = self._stream.tell()
+            if self._wal is not None:
+                self._wal.message(self._messages_in_file, known[0], log_time_ns, publish_time_ns, sequence,
+                                  bytes(payload))
             self._writer.add_message(
                 channel_id=known[0],
                 log_time=log_time_ns,
@@ -339,6 +360,8 @@ class McapRecorder:
         self._last_chunk_mono = time.monotonic()
         if self._fsync and self._stream is not None:
             self._stream.fsync()
+        if self._wal is not None:  # after the chunk is in the kernel (and synced, with fsync_chunks)
+            self._wal.reset()
 
     def _check_open(self) -> None:
         if self._closed:
@@ -375,6 +398,8 @@ class McapRecorder:
                 "payload_bytes": self.payload_bytes,
                 "bytes_written": self.bytes_written,
                 "chunks_flushed": self.chunks_flushed,
+                "wal_bytes_written": self.wal_bytes_written + (self._wal.bytes_written if self._wal else 0),
+                "wal_peak_bytes": max(self.wal_peak_bytes, self._wal.peak_bytes if self._wal else 0),
                 "files": [str(p) for p in self.files],
             }
 
@@ -573,6 +598,8 @@ def recover(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -
             error = f"{type(exc).__name__}: {exc}"
         if not started:
             writer.start(profile="", library="mimir-runtime")
+        side = _merge_wal(src, writer, sum(per_topic.values()), channel_map, topic_of, per_topic)
+        counts["channels"] += side.pop("channels_added")
         writer.finish()
     os.replace(part, dst)
     total = sum(per_topic.values())
@@ -589,6 +616,41 @@ def recover(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -
         "error": error,
         "input_bytes": src.stat().st_size,
         "valid_bytes": valid_bytes,
+        **side,
+    }
+
+
+def _merge_wal(src: Path, writer: Writer, base: int, channel_map: dict[int, int], topic_of: dict[int, str],
+               per_topic: Counter[str]) -> dict[str, Any]:
+    """Append the side file's messages past the `base` messages the MCAP chunks held (runtime/wal.py)."""
+    wal = read_wal(wal_path(src))
+    out_cid = {topic_of[c]: channel_map[c] for c in channel_map}
+    wal_cid: dict[int, int] = {}
+    added = unknown = added_channels = 0
+    newer = [m for m in wal.messages if m.index >= base]
+    for m in newer:
+        ch = wal.channels.get(m.channel_id)
+        if ch is None:
+            unknown += 1
+            continue
+        cid = wal_cid.get(ch.id)
+        if cid is None:
+            cid = out_cid.get(ch.topic)
+            if cid is None:
+                sid = writer.register_schema(ch.schema_name, ch.schema_encoding, ch.schema_data)
+                cid = out_cid[ch.topic] = writer.register_channel(ch.topic, ch.message_encoding, sid)
+                added_channels += 1
+            wal_cid[ch.id] = cid
+        writer.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
+        per_topic[ch.topic] += 1
+        added += 1
+    return {
+        "wal": str(wal_path(src)) if wal_path(src).is_file() else None,
+        "wal_messages": added,
+        "wal_gap": (newer[0].index - base) if newer else 0,  # messages neither the chunks nor the side file hold
+        "wal_unknown_channel": unknown,
+        "wal_torn": wal.torn,
+        "channels_added": added_channels,
     }
 
 
@@ -626,11 +688,12 @@ def crash_payload(index: int, size: int) -> bytes:
     return (index.to_bytes(8, "little") * (size // 8 + 1))[:size]
 
 
-def _crash_child(path: str, n_messages: int, chunk_size: int, payload_size: int, pause: bool) -> None:
+def _crash_child(path: str, n_messages: int, chunk_size: int, payload_size: int, pause: bool,
+                 wal: bool = False) -> None:
     """Child process of `bench_crash_recovery` and the crash tests: writes `crash_payload(i)` round-robin on
     CRASH_TOPICS and prints `durable D written W` whenever a chunk reached the kernel. With `pause` it stops
     after `n_messages` (open chunk still in memory) and waits to be SIGKILLed; it never closes the file."""
-    rec = McapRecorder(path, {"purpose": "crash-test"}, chunk_size=chunk_size, overwrite=True)
+    rec = McapRecorder(path, {"purpose": "crash-test"}, chunk_size=chunk_size, overwrite=True, wal=wal)
     for topic in CRASH_TOPICS:
         rec.channel(topic, "mimir.Test/1", {"type": "object"})
     last = -1
@@ -651,6 +714,7 @@ def bench_crash_recovery(
     chunk_size: int = 16 * 1024,
     payload_size: int = 64,
     timeout_s: float = 60.0,
+    wal: bool = False,
 ) -> dict[str, Any]:
     """SIGKILL a recorder child after `n_messages` writes, recover its file and report the recovered share.
 
@@ -665,7 +729,7 @@ def bench_crash_recovery(
     path = Path(directory) / "crash.mcap"
     code = (
         "from runtime.recording import _crash_child; "
-        f"_crash_child({str(path)!r}, {int(n_messages)}, {int(chunk_size)}, {int(payload_size)}, True)"
+        f"_crash_child({str(path)!r}, {int(n_messages)}, {int(chunk_size)}, {int(payload_size)}, True, {bool(wal)})"
     )
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -712,6 +776,8 @@ def bench_crash_recovery(
         "truncated": report["truncated"],
         "chunk_size": chunk_size,
         "payload_bytes": payload_size,
+        "wal": wal,
+        "wal_messages": report["wal_messages"],
         "recovered_path": report["output"],
         "crashed_path": str(path),
     }
@@ -727,6 +793,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     report = recover(args.input, args.output)
     tail = "tail truncated" if report["truncated"] else "file was complete"
+    if report["wal"]:
+        tail += f"; {report['wal_messages']} messages from the side file {report['wal']}"
+        if report["wal_gap"]:
+            tail += f" after a gap of {report['wal_gap']} lost messages"
     topics = ", ".join(f"{t}={n}" for t, n in sorted(report["per_topic"].items())) or "none"
     print(
         f"recovered {report['messages']} messages ({topics}) into {report['output']}; {tail}"

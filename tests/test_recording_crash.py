@@ -73,3 +73,40 @@ def test_sigkill_while_writing(tmp_path: Path) -> None:
     assert report["truncated"]
     assert durable <= report["messages"] <= durable + per_chunk
     _check_prefix(tmp_path / "out.mcap", report["messages"], size)
+
+
+def test_sigkill_paused_child_with_wal_recovers_every_written_message(tmp_path: Path) -> None:
+    """With the write-ahead side file the open chunk comes back too: all `written`, byte-identical, in order."""
+    result = bench_crash_recovery(tmp_path, n_messages=2000, chunk_size=8 * 1024, payload_size=64, timeout_s=120,
+                                  wal=True)
+    assert result["truncated"] and 0 < result["durable_reported"] < result["written"]
+    assert result["recovered"] == result["written"] and result["wal_messages"] == result["written"] - result[
+        "durable_reported"]
+    _check_prefix(Path(result["recovered_path"]), result["written"], 64)
+
+
+def test_wal_side_file_torn_tail_unknown_and_cleanup(tmp_path: Path) -> None:
+    from runtime.recording import McapRecorder
+    from runtime.wal import read_wal, wal_path
+
+    path = tmp_path / "w.mcap"
+    rec = McapRecorder(path, {"x": "y"}, chunk_size=1 << 20, wal=True)
+    rec.channel("a", "mimir.A/1", {"type": "object"})
+    for i in range(50):
+        rec.write("a", crash_payload(i, 32), 1_000 + i, i)
+    side = wal_path(path)
+    contents = read_wal(side)
+    assert len(contents.messages) == 50 and not contents.torn and contents.channels[1].topic == "a"
+    rec.flush()  # a chunk reached the file: the side file is truncated to its channel definitions
+    assert read_wal(side).messages == [] and len(read_wal(side).channels) == 1
+    rec.channel("b", "mimir.B/1", {"type": "object"})  # a channel only the side file knows
+    for i in range(50, 60):
+        rec.write("b", crash_payload(i, 32), 1_000 + i, i)
+    with open(side, "ab") as f:
+        f.write(b"\x02\x40\x00\x00\x00garbage")  # a torn record, as if killed mid-write
+    report = recover(path, tmp_path / "out.mcap")
+    assert report["messages"] == 60 and report["wal_messages"] == 10 and report["wal_torn"]
+    assert report["per_topic"] == {"a": 50, "b": 10} and report["wal_gap"] == 0
+    rec.close()
+    assert not side.exists()  # a finished file needs no side file
+    assert len(list(iter_messages(path))) == 60
