@@ -5,7 +5,9 @@ The bench process plays `slow_guidance` and publishes; a child process (`python 
 channel, worker thread, decode + validation). The publisher stamps `mono_ns` right before encode + put, the
 subscriber takes `time.monotonic_ns()` when the decoded message reaches its handler: CLOCK_MONOTONIC is one
 clock for the whole machine, so the difference is the one-way latency including codec. Messages are paced
-(`gap_s` apart) so no queue builds up; the first `warmup` of each kind are discarded.
+(`gap_s` apart) so no queue builds up; the first `warmup` of each kind are discarded. Each setting runs over
+loopback TCP and over unix sockets in a private directory (the stack's default, `_unix` keys), so the cost of
+closing the stack is measured in the same run.
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ def subscriber_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--role", choices=("sub",), required=True)
     p.add_argument("--base-port", type=int, required=True)
+    p.add_argument("--unix-dir", default=None)
     p.add_argument("--shm", type=int, choices=(0, 1), required=True)
     p.add_argument("--kinds", required=True)
     p.add_argument("--n", type=int, required=True)
@@ -97,8 +100,8 @@ def subscriber_main(argv: list[str] | None = None) -> int:
             if all(seen[k] >= need for k in kinds):
                 done.set()
 
-    node = Node("fast_planner", network=LocalNetwork(base_port=args.base_port, shared_memory=bool(args.shm)),
-                stats_period_s=0)
+    network = LocalNetwork(base_port=args.base_port, unix_dir=args.unix_dir, shared_memory=bool(args.shm))
+    node = Node("fast_planner", network=network, stats_period_s=0)
     for topic in sorted({TOPIC_OF[k] for k in kinds}):
         node.subscribe(topic, on_msg, depth=64)
     done.wait(args.timeout)
@@ -118,21 +121,26 @@ def _stats(samples_ns: list[int], sent: int) -> dict[str, float]:
 
 def bench_transport(preset: str = "tiny", n: int = 500, warmup: int = 20, gap_s: float = 0.002,
                     shm_modes: tuple[bool, ...] = (False, True), kinds: list[str] | None = None,
-                    timeout_s: float = 60.0) -> dict[str, Any]:
-    """One-way latency per message kind and shared-memory setting; keys `<kind>_<shm|noshm>` plus the headline
-    `guidance_us_p50/p99` (shared memory on, as the stack runs by default)."""
+                    timeout_s: float = 60.0, links: tuple[str, ...] = ("tcp", "unix")) -> dict[str, Any]:
+    """One-way latency per message kind, shared-memory setting and link; keys `<kind>_<shm|noshm>` (TCP) and
+    `<kind>_<shm|noshm>_unix`, plus the headlines `guidance_us_p50/p99` (TCP, shared memory on) and
+    `guidance_unix_us_p50/p99` (unix sockets, shared memory on: how the stack runs by default)."""
     msgs = transport_messages(preset)
     kinds = kinds or list(msgs)
     result: dict[str, Any] = {"n": n, "gap_ms": gap_s * 1e3,
                               "bytes": {k: len(_encoded(msgs[k])) for k in kinds}}
-    for shm in shm_modes:
-        tag = "shm" if shm else "noshm"
-        for kind, stats in _one_config(msgs, kinds, shm, n, warmup, gap_s, timeout_s).items():
-            result[f"{kind}_{tag}"] = stats
-    head = result.get("guidance_shm") or result.get("guidance_noshm")
-    if head and head.get("n"):
-        result["guidance_us_p50"] = head["us_p50"]
-        result["guidance_us_p99"] = head["us_p99"]
+    for link in links:
+        for shm in shm_modes:
+            tag = ("shm" if shm else "noshm") + ("_unix" if link == "unix" else "")
+            for kind, stats in _one_config(msgs, kinds, shm, n, warmup, gap_s, timeout_s, link).items():
+                result[f"{kind}_{tag}"] = stats
+    for suffix, prefix in (("", "guidance"), ("_unix", "guidance_unix")):
+        head = result.get(f"guidance_shm{suffix}") or result.get(f"guidance_noshm{suffix}")
+        if head and head.get("n"):
+            result[f"{prefix}_us_p50"] = head["us_p50"]
+            result[f"{prefix}_us_p99"] = head["us_p99"]
+    if result.get("guidance_us_p50") and result.get("guidance_unix_us_p50"):
+        result["guidance_unix_over_tcp_p50"] = result["guidance_unix_us_p50"] / result["guidance_us_p50"]
     return result
 
 
@@ -143,15 +151,16 @@ def _encoded(msg: Message) -> bytes:
 
 
 def _one_config(msgs: dict[str, Message], kinds: list[str], shm: bool, n: int, warmup: int, gap_s: float,
-                timeout_s: float) -> dict[str, dict[str, float]]:
+                timeout_s: float, link: str = "tcp") -> dict[str, dict[str, float]]:
     base = free_base_port()
-    network = LocalNetwork(base_port=base, shared_memory=shm)
-    with tempfile.TemporaryDirectory(prefix="mimir-bench-transport-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="mimir-bt-") as tmp:  # mkdtemp: mode 0700, short for sun_path
+        unix_dir = os.path.join(tmp, "s") if link == "unix" else None
+        network = LocalNetwork(base_port=base, unix_dir=unix_dir, shared_memory=shm)
         out = Path(tmp) / "sub.json"
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
         cmd = [sys.executable, "-m", "runtime.bench_transport", "--role", "sub", "--base-port", str(base),
                "--shm", str(int(shm)), "--kinds", ",".join(kinds), "--n", str(n), "--warmup", str(warmup),
-               "--out", str(out), "--timeout", str(timeout_s)]
+               "--out", str(out), "--timeout", str(timeout_s)] + (["--unix-dir", unix_dir] if unix_dir else [])
         log = open(Path(tmp) / "sub.log", "wb")  # noqa: SIM115 - closed below
         child = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
         node = Node("slow_guidance", network=network, stats_period_s=0)

@@ -79,4 +79,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m runtime.cli` runs this file as __main__: use the imported module's main so that its CliError
+    # is the one the subcommands raise (else theirs is another class and escapes as a traceback)
+    from runtime.cli import main as _main
+
+    sys.exit(_main())

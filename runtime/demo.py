@@ -94,12 +94,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs", help="parent directory of runs/<stamp>/")
     parser.add_argument("--timeout", type=float, default=1500.0, help="give up after this many seconds")
     parser.add_argument("--pictures", type=int, default=16, help="BEV pictures to draw (0: none)")
+    parser.add_argument("--tcp", action="store_true",
+                        help="loopback TCP on a free port range instead of unix sockets in a 0700 directory")
 
 
 def run(args: argparse.Namespace) -> int:
-    from perception.checkpoint import SHIPPED_DIR
+    from perception.checkpoint import SHIPPED_DIR, check_pair
     from runtime.launcher import Supervisor, resolve_profile, units_for_profile
-    from runtime.transport import LocalNetwork
+    from runtime.transport import BASE_PORT_ENV, LocalNetwork, launch_unix_dir
     from world.splits import parse_scenarios, parse_seeds
 
     scenarios = parse_scenarios(args.scenarios)
@@ -111,9 +113,13 @@ def run(args: argparse.Namespace) -> int:
     for kind, path in ckpts.items():
         if not path.is_file():
             raise CliError(f"no {kind} checkpoint at {path} (train one: see docs/results.md, `make checkpoint`)")
+    check_pair(ckpts["guidance"], ckpts["planner"], args.preset)  # before any process starts: one line
     out = Path(args.out) / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=False)
-    port = free_base_port()
+    # closed by default: unix sockets in <out>/launch/runtime/mimir (0700, the units' RuntimeDirectory)
+    network = LocalNetwork(base_port=free_base_port()) if args.tcp else LocalNetwork(
+        unix_dir=launch_unix_dir(out / "launch"))
+    network.endpoint("world")  # a too-long socket path is one clear error now, not a hung stack
     metadata = {
         "command": "mimir demo " + " ".join(shlex.quote(a) for a in sys.argv[2:]),
         "checkpoints": {k: {"path": str(p), "sha256_16": file_sha(p)} for k, p in ckpts.items()},
@@ -126,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     profile = resolve_profile("sim")
     profile = dataclasses.replace(
         profile,
-        env={**profile.env, "MIMIR_ZENOH_BASE_PORT": str(port)},
+        env={**profile.env, **({BASE_PORT_ENV: str(network.base_port)} if args.tcp else {})},
         unit_args={
             WORLD_UNIT: (*common, "--preset", args.preset, "--scenarios", ",".join(scenarios),
                          "--episodes", str(args.episodes), "--seeds", args.seeds, "--duration", str(args.duration),
@@ -139,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     )
     units = units_for_profile(profile)
     print(f"mimir demo: {args.episodes} episodes of {', '.join(scenarios)} in {args.mode} mode -> {out}", flush=True)
-    monitor = Monitor("default", LocalNetwork(base_port=port))
+    monitor = Monitor("default", network)
     supervisor = Supervisor(units, out / "launch")
     t0 = time.monotonic()
     ok = False

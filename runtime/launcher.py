@@ -257,6 +257,7 @@ class Unit:
     limit_core: str | None = None
     state_directory: tuple[str, ...] = ()
     runtime_directory: tuple[str, ...] = ()
+    runtime_directory_mode: int = 0o755  # RuntimeDirectoryMode= (systemd's default 0755)
     logs_directory: tuple[str, ...] = ()
     wanted_by: tuple[str, ...] = ()
     extra_args: tuple[str, ...] = ()  # appended by a launch profile; not a systemd key
@@ -411,9 +412,17 @@ def parse_unit(text: str, name: str, path: Path | None = None) -> Unit:
         limit_core=_last(svc, "LimitCORE") or None,
         state_directory=tuple(_list(svc, "StateDirectory")),
         runtime_directory=tuple(_list(svc, "RuntimeDirectory")),
+        runtime_directory_mode=_mode(_last(svc, "RuntimeDirectoryMode") or "0755", origin),
         logs_directory=tuple(_list(svc, "LogsDirectory")),
     )
     return Unit(**fields)
+
+
+def _mode(text: str, origin: str) -> int:
+    """An octal file mode such as 0700 (RuntimeDirectoryMode=)."""
+    if not re.fullmatch(r"[0-7]{3,4}", text):
+        raise ValueError(f"{origin}: RuntimeDirectoryMode={text!r} is not an octal mode like 0700")
+    return int(text, 8)
 
 
 def load_unit(units_dir: Path, name: str) -> Unit:
@@ -1174,6 +1183,8 @@ class Supervisor:
                 paths = [dirs[key] / expand(n) for n in names]
                 for p in paths:
                     p.mkdir(parents=True, exist_ok=True)
+                    if key == "runtime":  # the unix sockets live here: 0700 keeps other users out
+                        os.chmod(p, unit.runtime_directory_mode)
                 env[var] = ":".join(str(p) for p in paths)
         for env_file in unit.environment_files:
             optional = env_file.startswith("-")
@@ -1258,6 +1269,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds between status tables (default 5)")
     parser.add_argument("--set-env", action="append", default=[], metavar="VAR=VALUE",
                         help="extra environment for every unit (repeatable)")
+    parser.add_argument("--tcp", nargs="?", const=0, type=int, default=None, metavar="BASE_PORT",
+                        help="loopback TCP instead of the default unix sockets in the 0700 runtime directory "
+                             "(BASE_PORT, or a free range when omitted)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -1274,14 +1288,21 @@ def run(args: argparse.Namespace) -> int:
         if not sep or not key:
             raise ValueError(f"--set-env expects VAR=VALUE, got {item!r}")
         env[key] = value
+    if args.tcp is not None:
+        from runtime.transport import BASE_PORT_ENV, free_base_port
+
+        env[BASE_PORT_ENV] = str(args.tcp or free_base_port())
     profile = resolve_profile(args.profile)
     units = units_for_profile(profile, Path(args.units))
     run_dir = args.run_dir or REPO_ROOT / "runs" / time.strftime("launch-%Y%m%d-%H%M%S")
+    _check_endpoints({**os.environ, **profile.env, **env}, Path(run_dir))
     stop_requested = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop_requested.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         with Supervisor(units, run_dir, env) as supervisor:
             print(f"mimir launch: profile {profile.name} ({', '.join(supervisor.order)}); run dir {run_dir}",
+                  flush=True)
+            print(f"mimir launch: endpoints: {_endpoints_line({**os.environ, **profile.env, **env}, run_dir)}",
                   flush=True)
             supervisor.start(wait=False)
             _print_table(supervisor, 0.0)
@@ -1310,6 +1331,28 @@ def run(args: argparse.Namespace) -> int:
         print(f"mimir launch: failed units: {', '.join(failed)} (logs in {run_dir / 'logs'})", file=sys.stderr)
         return 1
     return 0
+
+
+def _check_endpoints(env: Mapping[str, str], run_dir: Path) -> None:
+    """Before starting anything: the TCP range is free, or the unix socket paths fit in sun_path."""
+    from runtime.transport import BASE_PORT_ENV, LocalNetwork, check_ports_free, launch_unix_dir
+
+    if env.get(BASE_PORT_ENV):
+        port = env[BASE_PORT_ENV]
+        if not (port.isdigit() and 1024 <= int(port) <= 65000):
+            raise ValueError(f"{BASE_PORT_ENV}={port!r} must be a port number in 1024..65000")
+        check_ports_free(int(port))
+    else:
+        LocalNetwork(unix_dir=launch_unix_dir(run_dir)).endpoint("slow_guidance")
+
+
+def _endpoints_line(env: Mapping[str, str], run_dir: Path) -> str:
+    """Where tools (`mimir stats`) connect: the unix directory, or the explicit TCP ports."""
+    from runtime.transport import BASE_PORT_ENV, launch_unix_dir
+
+    if env.get(BASE_PORT_ENV):
+        return f"loopback TCP from 127.0.0.1:{env[BASE_PORT_ENV]} (--base-port {env[BASE_PORT_ENV]})"
+    return f"unix sockets in {launch_unix_dir(run_dir)} (mode 0700; tools: --unix-dir {launch_unix_dir(run_dir)})"
 
 
 def _print_table(supervisor: Supervisor, elapsed_s: float) -> None:

@@ -26,7 +26,7 @@ import zenoh
 
 from runtime import foxglove
 from runtime.node import Node
-from runtime.recording import McapRecorder
+from runtime.recording import DiskFullError, McapRecorder
 from runtime.service_base import add_common_arguments, network_from_args, serve, setup_process
 from schemas.arrays import MessageError
 from schemas.codec import decode
@@ -64,9 +64,15 @@ class Recorder:
         wal: bool = True,
     ) -> None:
         self.node = node
+        self.failure: str | None = None  # set when the disk filled up: the recording stopped, the file is sealed
         out = Path(out)
         if out.suffix != ".mcap":  # a directory: <dir>/session.mcap
-            out.mkdir(parents=True, exist_ok=True)
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(f"cannot create recording directory {out}: {exc.strerror or exc}") from None
+            if not os.access(out, os.W_OK | os.X_OK):
+                raise ValueError(f"recording directory {out} is not writable")
             if (out / "session.mcap").exists():  # left by a killed predecessor: keep it, start a new file
                 out = out / time.strftime(f"session-%Y%m%d-%H%M%S-{os.getpid()}.mcap")
         meta = {"commit": git_commit(), "namespace": node.namespace, **(metadata or {})}
@@ -99,6 +105,12 @@ class Recorder:
             key_expr, payload, log_ns = item
             try:
                 self._write(key_expr, payload, log_ns)
+            except DiskFullError as exc:  # the file is sealed; stop the node with one clear line
+                self.node.stats.reject("disk_full")
+                if self.failure is None:
+                    self.failure = str(exc)
+                    log.error("recording stopped: %s", exc)
+                    self.node.shutdown.set()
             except Exception:  # one bad message must not stop the recording
                 self.node.stats.reject("write_error")
                 log.exception("recorder: cannot write a message on %s", key_expr)
@@ -181,18 +193,24 @@ def run(args: argparse.Namespace) -> int:
     if not isinstance(metadata, dict):
         raise ValueError("--metadata must be a JSON object")
     node = Node("recorder", args.namespace, network_from_args(args))
-    recorder = Recorder(
-        node,
-        args.out,
-        metadata,
-        chunk_size=args.chunk_kb * 1024,
-        split_bytes=int(args.split_mb * 1e6) if args.split_mb else None,
-        split_seconds=args.split_s,
-        viz=not args.no_viz,
-        wal=not args.no_wal,
-    )
+    try:
+        recorder = Recorder(
+            node,
+            args.out,
+            metadata,
+            chunk_size=args.chunk_kb * 1024,
+            split_bytes=int(args.split_mb * 1e6) if args.split_mb else None,
+            split_seconds=args.split_s,
+            viz=not args.no_viz,
+            wal=not args.no_wal,
+        )
+    except BaseException:
+        node.close()  # an open zenoh session must not be left to the interpreter's finalizers
+        raise
     try:
         serve(node, f"recording mimir/{args.namespace}/** to {args.out}")
     finally:
         recorder.close()
+    if recorder.failure:
+        raise ValueError(f"recording stopped: {recorder.failure}")
     return 0

@@ -12,6 +12,8 @@ at most the open chunk (bounded by `chunk_size` bytes and, optionally, `flush_in
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import json
 import os
 import re
@@ -61,6 +63,15 @@ __all__ = [
 ]
 
 
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+# What `seal_at` appends: DataEnd (opcode 0x0F, crc 0), Footer (opcode 0x02, no summary), the closing magic.
+_SEAL = b"\x0f" + (4).to_bytes(8, "little") + bytes(4) + b"\x02" + (20).to_bytes(8, "little") + bytes(20) + MCAP_MAGIC
+
+
+class DiskFullError(ValueError):
+    """The disk (or the file-size limit) is full: the file was cut back to its last whole chunk and sealed."""
+
+
 class _DirectFile:
     """A write-through file for the mcap Writer: each `write` is an `os.write`, so finished chunks are in the
     kernel at once and survive a SIGKILL of this process (not a power cut unless `fsync_chunks`)."""
@@ -79,6 +90,18 @@ class _DirectFile:
 
     def tell(self) -> int:
         return self._pos
+
+    def seal_at(self, pos: int) -> bool:
+        """Cut the file back to `pos` (a record boundary) and end it with DataEnd + Footer + magic: a valid MCAP
+        without a summary (readers scan it). False when even those 50 bytes do not fit."""
+        try:
+            os.ftruncate(self._fd, pos)
+            os.lseek(self._fd, pos, os.SEEK_SET)
+            self._pos = pos
+            self.write(_SEAL)
+            return True
+        except OSError:
+            return False
 
     def flush(self) -> None:
         """Nothing is buffered here; kept because the mcap Writer calls it."""
@@ -177,6 +200,8 @@ class McapRecorder:
         self._messages_in_file = 0
         self._file_first_log_ns: int | None = None
         self._last_chunk_mono = time.monotonic()
+        self._good_pos = 0  # file offset after the last record run known to be complete (header or chunk)
+        self.disk_full: str | None = None
         self._bytes_in_closed_files = 0
         self._closed = False
         self._stream: _DirectFile | None = None
@@ -197,11 +222,18 @@ class McapRecorder:
         path = self._next_path()
         if path.exists() and not self._overwrite:
             raise ValueError(f"{path} already exists; choose another path or pass overwrite=True")
-        self._stream = _DirectFile(path)
+        try:
+            self._stream = _DirectFile(path)
+        except OSError as exc:
+            raise ValueError(f"cannot create recording {path}: {exc.strerror or exc}") from None
         self._writer = Writer(self._stream, chunk_size=self._chunk_size, compression=self._compression)
-        self._writer.start(profile="", library="mimir-runtime")
-        self._writer.add_metadata(METADATA_NAME, self._metadata)
-        self._writer.add_metadata(FILE_METADATA_NAME, {"index": str(len(self.files)), "name": path.name})
+        try:
+            self._writer.start(profile="", library="mimir-runtime")
+            self._writer.add_metadata(METADATA_NAME, self._metadata)
+            self._writer.add_metadata(FILE_METADATA_NAME, {"index": str(len(self.files)), "name": path.name})
+        except OSError as exc:
+            self._stream.close()
+            raise ValueError(f"cannot write recording {path}: {exc.strerror or exc}") from None
         for name, data in self._schemas:
             self._writer.register_schema(name=name, encoding=SCHEMA_ENCODING, data=data)
         for topic, (_cid, key, encoding) in self._channels.items():
@@ -213,6 +245,7 @@ class McapRecorder:
         self.files.append(path)
         self._messages_in_file = 0
         self._file_first_log_ns = None
+        self._good_pos = self._stream.tell()
 
     def _finish_file(self) -> None:
         assert self._writer is not None and self._stream is not None
@@ -271,13 +304,14 @@ class McapRecorder:
                     )
                 return known[0]
             assert self._writer is not None
-            if key not in self._schemas:
-                self._schemas[key] = self._writer.register_schema(
-                    name=schema_name, encoding=SCHEMA_ENCODING, data=key[1]
+            with self._disk_guard():
+                if key not in self._schemas:
+                    self._schemas[key] = self._writer.register_schema(
+                        name=schema_name, encoding=SCHEMA_ENCODING, data=key[1]
+                    )
+                cid = self._writer.register_channel(
+                    topic=topic, message_encoding=message_encoding, schema_id=self._schemas[key]
                 )
-            cid = self._writer.register_channel(
-                topic=topic, message_encoding=message_encoding, schema_id=self._schemas[key]
-            )
             self._channels[topic] = (cid, key, message_encoding)
             if self._wal is not None:
                 self._wal.channel(WalChannel(cid, topic, schema_name, SCHEMA_ENCODING, key[1], message_encoding))
@@ -296,19 +330,20 @@ class McapRecorder:
             known = self._channels.get(topic)
             if known is None:
                 raise ValueError(f"no channel for topic {topic!r}; call channel() first")
-            self._maybe_split(log_time_ns)
-            assert self._writer is not None and self._stream is not None
-            before = self._stream.tell()
-            if self._wal is not None:
-                self._wal.message(self._messages_in_file, known[0], log_time_ns, publish_time_ns, sequence,
-                                  bytes(payload))
-            self._writer.add_message(
-                channel_id=known[0],
-                log_time=log_time_ns,
-                data=bytes(payload),
-                publish_time=publish_time_ns,
-                sequence=sequence,
-            )
+            with self._disk_guard():
+                self._maybe_split(log_time_ns)
+                assert self._writer is not None and self._stream is not None
+                before = self._stream.tell()
+                if self._wal is not None:
+                    self._wal.message(self._messages_in_file, known[0], log_time_ns, publish_time_ns, sequence,
+                                      bytes(payload))
+                self._writer.add_message(
+                    channel_id=known[0],
+                    log_time=log_time_ns,
+                    data=bytes(payload),
+                    publish_time=publish_time_ns,
+                    sequence=sequence,
+                )
             self.messages_per_topic[topic] += 1
             self.payload_bytes += len(payload)
             self._messages_in_file += 1
@@ -320,8 +355,7 @@ class McapRecorder:
                 self._flush_interval_s is not None
                 and time.monotonic() - self._last_chunk_mono >= self._flush_interval_s
             ):
-                self._writer.flush()
-                self._chunk_done()
+                self._flush_chunk()
 
     def write_json(
         self,
@@ -350,20 +384,60 @@ class McapRecorder:
         """Close the open chunk now (bounds loss in time when messages are rare)."""
         with self._lock:
             self._check_open()
-            assert self._writer is not None
+            self._flush_chunk()
+
+    def _flush_chunk(self) -> None:
+        assert self._writer is not None
+        with self._disk_guard():
             self._writer.flush()
-            self._chunk_done()
+        self._chunk_done()
+
+    @contextlib.contextmanager
+    def _disk_guard(self) -> Iterator[None]:
+        """ENOSPC / EFBIG / EDQUOT inside: seal the file (`_disk_full`) and raise DiskFullError instead."""
+        try:
+            yield
+        except OSError as exc:
+            if exc.errno not in DISK_FULL_ERRNOS:
+                raise
+            raise self._disk_full(exc) from None
+
+    def _disk_full(self, exc: OSError) -> DiskFullError:
+        """Seal the file at its last whole chunk, keep the side file for `recover`, refuse further writes."""
+        assert self._stream is not None
+        path = self.files[-1]
+        sealed = self._stream.seal_at(self._good_pos)
+        self._stream.close()
+        self._stream = None
+        self._writer = None
+        kept_wal = self._wal is not None
+        if self._wal is not None:
+            self._wal.close(delete=False)
+            self._wal = None
+        self._closed = True
+        total = sum(self.messages_per_topic.values())
+        self.disk_full = (
+            f"{path}: disk full ({os.strerror(exc.errno or 0)}) after {total} messages; "
+            + (f"cut back to its last whole chunk ({self.durable_messages} messages) and closed readable"
+               if sealed else "left unfinished (salvage it with `mimir mcap recover`)")
+            + ("; the side file keeps the rest for `mimir mcap recover`" if kept_wal else "")
+        )
+        return DiskFullError(self.disk_full)
 
     def _chunk_done(self) -> None:
         self.chunks_flushed += 1
         self.durable_messages = sum(self.messages_per_topic.values())
         self._last_chunk_mono = time.monotonic()
+        if self._stream is not None:
+            self._good_pos = self._stream.tell()
         if self._fsync and self._stream is not None:
             self._stream.fsync()
         if self._wal is not None:  # after the chunk is in the kernel (and synced, with fsync_chunks)
             self._wal.reset()
 
     def _check_open(self) -> None:
+        if self.disk_full:
+            raise DiskFullError(self.disk_full)
         if self._closed:
             raise ValueError(f"recorder for {self._base} is closed")
 
@@ -373,7 +447,8 @@ class McapRecorder:
         with self._lock:
             if self._closed:
                 return
-            self._finish_file()
+            with self._disk_guard():
+                self._finish_file()
             self._closed = True
 
     def __enter__(self) -> McapRecorder:

@@ -30,12 +30,13 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def network_from_args(args: argparse.Namespace) -> LocalNetwork:
+    """--unix-dir, else an explicit --base-port (TCP), else the environment (the units' unix directory)."""
+    if args.unix_dir:
+        return LocalNetwork(unix_dir=args.unix_dir, shared_memory=not args.no_shm)
+    if args.base_port is not None:
+        return LocalNetwork(base_port=args.base_port, shared_memory=not args.no_shm)
     env = LocalNetwork.from_env()
-    return LocalNetwork(
-        base_port=args.base_port if args.base_port is not None else env.base_port,
-        unix_dir=args.unix_dir or env.unix_dir,
-        shared_memory=not args.no_shm,
-    )
+    return LocalNetwork(base_port=env.base_port, unix_dir=env.unix_dir, shared_memory=not args.no_shm)
 
 
 def setup_process(args: argparse.Namespace, name: str) -> None:

@@ -5,6 +5,11 @@ Topology: a loopback peer mesh. Each stack node listens on its own port `base_po
 127.0.0.1 (or on a unix socket in a directory) and connects to every other node's endpoint; zenoh retries
 connects to endpoints not up yet, so start order does not matter and a restarted node rejoins by itself.
 Tools (`mimir stats`, tests, benchmarks) connect without listening.
+
+Closed by default: the shipped units set `MIMIR_ZENOH_UNIX_DIR=%t/mimir`, their `RuntimeDirectory=mimir`
+with `RuntimeDirectoryMode=0700`, so under `mimir launch` / `mimir demo` (and systemd) the stack has no TCP
+listener at all and only the owning user can reach its sockets. Loopback TCP is the explicit option: an
+explicitly set `MIMIR_ZENOH_BASE_PORT` (what `--tcp` sets) wins over the unix directory.
 """
 
 from __future__ import annotations
@@ -21,6 +26,13 @@ NODE_INDEX = {"world": 0, "slow_guidance": 1, "fast_planner": 2, "recorder": 3}
 DEFAULT_BASE_PORT = 7447
 BASE_PORT_ENV = "MIMIR_ZENOH_BASE_PORT"
 UNIX_DIR_ENV = "MIMIR_ZENOH_UNIX_DIR"
+RUNTIME_SUBDIR = "mimir"  # the units' RuntimeDirectory=: the sockets live in <runtime root>/mimir/
+_SUN_PATH_MAX = 107  # sockaddr_un.sun_path is 108 bytes with the terminating NUL
+
+
+def launch_unix_dir(run_dir: str | os.PathLike[str]) -> str:
+    """Where a stack launched by the Supervisor into `run_dir` keeps its sockets (%t/mimir, %t = run_dir/runtime)."""
+    return os.path.join(os.path.abspath(run_dir), "runtime", RUNTIME_SUBDIR)
 
 
 @dataclass(frozen=True)
@@ -37,13 +49,19 @@ class LocalNetwork:
         port = os.environ.get(BASE_PORT_ENV)
         if port is not None and not (port.isdigit() and 1024 <= int(port) <= 65000):
             raise ValueError(f"{BASE_PORT_ENV}={port!r} must be a port number in 1024..65000")
-        return cls(base_port=int(port) if port else DEFAULT_BASE_PORT, unix_dir=os.environ.get(UNIX_DIR_ENV))
+        if port:  # TCP asked for explicitly: it wins over the units' default unix directory
+            return cls(base_port=int(port))
+        return cls(unix_dir=os.environ.get(UNIX_DIR_ENV) or None)
 
     def endpoint(self, node: str) -> str:
         if node not in NODE_INDEX:
             raise ValueError(f"unknown node {node!r}; nodes are {sorted(NODE_INDEX)}")
         if self.unix_dir:
-            return f"unixsock-stream/{os.path.join(os.path.abspath(self.unix_dir), node + '.sock')}"
+            path = os.path.join(os.path.abspath(self.unix_dir), node + ".sock")
+            if len(os.fsencode(path)) > _SUN_PATH_MAX:
+                raise ValueError(f"unix socket path {path} is longer than {_SUN_PATH_MAX} bytes; use a shorter "
+                                 "run directory (--run-dir / --out) or --tcp")
+            return f"unixsock-stream/{path}"
         return f"tcp/127.0.0.1:{self.base_port + NODE_INDEX[node]}"
 
     def config(self, node: str | None) -> zenoh.Config:
@@ -81,12 +99,29 @@ def check_local_endpoint(endpoint: str) -> None:
 
 def open_session(network: LocalNetwork, node: str | None) -> zenoh.Session:
     if network.unix_dir:
-        os.makedirs(network.unix_dir, exist_ok=True)
+        os.makedirs(network.unix_dir, mode=0o700, exist_ok=True)  # only if the launcher did not make it
         if node is not None:  # a socket file left by a killed predecessor blocks the listen
             path = network.endpoint(node).split("/", 1)[1]
             if os.path.exists(path):
                 os.unlink(path)
-    return zenoh.open(network.config(node))
+    try:
+        return zenoh.open(network.config(node))
+    except zenoh.ZError as exc:  # e.g. the listen port is taken by another stack: one line, not a traceback
+        where = network.endpoint(node) if node is not None else "its peers"
+        first = (str(exc).splitlines() or ["?"])[0].split(" at /")[0]
+        raise ValueError(f"cannot open the zenoh session of {node or 'a tool'} on {where}: {first}") from None
+
+
+def check_ports_free(base_port: int, span: int = len(NODE_INDEX)) -> None:
+    """One-line ValueError when a port of the stack's TCP range is already taken (another stack, another app)."""
+    for port in range(base_port, base_port + span):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError as exc:
+                raise ValueError(f"port 127.0.0.1:{port} of the stack's range {base_port}..{base_port + span - 1} "
+                                 f"is already in use ({exc.strerror}); pick another base port, or leave TCP out "
+                                 "for the default unix sockets") from None
 
 
 def free_base_port(span: int = len(NODE_INDEX)) -> int:

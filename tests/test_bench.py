@@ -32,8 +32,9 @@ def test_bench_rejects_unknown_section(capsys: pytest.CaptureFixture[str]) -> No
 def test_tiny_transport_run_between_two_processes() -> None:
     res = bench_transport("tiny", n=15, warmup=5, shm_modes=(True,), kinds=["guidance", "sensor_frame"])
     json.dumps(res)  # serialisable
-    for kind in ("guidance_shm", "sensor_frame_shm"):
+    for kind in ("guidance_shm", "sensor_frame_shm", "guidance_shm_unix", "sensor_frame_shm_unix"):
         assert res[kind]["n"] + res[kind]["dropped"] == 15
         assert res[kind]["n"] > 0 and 0 < res[kind]["us_p50"] <= res[kind]["us_p99"]
     assert res["guidance_us_p99"] == res["guidance_shm"]["us_p99"]
+    assert res["guidance_unix_us_p50"] == res["guidance_shm_unix"]["us_p50"] and res["guidance_unix_over_tcp_p50"] > 0
     assert res["bytes"]["guidance"] > 16384

@@ -327,7 +327,7 @@ def test_c_sigkill_planner_is_restarted(stack: Stack) -> None:
     assert timeline["exit_event_s"] < 1.0
 
 
-def test_d_sigkill_recorder_recovers_up_to_last_chunk(stack: Stack) -> None:
+def test_d_sigkill_recorder_recovers_every_written_frame(stack: Stack) -> None:
     world = stack.world
     stack.ready()
     rec_dir = stack.run_dir / "state" / "mimir" / "recordings"
@@ -365,9 +365,11 @@ def test_d_sigkill_recorder_recovers_up_to_last_chunk(stack: Stack) -> None:
         "per_topic": rep["per_topic"],
         "restarted_ready_s": round(first_ready(stack, t_kill)[0].wall - t_kill, 3),
     }
+    timeline["wal_messages"] = rep["wal_messages"]
     report("sigkill_recorder", timeline)
-    # the recorder flushes a chunk at least every second (flush_interval_s=1.0): lose at most ~1 s + queue
-    assert len(lost) <= 2 * RATE_HZ, timeline
+    # the write-ahead side file holds the open chunk: only what was still in flight to the writer may be lost
+    assert rep["wal_messages"] > 0 and rep["wal_gap"] == 0, timeline
+    assert len(lost) <= 1, timeline
 
 
 def first_ready(stack: Stack, wall: float) -> list[Event]:
