@@ -137,23 +137,61 @@ def is_legacy_file(path: str | Path) -> bool:
     return head == _ZIP_MAGIC or head[:1] == _PICKLE_MAGIC
 
 
-def decode_checkpoint(data: bytes, path: str | Path) -> dict[str, Any]:
-    """Parse and verify safetensors bytes; one-line ValueError naming `path` and what is wrong."""
-    if data[:4] == _ZIP_MAGIC or data[:1] == _PICKLE_MAGIC:
+def _header_metadata(head: bytes, size: int, path: str | Path) -> dict[str, str]:
+    """The `__metadata__` of a safetensors header (`head` = the file's first bytes, `size` = its length)."""
+    if head[:4] == _ZIP_MAGIC or head[:1] == _PICKLE_MAGIC:
         raise ValueError(f"{path} is a legacy pickle checkpoint ({LEGACY_FORMAT}), which can run code when "
                          f"loaded; if you trust where it came from, convert it: mimir checkpoint convert {path}")
-    if len(data) < 8:
-        raise ValueError(f"{path} is truncated or not a checkpoint ({len(data)} bytes)")
-    (n,) = struct.unpack("<Q", data[:8])
-    if n > _MAX_HEADER or 8 + n > len(data):
-        raise ValueError(f"{path} is truncated or not a checkpoint (header of {n} bytes, file of {len(data)})")
+    if size < 8:
+        raise ValueError(f"{path} is truncated or not a checkpoint ({size} bytes)")
+    (n,) = struct.unpack("<Q", head[:8])
+    if n > _MAX_HEADER or 8 + n > size or 8 + n > len(head):
+        raise ValueError(f"{path} is truncated or not a checkpoint (header of {n} bytes, file of {size})")
     try:
-        header = json.loads(data[8:8 + n])
+        header = json.loads(head[8:8 + n])
         meta = header.get("__metadata__") or {}
     except (ValueError, AttributeError):
         raise ValueError(f"{path} is corrupt: its header is not JSON") from None
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint (format {meta.get('format')!r})")
+    return meta
+
+
+def checkpoint_info(path: str | Path) -> dict[str, Any]:
+    """kind, preset, vocab_id, epoch from the header alone (no tensors read, no digest check): a fast
+    pre-flight, e.g. that a guidance and a planner checkpoint share a vocabulary before a stack starts."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) == 8 and head[:4] != _ZIP_MAGIC and head[:1] != _PICKLE_MAGIC:
+            head += f.read(min(struct.unpack("<Q", head)[0], _MAX_HEADER))
+    meta = _header_metadata(head, size, path)
+    try:
+        tree = json.loads(meta["tree"])
+        return {k: tree.get(k) for k in ("kind", "preset", "vocab_id", "epoch")}
+    except (KeyError, ValueError, AttributeError):
+        raise ValueError(f"{path} is corrupt: bad metadata tree") from None
+
+
+def check_pair(guidance: str | Path, planner: str | Path, preset: str | None = None) -> None:
+    """One-line ValueError when a guidance and a planner checkpoint cannot run together."""
+    g, p = checkpoint_info(guidance), checkpoint_info(planner)
+    for path, info, kind in ((guidance, g, "guidance"), (planner, p, "planner")):
+        if info["kind"] != kind:
+            raise ValueError(f"{path} holds a {info['kind']!r} model, expected {kind!r}")
+        if preset is not None and info["preset"] != preset:
+            raise ValueError(f"{path} was trained for preset {info['preset']!r}, not {preset!r}")
+    if g["vocab_id"] != p["vocab_id"]:
+        raise ValueError(f"guidance {guidance} uses vocabulary {g['vocab_id']} but planner {planner} uses "
+                         f"{p['vocab_id']}: use checkpoints of one training run")
+
+
+def decode_checkpoint(data: bytes, path: str | Path) -> dict[str, Any]:
+    """Parse and verify safetensors bytes; one-line ValueError naming `path` and what is wrong."""
+    meta = _header_metadata(data, len(data), path)
     try:
         tensors = st_load(data)
     except Exception as exc:  # noqa: BLE001 - safetensors raises its own error types
