@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("runtime.recorder", "record a live stack to MCAP"),
     "replay": ("runtime.replay", "replay a recording through one node and compare its outputs"),
     "mcap recover": ("runtime.recording", "salvage an unfinished MCAP file"),
+    "chaos": ("runtime.longrun", "the real stack for minutes under seeded random faults; invariants counted"),
+    "soak": ("runtime.longrun", "the real stack for minutes: RSS growth, FPS drift, restarts, a plan per frame"),
     "checkpoint convert": ("training.checkpoint_cli", "rewrite trusted legacy pickle checkpoints as safetensors"),
     "checkpoint check": ("training.checkpoint_cli", "verify checkpoint files (format, digest, vocabulary)"),
     "stats": ("runtime.stats", "live per-module FPS/latency table from the stats topics"),

@@ -101,7 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from perception.checkpoint import SHIPPED_DIR, check_pair
     from runtime.launcher import Supervisor, resolve_profile, units_for_profile
-    from runtime.transport import BASE_PORT_ENV, LocalNetwork, launch_unix_dir
+    from runtime.transport import BASE_PORT_ENV, LocalNetwork, unix_dir_in
     from world.splits import parse_scenarios, parse_seeds
 
     scenarios = parse_scenarios(args.scenarios)
@@ -116,10 +116,7 @@ def run(args: argparse.Namespace) -> int:
     check_pair(ckpts["guidance"], ckpts["planner"], args.preset)  # before any process starts: one line
     out = Path(args.out) / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=False)
-    # closed by default: unix sockets in <out>/launch/runtime/mimir (0700, the units' RuntimeDirectory)
-    network = LocalNetwork(base_port=free_base_port()) if args.tcp else LocalNetwork(
-        unix_dir=launch_unix_dir(out / "launch"))
-    network.endpoint("world")  # a too-long socket path is one clear error now, not a hung stack
+    port = free_base_port() if args.tcp else None  # default: unix sockets in the units' 0700 RuntimeDirectory
     metadata = {
         "command": "mimir demo " + " ".join(shlex.quote(a) for a in sys.argv[2:]),
         "checkpoints": {k: {"path": str(p), "sha256_16": file_sha(p)} for k, p in ckpts.items()},
@@ -132,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     profile = resolve_profile("sim")
     profile = dataclasses.replace(
         profile,
-        env={**profile.env, **({BASE_PORT_ENV: str(network.base_port)} if args.tcp else {})},
+        env={**profile.env, **({BASE_PORT_ENV: str(port)} if port else {})},
         unit_args={
             WORLD_UNIT: (*common, "--preset", args.preset, "--scenarios", ",".join(scenarios),
                          "--episodes", str(args.episodes), "--seeds", args.seeds, "--duration", str(args.duration),
@@ -145,8 +142,9 @@ def run(args: argparse.Namespace) -> int:
     )
     units = units_for_profile(profile)
     print(f"mimir demo: {args.episodes} episodes of {', '.join(scenarios)} in {args.mode} mode -> {out}", flush=True)
-    monitor = Monitor("default", network)
     supervisor = Supervisor(units, out / "launch")
+    network = LocalNetwork(base_port=port) if port else LocalNetwork(unix_dir=unix_dir_in(supervisor.runtime_root))
+    monitor = Monitor("default", network)
     t0 = time.monotonic()
     ok = False
     try:

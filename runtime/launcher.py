@@ -418,6 +418,24 @@ def parse_unit(text: str, name: str, path: Path | None = None) -> Unit:
     return Unit(**fields)
 
 
+def _runtime_root(run_dir: Path) -> tuple[Path, bool]:
+    """The runtime root (%t) of a run: run_dir/runtime, or, when that is too long for unix socket paths
+    (sun_path is 108 bytes), a fresh 0700 directory in the temp dir that run_dir/runtime links to.
+    Returns (root, made_here)."""
+    runtime = run_dir / "runtime"
+    if len(os.fsencode(os.path.abspath(runtime))) <= 64:  # room for /mimir/<node>.sock
+        runtime.mkdir(parents=True, exist_ok=True)
+        return runtime, False
+    import tempfile
+
+    short = Path(tempfile.mkdtemp(prefix="mimir-rt-"))  # mode 0700
+    with contextlib.suppress(OSError):
+        if runtime.is_symlink() or not runtime.exists():
+            runtime.unlink(missing_ok=True)
+            runtime.symlink_to(short, target_is_directory=True)
+    return short, True
+
+
 def _mode(text: str, origin: str) -> int:
     """An octal file mode such as 0700 (RuntimeDirectoryMode=)."""
     if not re.fullmatch(r"[0-7]{3,4}", text):
@@ -667,8 +685,9 @@ class Supervisor:
         self.default_cwd = Path(default_cwd)
         self.env_overrides = dict(env_overrides or {})
         self.tick_s = tick_s
-        for sub in ("logs", "state", "runtime", "cache"):
+        for sub in ("logs", "state", "cache"):
             (self.run_dir / sub).mkdir(parents=True, exist_ok=True)
+        self.runtime_root, self._own_runtime = _runtime_root(self.run_dir)  # %t: where unit sockets live
         self._t0 = time.monotonic()
         self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
@@ -764,6 +783,8 @@ class Supervisor:
                 run.log = None
         self._selector.close()
         self._events_file.close()
+        if self._own_runtime:  # a short private directory made for the sockets: nothing in it outlives the run
+            shutil.rmtree(self.runtime_root, ignore_errors=True)
         _LIVE_SUPERVISORS.discard(self)
 
     def __enter__(self) -> Supervisor:
@@ -1155,7 +1176,8 @@ class Supervisor:
     def _command(self, run: _Run) -> tuple[list[str], dict[str, str], str]:
         """ExecStart argv, environment and working directory for one start of a unit."""
         unit = run.unit
-        dirs = {key: self.run_dir / key for key in ("runtime", "state", "logs", "cache")}
+        dirs = {key: self.run_dir / key for key in ("state", "logs", "cache")}
+        dirs["runtime"] = self.runtime_root
         spec = {
             "n": unit.name, "N": unit.name.rsplit(".", 1)[0], "p": unit.prefix, "i": unit.instance,
             "I": unit.instance, "j": unit.prefix.rsplit("-", 1)[-1], "t": str(dirs["runtime"]),
@@ -1297,12 +1319,14 @@ def run(args: argparse.Namespace) -> int:
     run_dir = args.run_dir or REPO_ROOT / "runs" / time.strftime("launch-%Y%m%d-%H%M%S")
     _check_endpoints({**os.environ, **profile.env, **env}, Path(run_dir))
     stop_requested = threading.Event()
+    start_requested = threading.Event()  # SIGUSR1: start every unit that is not running (`systemctl start` again)
     previous = {sig: signal.signal(sig, lambda *_: stop_requested.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda *_: start_requested.set())
     try:
         with Supervisor(units, run_dir, env) as supervisor:
             print(f"mimir launch: profile {profile.name} ({', '.join(supervisor.order)}); run dir {run_dir}",
                   flush=True)
-            print(f"mimir launch: endpoints: {_endpoints_line({**os.environ, **profile.env, **env}, run_dir)}",
+            print(f"mimir launch: endpoints: {_endpoints_line({**os.environ, **profile.env, **env}, supervisor)}",
                   flush=True)
             supervisor.start(wait=False)
             _print_table(supervisor, 0.0)
@@ -1319,6 +1343,9 @@ def run(args: argparse.Namespace) -> int:
                 if now >= next_table:
                     _print_table(supervisor, now - started)
                     next_table = now + args.status_every
+                if start_requested.is_set():
+                    start_requested.clear()
+                    supervisor.start(wait=False)
                 stop_requested.wait(0.2)
             print("mimir launch: stopping", flush=True)
             supervisor.stop()
@@ -1334,25 +1361,24 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_endpoints(env: Mapping[str, str], run_dir: Path) -> None:
-    """Before starting anything: the TCP range is free, or the unix socket paths fit in sun_path."""
-    from runtime.transport import BASE_PORT_ENV, LocalNetwork, check_ports_free, launch_unix_dir
+    """Before starting anything: an explicit TCP range is valid and free."""
+    from runtime.transport import BASE_PORT_ENV, check_ports_free
 
     if env.get(BASE_PORT_ENV):
         port = env[BASE_PORT_ENV]
         if not (port.isdigit() and 1024 <= int(port) <= 65000):
             raise ValueError(f"{BASE_PORT_ENV}={port!r} must be a port number in 1024..65000")
         check_ports_free(int(port))
-    else:
-        LocalNetwork(unix_dir=launch_unix_dir(run_dir)).endpoint("slow_guidance")
 
 
-def _endpoints_line(env: Mapping[str, str], run_dir: Path) -> str:
+def _endpoints_line(env: Mapping[str, str], supervisor: Supervisor) -> str:
     """Where tools (`mimir stats`) connect: the unix directory, or the explicit TCP ports."""
-    from runtime.transport import BASE_PORT_ENV, launch_unix_dir
+    from runtime.transport import BASE_PORT_ENV, unix_dir_in
 
     if env.get(BASE_PORT_ENV):
         return f"loopback TCP from 127.0.0.1:{env[BASE_PORT_ENV]} (--base-port {env[BASE_PORT_ENV]})"
-    return f"unix sockets in {launch_unix_dir(run_dir)} (mode 0700; tools: --unix-dir {launch_unix_dir(run_dir)})"
+    where = unix_dir_in(supervisor.runtime_root)
+    return f"unix sockets in {where} (mode 0700; tools: --unix-dir {where})"
 
 
 def _print_table(supervisor: Supervisor, elapsed_s: float) -> None:

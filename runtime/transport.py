@@ -30,9 +30,9 @@ RUNTIME_SUBDIR = "mimir"  # the units' RuntimeDirectory=: the sockets live in <r
 _SUN_PATH_MAX = 107  # sockaddr_un.sun_path is 108 bytes with the terminating NUL
 
 
-def launch_unix_dir(run_dir: str | os.PathLike[str]) -> str:
-    """Where a stack launched by the Supervisor into `run_dir` keeps its sockets (%t/mimir, %t = run_dir/runtime)."""
-    return os.path.join(os.path.abspath(run_dir), "runtime", RUNTIME_SUBDIR)
+def unix_dir_in(runtime_root: str | os.PathLike[str]) -> str:
+    """Where a stack keeps its sockets under a runtime root (%t/mimir; the Supervisor's `runtime_root`)."""
+    return os.path.join(os.path.abspath(runtime_root), RUNTIME_SUBDIR)
 
 
 @dataclass(frozen=True)

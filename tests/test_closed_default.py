@@ -30,7 +30,7 @@ import pytest
 import zenoh
 
 from runtime.launcher import DEFAULT_UNITS_DIR, Supervisor, load_unit, resolve_profile, units_for_profile
-from runtime.transport import BASE_PORT_ENV, UNIX_DIR_ENV, LocalNetwork, launch_unix_dir
+from runtime.transport import BASE_PORT_ENV, UNIX_DIR_ENV, LocalNetwork, unix_dir_in
 from schemas.arrays import MessageError
 from schemas.codec import decode
 from schemas.messages import ModuleStats
@@ -62,8 +62,8 @@ def test_explicit_port_wins_over_the_unix_default(monkeypatch: pytest.MonkeyPatc
 
 @pytest.fixture(scope="module")
 def unix_stack() -> Iterator[tuple[Supervisor, str]]:
-    """The vehicle units with stand-ins and the shipped defaults (no port): a run dir short enough for sun_path."""
-    tmp = Path(tempfile.mkdtemp(prefix="mimir-cd-", dir="/tmp"))
+    """The vehicle units with stand-ins and the shipped defaults (no port)."""
+    tmp = Path(tempfile.mkdtemp(prefix="mimir-closed-default-a-long-directory-name-", dir="/tmp"))
     lines = [f"units = {json.dumps(list(STACK))}", "[env]", 'OMP_NUM_THREADS = "1"']
     for name in STACK:
         lines += [f'[unit."{name}"]', f"args = {json.dumps(STANDIN_ARGS[name] + ['--log-level', 'WARNING'])}"]
@@ -73,7 +73,7 @@ def unix_stack() -> Iterator[tuple[Supervisor, str]]:
     sup = Supervisor(units, tmp / "run")
     try:
         assert sup.start(timeout=180), "\n".join(sup.status_lines())
-        yield sup, launch_unix_dir(tmp / "run")
+        yield sup, unix_dir_in(sup.runtime_root)
     finally:
         started = {e.pid for e in sup.events(kind="start") if e.pid}
         sup.close(timeout=30)

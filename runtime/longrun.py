@@ -1,0 +1,474 @@
+"""`mimir chaos` and `mimir soak`: the real stack (world, shipped networks, recorder) for minutes, watched.
+
+Both start `mimir launch` with the sim units (realtime world, shipped guidance and planner checkpoints,
+recorder) as a child process, exactly as a user would, on the default unix sockets; this process joins the
+mesh as a tool and watches truth, plans and episodes, and follows the launcher's events.jsonl for the unit
+PIDs, READY and exit events.
+
+`mimir chaos --minutes 10 --seed 0`: every 15-45 s (seeded) one random unit gets a random fault: SIGKILL,
+SIGSTOP for 2-6 s, SIGTERM, or a burst of garbage on a random topic. A SIGTERMed unit exits cleanly and, as
+under systemd with Restart=on-failure, stays stopped; 3 s later the run plays the operator and starts the
+target again (SIGUSR1 to `mimir launch`, which starts every unit not running). Invariants, counted:
+  - whenever the planner runs, every frame gets a plan (frames while the planner is up and not stopped);
+  - no plan uses guidance older than the goal cache's max age (3 frames / 1.6 s);
+  - without plans the world brakes: over every stretch of >= 3 frames without a plan, the ego speed never
+    rises, and a stretch of >= 20 frames ends below 0.5 m/s;
+  - the launcher never dies;
+  - every recording file, including those of killed recorders, reads or recovers;
+  - the run ends cleanly: SIGTERM to the launcher, exit code 0, no unit process left.
+
+`mimir soak --minutes 30`: no faults; RSS growth per process after a warm-up, FPS of the world's frames in
+the first vs the last window, restarts, and a plan for every frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from runtime.soak import vm_rss_kb
+
+UNITS = {"world": "mimir-world.service", "slow_guidance": "mimir-slow-guidance.service",
+         "fast_planner": "mimir-fast-planner.service", "recorder": "mimir-recorder.service"}
+PLANNER = UNITS["fast_planner"]
+MAX_AGE_FRAMES, MAX_AGE_S = 3, 1.6  # the planner's goal cache defaults (fast_planner/service.py)
+GARBAGE_TOPICS = ("sensors/frame", "guidance", "plan", "truth")
+FAULTS = ("sigkill", "sigstop", "sigterm", "garbage")
+
+
+@dataclass
+class Observation:
+    """What the tool session saw: truth (one per world frame) and plans, keyed by (episode, frame)."""
+
+    truth: dict[tuple[int, int], tuple[float, float]] = field(default_factory=dict)  # -> (wall, speed)
+    plans: dict[tuple[int, int], tuple[float, str, int, float]] = field(default_factory=dict)
+    episode: int = -1
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class Watcher:
+    """A tool zenoh session on the stack's unix sockets: records truth and plans as they arrive."""
+
+    def __init__(self, unix_dir: str) -> None:
+        from runtime.node import Node
+        from runtime.transport import LocalNetwork
+
+        self.obs = Observation()
+        self.node = Node("mimir-watch", "default", LocalNetwork(unix_dir=unix_dir), listen=False, stats_period_s=0)
+        self.node.subscribe("truth", self._on_truth, depth=256)
+        self.node.subscribe("plan", self._on_plan, depth=256)
+
+    def _on_truth(self, msg: Any) -> None:
+        with self.obs.lock:
+            self.obs.episode = msg.episode
+            self.obs.truth[(msg.episode, msg.frame_id)] = (time.time(), float(msg.ego_state[3]))
+
+    def _on_plan(self, msg: Any) -> None:
+        with self.obs.lock:
+            self.obs.plans[(self.obs.episode, msg.frame_id)] = (
+                time.time(), msg.guidance_mode, msg.guidance_age_frames, msg.guidance_age_s)
+
+    def garbage(self, topic: str, rng: random.Random, n: int = 200) -> None:
+        """A burst of malformed payloads on `topic`: random bytes, truncated and wrong-schema msgpack."""
+        key = f"mimir/default/{topic}"
+        for i in range(n):
+            choice = i % 3
+            if choice == 0:
+                payload = rng.randbytes(rng.randint(0, 4096))
+            elif choice == 1:
+                payload = msgpack.packb({"schema": "mimir.Bogus/9", "frame_id": rng.randint(-5, 10**9)})
+            else:
+                payload = msgpack.packb({"frame_id": i, "mono_ns": 0})[: rng.randint(1, 8)]
+            self.node.session.put(key, payload)
+            time.sleep(0.004)
+
+    def close(self) -> None:
+        self.node.close()
+
+
+class Launch:
+    """`mimir launch` as a child process; follows its events.jsonl."""
+
+    def __init__(self, run_dir: Path, profile: Path) -> None:
+        self.run_dir = run_dir
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env.pop("MIMIR_ZENOH_BASE_PORT", None)
+        self.log = open(run_dir / "launch.log", "w")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "runtime.cli", "launch", "--profile", str(profile), "--run-dir",
+             str(run_dir / "launch"), "--status-every", "60"],
+            cwd=Path(__file__).resolve().parents[1], env=env, stdout=self.log, stderr=subprocess.STDOUT,
+            start_new_session=True)
+        self._offset = 0
+        self.events: list[dict[str, Any]] = []
+        self.pid: dict[str, int | None] = {}
+        self.all_pids: set[int] = set()
+
+    def poll_events(self) -> None:
+        path = self.run_dir / "launch" / "events.jsonl"
+        if not path.is_file():
+            return
+        with open(path) as f:
+            f.seek(self._offset)
+            for line in f:
+                if not line.endswith("\n"):
+                    break
+                self._offset += len(line.encode())
+                with contextlib.suppress(ValueError):
+                    ev = json.loads(line)
+                    self.events.append(ev)
+                    if ev["kind"] == "start" and ev.get("pid"):
+                        self.pid[ev["unit"]] = ev["pid"]
+                        self.all_pids.add(ev["pid"])
+                    elif ev["kind"] == "exit":
+                        self.pid[ev["unit"]] = None
+
+    def ready_units(self) -> set[str]:
+        return {e["unit"] for e in self.events if e["kind"] == "ready"}
+
+    def unix_dir(self) -> str:
+        from runtime.transport import unix_dir_in
+
+        return unix_dir_in(os.path.realpath(self.run_dir / "launch" / "runtime"))
+
+    def wait_ready(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.poll_events()
+            if set(UNITS.values()) <= self.ready_units():
+                return
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the launcher exited with {self.proc.returncode}; see {self.log.name}")
+            time.sleep(0.5)
+        raise RuntimeError(f"the stack was not ready within {timeout_s:.0f} s; see {self.log.name}")
+
+    def stop(self, timeout_s: float = 120.0) -> dict[str, Any]:
+        """SIGTERM the launcher; its exit code, the wait, and unit processes still alive afterwards."""
+        t0 = time.monotonic()
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGTERM)
+        try:
+            code = self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            code = None
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout=10)
+        self.log.close()
+        self.poll_events()
+        left = sorted(p for p in self.all_pids if _alive(p))
+        for pid in left:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        return {"launcher_exit_code": code, "stop_s": round(time.monotonic() - t0, 2), "processes_left": left}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def write_profile(run_dir: Path, rate: float, episodes: int, duration: float) -> Path:
+    """The sim units with the shipped checkpoints, a realtime world that drives `episodes` and lingers."""
+    quiet = ["--log-level", "WARNING"]
+    world = ["--rate", str(rate), "--episodes", str(episodes), "--duration", str(duration), "--seeds",
+             "900000:900100", "--no-score", "--linger", "--results", str(run_dir / "episodes.jsonl"), *quiet]
+    lines = ['name = "longrun"', 'units = ["mimir.target"]', "[env]", 'OMP_NUM_THREADS = "1"',
+             f'[unit."{UNITS["world"]}"]', f"args = {json.dumps(world)}"]
+    for unit in (UNITS["slow_guidance"], UNITS["fast_planner"], UNITS["recorder"]):
+        lines += [f'[unit."{unit}"]', f"args = {json.dumps(quiet)}"]
+    path = run_dir / "longrun.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# -- invariants --------------------------------------------------------------------------------------------
+def planner_up_windows(events: list[dict[str, Any]], stops: list[tuple[float, float]], end: float) -> list[
+        tuple[float, float]]:
+    """Wall-time windows in which the planner was READY and not SIGSTOPped."""
+    windows: list[tuple[float, float]] = []
+    up: float | None = None
+    for ev in events:
+        if ev["unit"] != PLANNER:
+            continue
+        if ev["kind"] == "ready" and up is None:
+            up = ev["wall"]
+        elif ev["kind"] == "exit" and up is not None:
+            windows.append((up, ev["wall"]))
+            up = None
+    if up is not None:
+        windows.append((up, end))
+    out: list[tuple[float, float]] = []
+    for a, b in windows:  # cut the SIGSTOP intervals out
+        pieces = [(a, b)]
+        for s0, s1 in stops:
+            pieces = [p for x, y in pieces for p in ((x, min(y, s0)), (max(x, s1), y)) if p[1] > p[0]]
+        out.extend(pieces)
+    return out
+
+
+def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: float = 1.5) -> dict[str, Any]:
+    """Count the plan, guidance-age and braking invariants over everything observed."""
+    with obs.lock:
+        truth = dict(obs.truth)
+        plans = dict(obs.plans)
+    frames_up = missing_up = 0
+    for key, (wall, _speed) in truth.items():
+        if any(a + margin_s <= wall <= b - margin_s for a, b in up):
+            frames_up += 1
+            missing_up += key not in plans
+    too_old = [k for k, (_w, mode, age_f, age_s) in plans.items()
+               if mode != "none" and (age_f > MAX_AGE_FRAMES or age_s > MAX_AGE_S + 1e-6)]
+    stretches = violations = long_stretches = long_not_stopped = 0
+    by_episode: dict[int, list[int]] = {}
+    for ep, fid in truth:
+        by_episode.setdefault(ep, []).append(fid)
+    for ep, fids in by_episode.items():
+        fids.sort()
+        run: list[int] = []
+        for fid in [*fids, None]:
+            if fid is not None and (ep, fid) not in plans and (not run or fid == run[-1] + 1):
+                run.append(fid)
+                continue
+            if len(run) >= 3:
+                speeds = [truth[(ep, f + 1)][1] for f in run if (ep, f + 1) in truth]
+                stretches += 1
+                violations += any(b > a + 0.2 for a, b in zip(speeds, speeds[1:], strict=False))
+                if len(run) >= 20 and speeds:
+                    long_stretches += 1
+                    long_not_stopped += speeds[-1] >= 0.5
+            run = [fid] if fid is not None and (ep, fid) not in plans else []
+    return {
+        "frames_seen": len(truth), "plans_seen": len(plans),
+        "frames_while_planner_up": frames_up, "frames_missing_plan_while_planner_up": missing_up,
+        "plans_with_guidance_too_old": len(too_old),
+        "no_plan_stretches": stretches, "no_plan_stretches_speed_rose": violations,
+        "no_plan_stretches_ge_20_frames": long_stretches, "long_stretches_not_stopped": long_not_stopped,
+        "modes": dict(Counter(m for _w, m, _a, _s in plans.values())),
+    }
+
+
+def check_recordings(directory: Path) -> dict[str, Any]:
+    """Every file reads (finished) or recovers (killed recorder; side file merged)."""
+    from runtime.recording import MCAP_MAGIC, iter_messages, recover
+
+    files = sorted(p for p in directory.glob("*.mcap") if not p.name.endswith(".recovered.mcap"))
+    report: dict[str, Any] = {"files": len(files), "finished": 0, "recovered": 0, "failed": [], "messages": 0}
+    for f in files:
+        with open(f, "rb") as fh:
+            fh.seek(max(0, f.stat().st_size - 8))
+            finished = fh.read(8) == MCAP_MAGIC
+        try:
+            if finished:
+                report["messages"] += sum(1 for _ in iter_messages(f))
+                report["finished"] += 1
+            else:
+                rep = recover(f, f.with_name(f.stem + ".recovered.mcap"))
+                report["messages"] += rep["messages"]
+                report["recovered"] += 1
+        except Exception as exc:  # noqa: BLE001 - a file that neither reads nor recovers is the finding
+            report["failed"].append(f"{f.name}: {type(exc).__name__}: {exc}")
+    return report
+
+
+def rss_of(pids: dict[str, int | None]) -> dict[str, int | None]:
+    return {unit: (vm_rss_kb(pid) if pid else None) for unit, pid in pids.items()}
+
+
+# -- the two runs ------------------------------------------------------------------------------------------
+def _start(run_dir: Path | None, rate: float, minutes: float) -> tuple[Path, Launch, Watcher]:
+    run_dir = Path(run_dir or tempfile.mkdtemp(prefix="mimir-longrun-"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    episodes = 100  # every holdout seed; the world lingers after the last one
+    launch = Launch(run_dir, write_profile(run_dir, rate, episodes, 15.0))
+    try:
+        launch.wait_ready(300)
+        watcher = Watcher(launch.unix_dir())
+    except BaseException:
+        launch.stop()
+        raise
+    return run_dir, launch, watcher
+
+
+def chaos(minutes: float, seed: int, rate: float = 2.0, run_dir: Path | None = None,
+          progress: bool = True) -> dict[str, Any]:
+    rng = random.Random(seed)
+    run_dir, launch, watcher = _start(run_dir, rate, minutes)
+    faults: list[dict[str, Any]] = []
+    stops: list[tuple[float, float]] = []
+    launcher_deaths = 0
+    t0 = time.monotonic()
+    t_end = t0 + minutes * 60
+    next_fault = t0 + rng.uniform(15, 45)
+    try:
+        while time.monotonic() < t_end:
+            launch.poll_events()
+            if launch.proc.poll() is not None:
+                launcher_deaths += 1
+                break
+            if time.monotonic() >= next_fault:
+                unit_key = rng.choice(list(UNITS))
+                kind = rng.choice(FAULTS)
+                unit = UNITS[unit_key]
+                pid = launch.pid.get(unit)
+                entry: dict[str, Any] = {"t_s": round(time.monotonic() - t0, 1), "wall": time.time(), "unit": unit,
+                                         "kind": kind, "pid": pid}
+                if kind == "garbage":
+                    topic = rng.choice(GARBAGE_TOPICS)
+                    entry.update(unit=None, topic=topic)
+                    watcher.garbage(topic, rng)
+                elif pid is None:
+                    entry["skipped"] = "unit not running"
+                elif kind == "sigstop":
+                    hold = rng.uniform(2, 6)
+                    entry["hold_s"] = round(hold, 2)
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGSTOP)
+                    time.sleep(hold)
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGCONT)
+                    if unit == PLANNER:
+                        stops.append((entry["wall"], time.time()))
+                else:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGKILL if kind == "sigkill" else signal.SIGTERM)
+                    if kind == "sigterm":  # a clean stop is not restarted (Restart=on-failure): the operator's
+                        time.sleep(3.0)    # `systemctl start mimir.target` is the launcher's SIGUSR1
+                        os.kill(launch.proc.pid, signal.SIGUSR1)
+                faults.append(entry)
+                if progress:
+                    print(f"chaos: {json.dumps({k: v for k, v in entry.items() if k != 'wall'})}", file=sys.stderr,
+                          flush=True)
+                next_fault = time.monotonic() + rng.uniform(15, 45)
+            time.sleep(0.2)
+        launch.poll_events()
+        end_wall = time.time()
+    finally:
+        watcher.close()
+        stopped = launch.stop()
+    up = planner_up_windows(launch.events, stops, end_wall)
+    result = {
+        "command": f"mimir chaos --minutes {minutes:g} --seed {seed} --rate {rate:g}",
+        "minutes": minutes, "seed": seed, "rate_hz": rate, "faults": faults,
+        "faults_by_kind": dict(Counter(f["kind"] for f in faults)),
+        "restarts": dict(Counter(e["unit"] for e in launch.events if e["kind"] == "restart")),
+        "launcher_deaths": launcher_deaths,
+        **check_invariants(watcher.obs, up),
+        "recordings": check_recordings(run_dir / "launch" / "state" / "mimir" / "recordings"),
+        **stopped,
+        "run_dir": str(run_dir),
+    }
+    result["clean_end"] = (result["launcher_exit_code"] == 0 and not result["processes_left"]
+                           and launcher_deaths == 0)
+    return result
+
+
+def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: float = 300.0,
+         run_dir: Path | None = None, progress: bool = True) -> dict[str, Any]:
+    run_dir, launch, watcher = _start(run_dir, rate, minutes)
+    t0 = time.monotonic()
+    t_end = t0 + minutes * 60
+    rss_warm: dict[str, int | None] = {}
+    pids_warm: dict[str, int | None] = {}
+    samples: list[tuple[float, dict[str, int | None]]] = []
+    try:
+        next_sample = t0
+        while time.monotonic() < t_end:
+            launch.poll_events()
+            now = time.monotonic()
+            if not rss_warm and now - t0 >= warmup_s:
+                pids_warm = dict(launch.pid)
+                rss_warm = rss_of(pids_warm)
+            if now >= next_sample:
+                samples.append((round(now - t0, 1), rss_of(launch.pid)))
+                next_sample = now + 30
+                if progress:
+                    with watcher.obs.lock:
+                        n = len(watcher.obs.truth)
+                    print(f"soak: {now - t0:.0f}s frames {n}", file=sys.stderr, flush=True)
+            time.sleep(0.5)
+        launch.poll_events()
+        pids_end = dict(launch.pid)
+        rss_end = rss_of(pids_end)
+        end_wall = time.time()
+    finally:
+        watcher.close()
+        stopped = launch.stop()
+    with watcher.obs.lock:
+        walls = sorted(w for w, _s in watcher.obs.truth.values())
+    start_wall = end_wall - (time.monotonic() - t0)
+    w0 = start_wall + warmup_s
+    win = min(window_s, max(1.0, (end_wall - w0) / 2))
+    first = sum(1 for w in walls if w0 <= w < w0 + win) / win
+    last = sum(1 for w in walls if end_wall - win <= w < end_wall) / win
+    up = planner_up_windows(launch.events, [], end_wall)
+    inv = check_invariants(watcher.obs, up)
+    growth = {u: (rss_end.get(u) or 0) - (v or 0) for u, v in rss_warm.items() if v}
+    result = {
+        "command": f"mimir soak --minutes {minutes:g} --rate {rate:g} --warmup {warmup_s:g} --window {window_s:g}",
+        "minutes": minutes, "rate_hz": rate, "warmup_s": warmup_s, "window_s": round(win, 1),
+        "rss_kb_after_warmup": rss_warm, "rss_kb_end": rss_end, "rss_growth_kb": growth,
+        "rss_growth_max_mib": round(max(growth.values(), default=0) / 1024, 2),
+        "fps_first_window": round(first, 3), "fps_last_window": round(last, 3),
+        "fps_change": round((last - first) / first, 4) if first else None,
+        "restarts": dict(Counter(e["unit"] for e in launch.events if e["kind"] == "restart")),
+        "same_pids": pids_warm == pids_end,
+        **inv,
+        "recordings": check_recordings(run_dir / "launch" / "state" / "mimir" / "recordings"),
+        "rss_samples": samples,
+        **stopped,
+        "run_dir": str(run_dir),
+    }
+    result["pass"] = bool(
+        result["rss_growth_max_mib"] < 20 and result["fps_change"] is not None and abs(result["fps_change"]) <= 0.05
+        and not result["restarts"] and inv["frames_missing_plan_while_planner_up"] == 0
+        and result["launcher_exit_code"] == 0)
+    return result
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    chaos_run = parser.prog.split()[-1] == "chaos"
+    parser.add_argument("--minutes", type=float, default=10.0 if chaos_run else 30.0)
+    parser.add_argument("--rate", type=float, default=2.0, help="world frames per wall-clock second")
+    parser.add_argument("--run-dir", type=Path, default=None, help="where the launch and recordings go")
+    parser.add_argument("--json", type=Path, default=None, help="also write the report here")
+    if chaos_run:
+        parser.add_argument("--seed", type=int, default=0, help="seeds the fault schedule")
+    else:
+        parser.add_argument("--warmup", type=float, default=120.0, help="seconds before the RSS baseline")
+        parser.add_argument("--window", type=float, default=300.0, help="seconds of the first/last FPS windows")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.minutes > 0 or not args.rate > 0:
+        raise ValueError("--minutes and --rate must be > 0")
+    if args._command == "chaos":
+        result = chaos(args.minutes, args.seed, args.rate, args.run_dir)
+        ok = result["clean_end"] and not result["recordings"]["failed"]
+    else:
+        if args.warmup < 0 or args.window <= 0:
+            raise ValueError("--warmup must be >= 0 and --window > 0")
+        result = soak(args.minutes, args.rate, args.warmup, args.window, args.run_dir)
+        ok = result["pass"]
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        args.json.write_text(text + "\n")
+    return 0 if ok else 1

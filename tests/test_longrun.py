@@ -1,0 +1,58 @@
+"""The chaos/soak invariant counters on hand-made timelines (the runs themselves: `mimir chaos`, `mimir soak`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from runtime.longrun import PLANNER, Observation, check_invariants, check_recordings, planner_up_windows
+from runtime.recording import McapRecorder
+
+
+def _obs(speeds: list[float], planned: set[int], ages: dict[int, tuple[str, int, float]] | None = None) -> Observation:
+    obs = Observation()
+    for i, v in enumerate(speeds):
+        obs.truth[(0, i)] = (100.0 + i, v)
+    for i in planned:
+        mode, age_f, age_s = (ages or {}).get(i, ("fresh", 0, 0.0))
+        obs.plans[(0, i)] = (100.0 + i, mode, age_f, age_s)
+    return obs
+
+
+def test_planner_windows_cut_out_stops_and_downtime() -> None:
+    events = [{"unit": PLANNER, "kind": "ready", "wall": 10.0}, {"unit": PLANNER, "kind": "exit", "wall": 20.0},
+              {"unit": "other", "kind": "ready", "wall": 12.0}, {"unit": PLANNER, "kind": "ready", "wall": 25.0}]
+    assert planner_up_windows(events, [(30.0, 33.0)], 40.0) == [(10.0, 20.0), (25.0, 30.0), (33.0, 40.0)]
+
+
+def test_missing_plans_old_guidance_and_braking_are_counted() -> None:
+    speeds = [10.0] * 10 + [9.0, 8.0, 7.0, 7.5, 6.0] + [5.0] * 5  # frames 10..14 have no plan; 13 speeds up
+    planned = set(range(20)) - {10, 11, 12, 13, 14}
+    ages = {3: ("dac", 4, 0.5), 4: ("dac", 2, 2.0), 5: ("none", 9, 9.0)}
+    inv = check_invariants(_obs(speeds, planned, ages), [(0.0, 1000.0)], margin_s=0.0)
+    assert inv["frames_while_planner_up"] == 20 and inv["frames_missing_plan_while_planner_up"] == 5
+    assert inv["plans_with_guidance_too_old"] == 2  # frames-old and seconds-old; mode none does not count
+    assert inv["no_plan_stretches"] == 1 and inv["no_plan_stretches_speed_rose"] == 1
+    inv = check_invariants(_obs(speeds, planned), [(0.0, 105.0)], margin_s=0.0)
+    assert inv["frames_while_planner_up"] == 6 and inv["frames_missing_plan_while_planner_up"] == 0
+
+
+def test_a_long_stretch_must_end_stopped() -> None:
+    speeds = [8.0] * 5 + [max(0.0, 8.0 - 0.5 * i) for i in range(30)]
+    inv = check_invariants(_obs(speeds, set(range(5))), [], margin_s=0.0)
+    assert inv["no_plan_stretches_ge_20_frames"] == 1 and inv["long_stretches_not_stopped"] == 0
+    speeds = [8.0] * 5 + [max(2.0, 8.0 - 0.1 * i) for i in range(30)]
+    inv = check_invariants(_obs(speeds, set(range(5))), [], margin_s=0.0)
+    assert inv["long_stretches_not_stopped"] == 1 and inv["no_plan_stretches_speed_rose"] == 0
+
+
+def test_recordings_read_or_recover(tmp_path: Path) -> None:
+    with McapRecorder(tmp_path / "a.mcap", {}) as rec:
+        rec.channel("t", "mimir.T/1", {"type": "object"})
+        rec.write("t", b"x", 1, 1)
+    killed = McapRecorder(tmp_path / "b.mcap", {}, wal=True)
+    killed.channel("t", "mimir.T/1", {"type": "object"})
+    killed.write("t", b"y", 1, 1)  # never closed: as a SIGKILLed recorder leaves it
+    (tmp_path / "c.mcap").write_bytes(b"not mcap")
+    rep = check_recordings(tmp_path)
+    assert rep["files"] == 3 and rep["finished"] == 1 and rep["recovered"] == 1 and rep["messages"] == 2
+    assert len(rep["failed"]) == 1 and rep["failed"][0].startswith("c.mcap")
