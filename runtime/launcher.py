@@ -1317,7 +1317,7 @@ def run(args: argparse.Namespace) -> int:
     profile = resolve_profile(args.profile)
     units = units_for_profile(profile, Path(args.units))
     run_dir = args.run_dir or REPO_ROOT / "runs" / time.strftime("launch-%Y%m%d-%H%M%S")
-    _check_endpoints({**os.environ, **profile.env, **env}, Path(run_dir))
+    _check_endpoints({**os.environ, **profile.env, **env})
     stop_requested = threading.Event()
     start_requested = threading.Event()  # SIGUSR1: start every unit that is not running (`systemctl start` again)
     previous = {sig: signal.signal(sig, lambda *_: stop_requested.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -1360,7 +1360,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_endpoints(env: Mapping[str, str], run_dir: Path) -> None:
+def _check_endpoints(env: Mapping[str, str]) -> None:
     """Before starting anything: an explicit TCP range is valid and free."""
     from runtime.transport import BASE_PORT_ENV, check_ports_free
 

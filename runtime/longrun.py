@@ -230,10 +230,14 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
         truth = dict(obs.truth)
         plans = dict(obs.plans)
     frames_up = missing_up = 0
+    missing: list[tuple[int, int]] = []
     for key, (wall, _speed) in truth.items():
         if any(a + margin_s <= wall <= b - margin_s for a, b in up):
             frames_up += 1
-            missing_up += key not in plans
+            if key not in plans:
+                missing_up += 1
+                missing.append(key)
+    rose: list[dict[str, Any]] = []
     too_old = [k for k, (_w, mode, age_f, age_s) in plans.items()
                if mode != "none" and (age_f > MAX_AGE_FRAMES or age_s > MAX_AGE_S + 1e-6)]
     stretches = violations = long_stretches = long_not_stopped = 0
@@ -250,7 +254,9 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
             if len(run) >= 3:
                 speeds = [truth[(ep, f + 1)][1] for f in run if (ep, f + 1) in truth]
                 stretches += 1
-                violations += any(b > a + 0.2 for a, b in zip(speeds, speeds[1:], strict=False))
+                if any(b > a + 0.2 for a, b in zip(speeds, speeds[1:], strict=False)):
+                    violations += 1
+                    rose.append({"episode": ep, "frames": [run[0], run[-1]], "speeds": [round(v, 2) for v in speeds]})
                 if len(run) >= 20 and speeds:
                     long_stretches += 1
                     long_not_stopped += speeds[-1] >= 0.5
@@ -262,6 +268,8 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
         "no_plan_stretches": stretches, "no_plan_stretches_speed_rose": violations,
         "no_plan_stretches_ge_20_frames": long_stretches, "long_stretches_not_stopped": long_not_stopped,
         "modes": dict(Counter(m for _w, m, _a, _s in plans.values())),
+        "missing_plan_frames": sorted(missing)[:20],
+        "speed_rose_detail": rose[:5],
     }
 
 
@@ -286,6 +294,18 @@ def check_recordings(directory: Path) -> dict[str, Any]:
         except Exception as exc:  # noqa: BLE001 - a file that neither reads nor recovers is the finding
             report["failed"].append(f"{f.name}: {type(exc).__name__}: {exc}")
     return report
+
+
+def in_episode_fps(frames: list[tuple[float, int, int]], lo: float, hi: float) -> float:
+    """Frames per second between consecutive frames of one episode in [lo, hi): the world's frame rate without
+    the pauses in which it sets up the next episode (those come at episode boundaries, so a window's plain
+    frames/s depends on how many boundaries it holds)."""
+    span = count = 0.0
+    for (w0, ep0, f0), (w1, ep1, f1) in zip(frames, frames[1:], strict=False):
+        if lo <= w0 and w1 < hi and ep0 == ep1 and f1 == f0 + 1:
+            span += w1 - w0
+            count += 1
+    return count / span if span > 0 else 0.0
 
 
 def rss_of(pids: dict[str, int | None]) -> dict[str, int | None]:
@@ -412,12 +432,15 @@ def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: f
         watcher.close()
         stopped = launch.stop()
     with watcher.obs.lock:
-        walls = sorted(w for w, _s in watcher.obs.truth.values())
+        frames = sorted((w, ep, fid) for (ep, fid), (w, _s) in watcher.obs.truth.items())
+    walls = [w for w, _ep, _fid in frames]
     start_wall = end_wall - (time.monotonic() - t0)
     w0 = start_wall + warmup_s
     win = min(window_s, max(1.0, (end_wall - w0) / 2))
     first = sum(1 for w in walls if w0 <= w < w0 + win) / win
     last = sum(1 for w in walls if end_wall - win <= w < end_wall) / win
+    first_ep = in_episode_fps(frames, w0, w0 + win)
+    last_ep = in_episode_fps(frames, end_wall - win, end_wall)
     up = planner_up_windows(launch.events, [], end_wall)
     inv = check_invariants(watcher.obs, up)
     growth = {u: (rss_end.get(u) or 0) - (v or 0) for u, v in rss_warm.items() if v}
@@ -428,6 +451,8 @@ def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: f
         "rss_growth_max_mib": round(max(growth.values(), default=0) / 1024, 2),
         "fps_first_window": round(first, 3), "fps_last_window": round(last, 3),
         "fps_change": round((last - first) / first, 4) if first else None,
+        "fps_in_episode_first": round(first_ep, 3), "fps_in_episode_last": round(last_ep, 3),
+        "fps_in_episode_change": round((last_ep - first_ep) / first_ep, 4) if first_ep else None,
         "restarts": dict(Counter(e["unit"] for e in launch.events if e["kind"] == "restart")),
         "same_pids": pids_warm == pids_end,
         **inv,
@@ -437,7 +462,8 @@ def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: f
         "run_dir": str(run_dir),
     }
     result["pass"] = bool(
-        result["rss_growth_max_mib"] < 20 and result["fps_change"] is not None and abs(result["fps_change"]) <= 0.05
+        result["rss_growth_max_mib"] < 20 and result["fps_in_episode_change"] is not None
+        and abs(result["fps_in_episode_change"]) <= 0.05
         and not result["restarts"] and inv["frames_missing_plan_while_planner_up"] == 0
         and result["launcher_exit_code"] == 0)
     return result

@@ -56,3 +56,11 @@ def test_recordings_read_or_recover(tmp_path: Path) -> None:
     rep = check_recordings(tmp_path)
     assert rep["files"] == 3 and rep["finished"] == 1 and rep["recovered"] == 1 and rep["messages"] == 2
     assert len(rep["failed"]) == 1 and rep["failed"][0].startswith("c.mcap")
+
+
+def test_in_episode_fps_ignores_episode_boundaries() -> None:
+    from runtime.longrun import in_episode_fps
+
+    frames = [(100.0 + 0.5 * i, 0, i) for i in range(10)] + [(110.0 + 0.5 * i, 1, i) for i in range(10)]
+    assert abs(in_episode_fps(frames, 0.0, 1e9) - 2.0) < 1e-9  # the 5.5 s setup gap does not count
+    assert in_episode_fps(frames, 200.0, 300.0) == 0.0
