@@ -53,11 +53,15 @@ FAULTS = ("sigkill", "sigstop", "sigterm", "garbage")
 
 @dataclass
 class Observation:
-    """What the tool session saw: truth (one per world frame) and plans, keyed by (episode, frame)."""
+    """What the tool session saw: truth (one per world frame) and plans, keyed by (episode key, frame). The
+    episode key is (replay, episode): a restarted world drives its interrupted episode again from frame 0,
+    and that replay must not mix with the first attempt."""
 
-    truth: dict[tuple[int, int], tuple[float, float]] = field(default_factory=dict)  # -> (wall, speed)
-    plans: dict[tuple[int, int], tuple[float, str, int, float]] = field(default_factory=dict)
-    episode: int = -1
+    truth: dict[tuple[Any, int], tuple[float, float]] = field(default_factory=dict)  # -> (wall, speed)
+    plans: dict[tuple[Any, int], tuple[float, str, int, float]] = field(default_factory=dict)
+    episode: Any = -1
+    replay: int = 0
+    last: tuple[int, int] = (-1, -1)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -75,8 +79,11 @@ class Watcher:
 
     def _on_truth(self, msg: Any) -> None:
         with self.obs.lock:
-            self.obs.episode = msg.episode
-            self.obs.truth[(msg.episode, msg.frame_id)] = (time.time(), float(msg.ego_state[3]))
+            if msg.episode == self.obs.last[0] and msg.frame_id <= self.obs.last[1]:
+                self.obs.replay += 1  # the world restarted and drives this episode again
+            self.obs.last = (msg.episode, msg.frame_id)
+            self.obs.episode = (self.obs.replay, msg.episode)
+            self.obs.truth[(self.obs.episode, msg.frame_id)] = (time.time(), float(msg.ego_state[3]))
 
     def _on_plan(self, msg: Any) -> None:
         with self.obs.lock:
@@ -230,7 +237,7 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
         truth = dict(obs.truth)
         plans = dict(obs.plans)
     frames_up = missing_up = 0
-    missing: list[tuple[int, int]] = []
+    missing: list[tuple[Any, int]] = []
     for key, (wall, _speed) in truth.items():
         if any(a + margin_s <= wall <= b - margin_s for a, b in up):
             frames_up += 1
@@ -241,7 +248,7 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
     too_old = [k for k, (_w, mode, age_f, age_s) in plans.items()
                if mode != "none" and (age_f > MAX_AGE_FRAMES or age_s > MAX_AGE_S + 1e-6)]
     stretches = violations = long_stretches = long_not_stopped = 0
-    by_episode: dict[int, list[int]] = {}
+    by_episode: dict[Any, list[int]] = {}
     for ep, fid in truth:
         by_episode.setdefault(ep, []).append(fid)
     for ep, fids in by_episode.items():
