@@ -11,8 +11,8 @@ under systemd with Restart=on-failure, stays stopped; 3 s later the run plays th
 target again (SIGUSR1 to `mimir launch`, which starts every unit not running). Invariants, counted:
   - whenever the planner runs, every frame gets a plan (frames while the planner is up and not stopped);
   - no plan uses guidance older than the goal cache's max age (3 frames / 1.6 s);
-  - without plans the world brakes: over every stretch of >= 3 frames without a plan, the ego speed never
-    rises, and a stretch of >= 20 frames ends below 0.5 m/s;
+  - without plans the world brakes: every stretch of >= 3 frames while the planner is down (from the
+    launcher's events) ends slower than it began, and one of >= 20 frames ends below 0.5 m/s;
   - the launcher never dies;
   - every recording file, including those of killed recorders, reads or recovers;
   - the run ends cleanly: SIGTERM to the launcher, exit code 0, no unit process left.
@@ -231,8 +231,16 @@ def planner_up_windows(events: list[dict[str, Any]], stops: list[tuple[float, fl
     return out
 
 
-def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: float = 1.5) -> dict[str, Any]:
-    """Count the plan, guidance-age and braking invariants over everything observed."""
+def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: float = 1.5,
+                     down: list[tuple[float, float]] | None = None) -> dict[str, Any]:
+    """Count the plan, guidance-age and braking invariants over everything observed.
+
+    Braking is judged on stretches of >= 3 consecutive frames without a plan: with `down` (the planner's
+    down windows, from the launcher's events) the frames inside them, which certainly had no plan; without
+    it the frames this tool saw no plan for (a tool session may reconnect to a restarted planner later than
+    the world does, so in a live run the events are the better witness). A stretch must end slower than it
+    began ("speed rose" counts those that did not; the world may follow the last plan for its horizon, so
+    the speed need not fall at every frame), and one of >= 20 frames must end below 0.5 m/s."""
     with obs.lock:
         truth = dict(obs.truth)
         plans = dict(obs.plans)
@@ -244,10 +252,16 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
             if key not in plans:
                 missing_up += 1
                 missing.append(key)
-    rose: list[dict[str, Any]] = []
     too_old = [k for k, (_w, mode, age_f, age_s) in plans.items()
                if mode != "none" and (age_f > MAX_AGE_FRAMES or age_s > MAX_AGE_S + 1e-6)]
+
+    def no_plan(key: tuple[Any, int]) -> bool:
+        if down is None:
+            return key not in plans
+        return any(a <= truth[key][0] <= b for a, b in down)
+
     stretches = violations = long_stretches = long_not_stopped = 0
+    detail: list[dict[str, Any]] = []
     by_episode: dict[Any, list[int]] = {}
     for ep, fid in truth:
         by_episode.setdefault(ep, []).append(fid)
@@ -255,19 +269,21 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
         fids.sort()
         run: list[int] = []
         for fid in [*fids, None]:
-            if fid is not None and (ep, fid) not in plans and (not run or fid == run[-1] + 1):
+            if fid is not None and no_plan((ep, fid)) and (not run or fid == run[-1] + 1):
                 run.append(fid)
                 continue
-            if len(run) >= 3:
-                speeds = [truth[(ep, f + 1)][1] for f in run if (ep, f + 1) in truth]
+            speeds = [truth[(ep, f + 1)][1] for f in run if (ep, f + 1) in truth]
+            if len(run) >= 3 and len(speeds) >= 2:
                 stretches += 1
-                if any(b > a + 0.2 for a, b in zip(speeds, speeds[1:], strict=False)):
-                    violations += 1
-                    rose.append({"episode": ep, "frames": [run[0], run[-1]], "speeds": [round(v, 2) for v in speeds]})
-                if len(run) >= 20 and speeds:
+                rose = speeds[-1] >= speeds[0]
+                violations += rose
+                if len(run) >= 20:
                     long_stretches += 1
                     long_not_stopped += speeds[-1] >= 0.5
-            run = [fid] if fid is not None and (ep, fid) not in plans else []
+                detail.append({"episode": ep, "frames": [run[0], run[-1]], "speed_start": round(speeds[0], 2),
+                               "speed_end": round(speeds[-1], 2), "speed_min": round(min(speeds), 2),
+                               "rose": rose})
+            run = [fid] if fid is not None and no_plan((ep, fid)) else []
     return {
         "frames_seen": len(truth), "plans_seen": len(plans),
         "frames_while_planner_up": frames_up, "frames_missing_plan_while_planner_up": missing_up,
@@ -276,8 +292,20 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
         "no_plan_stretches_ge_20_frames": long_stretches, "long_stretches_not_stopped": long_not_stopped,
         "modes": dict(Counter(m for _w, m, _a, _s in plans.values())),
         "missing_plan_frames": sorted(missing)[:20],
-        "speed_rose_detail": rose[:5],
+        "no_plan_stretch_detail": detail[:10],
     }
+
+
+def down_windows(up: list[tuple[float, float]], start: float, end: float) -> list[tuple[float, float]]:
+    """The complement of the planner's up windows within [start, end]."""
+    out, t = [], start
+    for a, b in sorted(up):
+        if a > t:
+            out.append((t, a))
+        t = max(t, b)
+    if t < end:
+        out.append((t, end))
+    return out
 
 
 def check_recordings(directory: Path) -> dict[str, Any]:
@@ -391,13 +419,16 @@ def chaos(minutes: float, seed: int, rate: float = 2.0, run_dir: Path | None = N
         watcher.close()
         stopped = launch.stop()
     up = planner_up_windows(launch.events, stops, end_wall)
+    first_up = min((a for a, _b in up), default=end_wall)
+    down = down_windows(up, first_up, end_wall)
     result = {
         "command": f"mimir chaos --minutes {minutes:g} --seed {seed} --rate {rate:g}",
         "minutes": minutes, "seed": seed, "rate_hz": rate, "faults": faults,
         "faults_by_kind": dict(Counter(f["kind"] for f in faults)),
         "restarts": dict(Counter(e["unit"] for e in launch.events if e["kind"] == "restart")),
         "launcher_deaths": launcher_deaths,
-        **check_invariants(watcher.obs, up),
+        **check_invariants(watcher.obs, up, down=down),
+        "planner_down_s": round(sum(b - a for a, b in down), 1),
         "recordings": check_recordings(run_dir / "launch" / "state" / "mimir" / "recordings"),
         **stopped,
         "run_dir": str(run_dir),

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from runtime.longrun import PLANNER, Observation, check_invariants, check_recordings, planner_up_windows
+from runtime.longrun import (
+    PLANNER,
+    Observation,
+    check_invariants,
+    check_recordings,
+    down_windows,
+    planner_up_windows,
+)
 from runtime.recording import McapRecorder
 
 
@@ -21,16 +28,23 @@ def _obs(speeds: list[float], planned: set[int], ages: dict[int, tuple[str, int,
 def test_planner_windows_cut_out_stops_and_downtime() -> None:
     events = [{"unit": PLANNER, "kind": "ready", "wall": 10.0}, {"unit": PLANNER, "kind": "exit", "wall": 20.0},
               {"unit": "other", "kind": "ready", "wall": 12.0}, {"unit": PLANNER, "kind": "ready", "wall": 25.0}]
-    assert planner_up_windows(events, [(30.0, 33.0)], 40.0) == [(10.0, 20.0), (25.0, 30.0), (33.0, 40.0)]
+    up = planner_up_windows(events, [(30.0, 33.0)], 40.0)
+    assert up == [(10.0, 20.0), (25.0, 30.0), (33.0, 40.0)]
+    assert down_windows(up, 10.0, 41.0) == [(20.0, 25.0), (30.0, 33.0), (40.0, 41.0)]
 
 
 def test_missing_plans_old_guidance_and_braking_are_counted() -> None:
-    speeds = [10.0] * 10 + [9.0, 8.0, 7.0, 7.5, 6.0] + [5.0] * 5  # frames 10..14 have no plan; 13 speeds up
+    speeds = [10.0] * 10 + [9.0, 8.0, 7.0, 7.5, 6.0] + [5.0] * 5  # frames 10..14 have no plan; it slows down
     planned = set(range(20)) - {10, 11, 12, 13, 14}
     ages = {3: ("dac", 4, 0.5), 4: ("dac", 2, 2.0), 5: ("none", 9, 9.0)}
     inv = check_invariants(_obs(speeds, planned, ages), [(0.0, 1000.0)], margin_s=0.0)
     assert inv["frames_while_planner_up"] == 20 and inv["frames_missing_plan_while_planner_up"] == 5
     assert inv["plans_with_guidance_too_old"] == 2  # frames-old and seconds-old; mode none does not count
+    assert inv["no_plan_stretches"] == 1 and inv["no_plan_stretches_speed_rose"] == 0
+    faster = speeds[:11] + [9.0, 10.0, 11.0, 12.0] + [12.0] * 5  # no plan, and it speeds up: a violation
+    assert check_invariants(_obs(faster, planned), [], margin_s=0.0)["no_plan_stretches_speed_rose"] == 1
+    # with the planner's down windows as the witness, frames in them count even if a plan was seen
+    inv = check_invariants(_obs(faster, set(range(20))), [], margin_s=0.0, down=[(109.5, 114.5)])
     assert inv["no_plan_stretches"] == 1 and inv["no_plan_stretches_speed_rose"] == 1
     inv = check_invariants(_obs(speeds, planned), [(0.0, 105.0)], margin_s=0.0)
     assert inv["frames_while_planner_up"] == 6 and inv["frames_missing_plan_while_planner_up"] == 0
