@@ -343,6 +343,39 @@ def in_episode_fps(frames: list[tuple[float, int, int]], lo: float, hi: float) -
     return count / span if span > 0 else 0.0
 
 
+def plans_in_recordings(directory: Path) -> set[tuple[int, int]]:
+    """(episode, frame) of every plan in the recordings (finished files and recovered copies): a second
+    witness for a plan the tool session missed while reconnecting to a restarted planner."""
+    from runtime.recording import iter_messages
+
+    found: set[tuple[int, int]] = set()
+    for f in sorted(directory.glob("*.mcap")):
+        episode = -1
+        with contextlib.suppress(Exception):  # an unfinished file is read through its recovered copy
+            for topic, _log, _pub, data in iter_messages(f):
+                if not (topic.endswith("/plan") or topic.endswith("/episode")):
+                    continue
+                try:
+                    msg = msgpack.unpackb(data, raw=False)
+                    if topic.endswith("/episode"):
+                        episode = int(msg["episode"]) if msg.get("event") == "start" else episode
+                    else:
+                        found.add((episode, int(msg["frame_id"])))
+                except Exception:  # noqa: BLE001 - garbage a chaos burst put on the topic
+                    continue
+    return found
+
+
+def confirm_missing(result: dict[str, Any], directory: Path) -> None:
+    """Split the tool's missing plans into those the recording has (the tool missed them) and the rest."""
+    recorded = plans_in_recordings(directory)
+    missing = [tuple(k) for k in result.get("missing_plan_frames", [])]
+    real = [k for k in missing if (k[0][1] if isinstance(k[0], (list, tuple)) else k[0], k[1]) not in recorded]
+    result["missing_plan_frames_not_in_recording"] = real
+    result["frames_missing_plan_confirmed"] = len(real) if result["frames_missing_plan_while_planner_up"] <= 20 \
+        else None
+
+
 def rss_of(pids: dict[str, int | None]) -> dict[str, int | None]:
     return {unit: (vm_rss_kb(pid) if pid else None) for unit, pid in pids.items()}
 
@@ -433,6 +466,7 @@ def chaos(minutes: float, seed: int, rate: float = 2.0, run_dir: Path | None = N
         **stopped,
         "run_dir": str(run_dir),
     }
+    confirm_missing(result, run_dir / "launch" / "state" / "mimir" / "recordings")
     result["clean_end"] = (result["launcher_exit_code"] == 0 and not result["processes_left"]
                            and launcher_deaths == 0)
     return result
@@ -499,6 +533,7 @@ def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: f
         **stopped,
         "run_dir": str(run_dir),
     }
+    confirm_missing(result, run_dir / "launch" / "state" / "mimir" / "recordings")
     result["pass"] = bool(
         result["rss_growth_max_mib"] < 20 and result["fps_in_episode_change"] is not None
         and abs(result["fps_in_episode_change"]) <= 0.05
