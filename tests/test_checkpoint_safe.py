@@ -177,3 +177,13 @@ def test_loading_does_not_import_pickle_machinery(tmp_path: Path) -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "3", out.stderr[-500:]
+
+
+def test_legacy_numpy_scalars_and_tuples_convert_without_trust(tmp_path: Path) -> None:
+    """Metrics computed with numpy (np.float64) and tuple-valued config entries are plain data too."""
+    legacy = _legacy_file(tmp_path / "g.pt", kind="guidance",
+                          extra={"metrics": {"loss": np.float64(1.25), "ade": np.float32(0.5)},
+                                 "config": {"sizes": (3, 4), "name": "tiny"}})
+    convert_file(legacy, legacy)
+    ck = read_checkpoint(legacy, "guidance")
+    assert ck["metrics"] == {"loss": 1.25, "ade": 0.5} and ck["config"]["sizes"] == (3, 4)

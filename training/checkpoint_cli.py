@@ -33,9 +33,10 @@ TRUST_WARNING = ("warning: converting unpickles legacy checkpoint files; convert
 
 
 def _numpy_safe_globals() -> list[Any]:
-    """What a legacy checkpoint's numpy arrays (vocabulary, anchors, numpy RNG state) need to unpickle."""
+    """What a legacy checkpoint's numpy arrays (vocabulary, anchors, numpy RNG state) and numpy scalars (a
+    metric computed with numpy) need to unpickle: numpy's own reconstructors and dtypes, nothing else."""
     core = getattr(np, "_core", None) or np.core
-    names: list[Any] = [np.ndarray, np.dtype, core.multiarray._reconstruct]
+    names: list[Any] = [np.ndarray, np.dtype, core.multiarray._reconstruct, core.multiarray.scalar]
     names += [type(np.dtype(c)) for c in ("f2", "f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "?")]
     return names
 
