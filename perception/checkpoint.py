@@ -34,7 +34,7 @@ LEGACY_FORMAT = "mimir-checkpoint/1"
 SHIPPED_DIR = Path(__file__).resolve().parents[1] / "checkpoints"
 _MAX_HEADER = 64 * 1024 * 1024  # a larger safetensors header is corruption, not a checkpoint
 _ZIP_MAGIC = b"PK\x03\x04"  # torch.save (zip container, a pickle inside)
-_PICKLE_MAGIC = b"\x80"  # torch.save with the legacy non-zip serialization
+_PICKLE_PROTOCOLS = b"\x02\x03\x04\x05"  # torch.save with the legacy non-zip serialization: \x80 <protocol>
 
 
 def shipped_checkpoint(kind: str, preset: str = "tiny") -> Path:
@@ -130,16 +130,32 @@ def write_checkpoint_file(path: str | Path, payload: dict[str, Any]) -> Path:
     return path
 
 
+def _looks_safetensors(head: bytes, size: int) -> bool:
+    """A plausible safetensors start: a header length that fits the file, then a JSON object. Decided
+    first, because a header length's low byte may well be 0x80 (a pickle's first byte)."""
+    if len(head) < 9:
+        return False
+    (n,) = struct.unpack("<Q", head[:8])
+    return n <= _MAX_HEADER and 8 + n <= size and head[8:9] == b"{"
+
+
+def _looks_legacy(head: bytes, size: int) -> bool:
+    """A torch.save pickle (zip container or the old plain pickle) and not a safetensors file."""
+    if _looks_safetensors(head, size):
+        return False
+    return head[:4] == _ZIP_MAGIC or (head[:1] == b"\x80" and head[1:2] != b"" and head[1:2] in _PICKLE_PROTOCOLS)
+
+
 def is_legacy_file(path: str | Path) -> bool:
     """True for a torch.save pickle (zip or legacy serialization): the old, code-executing format."""
     with open(path, "rb") as f:
-        head = f.read(4)
-    return head == _ZIP_MAGIC or head[:1] == _PICKLE_MAGIC
+        head = f.read(9)
+    return _looks_legacy(head, Path(path).stat().st_size)
 
 
 def _header_metadata(head: bytes, size: int, path: str | Path) -> dict[str, str]:
     """The `__metadata__` of a safetensors header (`head` = the file's first bytes, `size` = its length)."""
-    if head[:4] == _ZIP_MAGIC or head[:1] == _PICKLE_MAGIC:
+    if _looks_legacy(head, size):
         raise ValueError(f"{path} is a legacy pickle checkpoint ({LEGACY_FORMAT}), which can run code when "
                          f"loaded; if you trust where it came from, convert it: mimir checkpoint convert {path}")
     if size < 8:
@@ -165,9 +181,10 @@ def checkpoint_info(path: str | Path) -> dict[str, Any]:
         raise FileNotFoundError(f"checkpoint not found: {path}")
     size = path.stat().st_size
     with open(path, "rb") as f:
-        head = f.read(8)
-        if len(head) == 8 and head[:4] != _ZIP_MAGIC and head[:1] != _PICKLE_MAGIC:
-            head += f.read(min(struct.unpack("<Q", head)[0], _MAX_HEADER))
+        head = f.read(9)
+        if len(head) >= 8 and not _looks_legacy(head, size):
+            n = min(struct.unpack("<Q", head[:8])[0], _MAX_HEADER)
+            head += f.read(max(0, 8 + n - len(head)))
     meta = _header_metadata(head, size, path)
     try:
         tree = json.loads(meta["tree"])

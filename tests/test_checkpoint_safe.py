@@ -187,3 +187,24 @@ def test_legacy_numpy_scalars_and_tuples_convert_without_trust(tmp_path: Path) -
     convert_file(legacy, legacy)
     ck = read_checkpoint(legacy, "guidance")
     assert ck["metrics"] == {"loss": 1.25, "ade": 0.5} and ck["config"]["sizes"] == (3, 4)
+
+
+def test_a_header_length_ending_in_0x80_is_not_mistaken_for_a_pickle(tmp_path: Path) -> None:
+    """The first byte of a safetensors file is the low byte of its header length: 0x80 is as likely as any
+    (1 file in 256), and once made a converted planner_last.pt look like a legacy pickle."""
+    from perception.checkpoint import checkpoint_info, encode_checkpoint
+
+    net = torch.nn.Linear(2, 2)
+    for pad in range(300):  # vary the header length until its low byte is 0x80
+        payload = checkpoint_payload("planner", "tiny", {"pad": "x" * pad}, net, array_id(VOCAB), VOCAB, None, None)
+        data = encode_checkpoint(payload)
+        if data[0] == 0x80:
+            break
+    else:
+        pytest.fail("no header length with low byte 0x80 in 300 tries")
+    path = tmp_path / "p.pt"
+    path.write_bytes(data)
+    assert not is_legacy_file(path)
+    assert read_checkpoint(path, "planner")["config"]["pad"] == "x" * pad
+    assert checkpoint_info(path)["kind"] == "planner"
+    assert convert_file(path, path).endswith("preset tiny)")
