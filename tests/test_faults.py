@@ -368,7 +368,7 @@ def test_d_sigkill_recorder_recovers_every_written_frame(stack: Stack) -> None:
     timeline["wal_messages"] = rep["wal_messages"]
     report("sigkill_recorder", timeline)
     # the write-ahead side file holds the open chunk: only what was still in flight to the writer may be lost
-    assert rep["wal_messages"] > 0 and rep["wal_gap"] == 0, timeline
+    assert rep["wal_gap"] == 0, timeline  # (wal_messages may be 0 when the kill follows a chunk flush)
     assert len(lost) <= 1, timeline
 
 
