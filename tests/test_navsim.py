@@ -207,7 +207,7 @@ def test_agent_recognises_consecutive_scenes() -> None:
 # --------------------------------------------------------------------------------------- train and eval
 def test_one_training_step_on_converted_shards(tree: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]
                                                ) -> None:
-    import torch
+    from perception.checkpoint import read_checkpoint
 
     code = cli.main(["train", "planner", "--data", str(tree["out"]), "--out", str(tmp_path / "run"), "--epochs",
                      "1", "--max-steps", "1", "--batch-size", "8", "--threads", "1", "--vocab-size", "32",
@@ -215,7 +215,7 @@ def test_one_training_step_on_converted_shards(tree: dict, tmp_path: Path, capsy
     assert code == 0
     out = capsys.readouterr().out
     assert "map-head losses masked (w_bev = 0)" in out
-    ck = torch.load(tmp_path / "run" / "planner_last.pt", map_location="cpu", weights_only=False)
+    ck = read_checkpoint(tmp_path / "run" / "planner_last.pt", "planner")
     assert ck["config"]["w_bev"] == 0.0 and ck["epoch"] == 1
 
 
