@@ -24,8 +24,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ablate": ("training.ablate", "the paper's ablation tables"),
     "bench": ("runtime.tools.bench", "per-module FPS, extrapolation, codec, transport, sensor, inference and "
               "recorder benchmarks; --json"),
-    "soak": ("runtime.tools.soak", "run the full stack with stand-in models for N minutes; RSS, restarts, plans"),
-    "checkpoint": ("training.make_checkpoint", "train the shipped checkpoint (guidance + planner side by side)"),
+    "chaos": ("runtime.tools.longrun", "the real stack for minutes under seeded random faults; invariants counted"),
+    "soak": ("runtime.tools.longrun", "the real stack for minutes: RSS growth, FPS drift, restarts, a plan per frame "
+             "(--standins: stand-in models and a synthetic world)"),
+    "checkpoint train": ("training.make_checkpoint", "train the shipped checkpoint (guidance + planner side by side)"),
+    "checkpoint convert": ("training.checkpoint_cli", "rewrite trusted legacy pickle checkpoints as safetensors"),
+    "checkpoint check": ("training.checkpoint_cli", "verify checkpoint files (format, digest, vocabulary)"),
     "record": ("runtime.recorder", "record a live stack to MCAP"),
     "replay": ("runtime.tools.replay", "replay a recording through one node and compare its outputs"),
     "mcap recover": ("runtime.recording", "salvage an unfinished MCAP file"),
@@ -80,4 +84,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m runtime.cli` runs this file as __main__: use the imported module's main so that its CliError
+    # is the one the subcommands raise (else theirs is another class and escapes as a traceback)
+    from runtime.cli import main as _main
+
+    sys.exit(_main())

@@ -30,14 +30,17 @@ and `mimir` as an ExecStart binary runs as `sys.executable -m runtime.cli` so it
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 from runtime.profiles import resolve_profile, units_for_profile
 from runtime.supervisor import Supervisor
+from runtime.transport import BASE_PORT_ENV, check_ports_free, free_base_port, unix_dir_in
 from runtime.units import DEFAULT_UNITS_DIR, REPO_ROOT
 
 
@@ -55,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds between status tables (default 5)")
     parser.add_argument("--set-env", action="append", default=[], metavar="VAR=VALUE",
                         help="extra environment for every unit (repeatable)")
+    parser.add_argument("--tcp", nargs="?", const=0, type=int, default=None, metavar="BASE_PORT",
+                        help="loopback TCP instead of the default unix sockets in the 0700 runtime directory "
+                             "(BASE_PORT, or a free range when omitted)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,14 +77,21 @@ def run(args: argparse.Namespace) -> int:
         if not sep or not key:
             raise ValueError(f"--set-env expects VAR=VALUE, got {item!r}")
         env[key] = value
+    if args.tcp is not None:
+        env[BASE_PORT_ENV] = str(args.tcp or free_base_port())
     profile = resolve_profile(args.profile)
     units = units_for_profile(profile, Path(args.units))
     run_dir = args.run_dir or REPO_ROOT / "runs" / time.strftime("launch-%Y%m%d-%H%M%S")
+    _check_endpoints({**os.environ, **profile.env, **env})
     stop_requested = threading.Event()
+    start_requested = threading.Event()  # SIGUSR1: start every unit that is not running (`systemctl start` again)
     previous = {sig: signal.signal(sig, lambda *_: stop_requested.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda *_: start_requested.set())
     try:
         with Supervisor(units, run_dir, env) as supervisor:
             print(f"mimir launch: profile {profile.name} ({', '.join(supervisor.order)}); run dir {run_dir}",
+                  flush=True)
+            print(f"mimir launch: endpoints: {_endpoints_line({**os.environ, **profile.env, **env}, supervisor)}",
                   flush=True)
             supervisor.start(wait=False)
             _print_table(supervisor, 0.0)
@@ -95,6 +108,9 @@ def run(args: argparse.Namespace) -> int:
                 if now >= next_table:
                     _print_table(supervisor, now - started)
                     next_table = now + args.status_every
+                if start_requested.is_set():
+                    start_requested.clear()
+                    supervisor.start(wait=False)
                 stop_requested.wait(0.2)
             print("mimir launch: stopping", flush=True)
             supervisor.stop()
@@ -107,6 +123,23 @@ def run(args: argparse.Namespace) -> int:
         print(f"mimir launch: failed units: {', '.join(failed)} (logs in {run_dir / 'logs'})", file=sys.stderr)
         return 1
     return 0
+
+
+def _check_endpoints(env: Mapping[str, str]) -> None:
+    """Before starting anything: an explicit TCP range is valid and free."""
+    if env.get(BASE_PORT_ENV):
+        port = env[BASE_PORT_ENV]
+        if not (port.isdigit() and 1024 <= int(port) <= 65000):
+            raise ValueError(f"{BASE_PORT_ENV}={port!r} must be a port number in 1024..65000")
+        check_ports_free(int(port))
+
+
+def _endpoints_line(env: Mapping[str, str], supervisor: Supervisor) -> str:
+    """Where tools (`mimir stats`) connect: the unix directory, or the explicit TCP ports."""
+    if env.get(BASE_PORT_ENV):
+        return f"loopback TCP from 127.0.0.1:{env[BASE_PORT_ENV]} (--base-port {env[BASE_PORT_ENV]})"
+    where = unix_dir_in(supervisor.runtime_root)
+    return f"unix sockets in {where} (mode 0700; tools: --unix-dir {where})"
 
 
 def _print_table(supervisor: Supervisor, elapsed_s: float) -> None:

@@ -26,7 +26,7 @@ import zenoh
 
 from runtime import foxglove
 from runtime.node import Node
-from runtime.recording import McapRecorder
+from runtime.recording import DiskFullError, McapRecorder
 from runtime.service_base import add_common_arguments, network_from_args, serve, setup_process
 from schemas.arrays import MessageError
 from schemas.codec import decode
@@ -61,17 +61,24 @@ class Recorder:
         split_bytes: int | None = None,
         split_seconds: float | None = None,
         viz: bool = True,
+        wal: bool = True,
     ) -> None:
         self.node = node
+        self.failure: str | None = None  # set when the disk filled up: the recording stopped, the file is sealed
         out = Path(out)
         if out.suffix != ".mcap":  # a directory: <dir>/session.mcap
-            out.mkdir(parents=True, exist_ok=True)
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(f"cannot create recording directory {out}: {exc.strerror or exc}") from None
+            if not os.access(out, os.W_OK | os.X_OK):
+                raise ValueError(f"recording directory {out} is not writable")
             if (out / "session.mcap").exists():  # left by a killed predecessor: keep it, start a new file
                 out = out / time.strftime(f"session-%Y%m%d-%H%M%S-{os.getpid()}.mcap")
         meta = {"commit": git_commit(), "namespace": node.namespace, **(metadata or {})}
         self.mcap = McapRecorder(
             out, meta, chunk_size=chunk_size, split_bytes=split_bytes, split_seconds=split_seconds,
-            flush_interval_s=1.0,
+            flush_interval_s=1.0, wal=wal,
         )
         self.viz = viz
         self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=QUEUE_LIMIT)
@@ -98,6 +105,12 @@ class Recorder:
             key_expr, payload, log_ns = item
             try:
                 self._write(key_expr, payload, log_ns)
+            except DiskFullError as exc:  # the file is sealed; stop the node with one clear line
+                self.node.stats.reject("disk_full")
+                if self.failure is None:
+                    self.failure = str(exc)
+                    log.error("recording stopped: %s", exc)
+                    self.node.shutdown.set()
             except Exception:  # one bad message must not stop the recording
                 self.node.stats.reject("write_error")
                 log.exception("recorder: cannot write a message on %s", key_expr)
@@ -169,6 +182,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split-s", type=float, default=None, help="start a new file after this many seconds")
     parser.add_argument("--chunk-kb", type=int, default=64, help="MCAP chunk size (a kill loses <= one chunk)")
     parser.add_argument("--no-viz", action="store_true", help="skip the Foxglove visualisation channels")
+    parser.add_argument("--no-wal", action="store_true",
+                        help="no write-ahead side file (a SIGKILL then loses the open chunk, up to ~1 s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -180,17 +195,24 @@ def run(args: argparse.Namespace) -> int:
     if not isinstance(metadata, dict):
         raise ValueError("--metadata must be a JSON object")
     node = Node("recorder", args.namespace, network_from_args(args))
-    recorder = Recorder(
-        node,
-        args.out,
-        metadata,
-        chunk_size=args.chunk_kb * 1024,
-        split_bytes=int(args.split_mb * 1e6) if args.split_mb else None,
-        split_seconds=args.split_s,
-        viz=not args.no_viz,
-    )
+    try:
+        recorder = Recorder(
+            node,
+            args.out,
+            metadata,
+            chunk_size=args.chunk_kb * 1024,
+            split_bytes=int(args.split_mb * 1e6) if args.split_mb else None,
+            split_seconds=args.split_s,
+            viz=not args.no_viz,
+            wal=not args.no_wal,
+        )
+    except BaseException:
+        node.close()  # an open zenoh session must not be left to the interpreter's finalizers
+        raise
     try:
         serve(node, f"recording {all_key(args.namespace)} to {args.out}")
     finally:
         recorder.close()
+    if recorder.failure:
+        raise ValueError(f"recording stopped: {recorder.failure}")
     return 0

@@ -13,6 +13,8 @@ at most the open chunk (bounded by `chunk_size` bytes and, optionally, `flush_in
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import json
 import os
 import re
@@ -37,6 +39,8 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from runtime.wal import WalChannel, WalWriter, read_wal, wal_path
+
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 METADATA_NAME = "mimir"
 FILE_METADATA_NAME = "mimir.file"
@@ -57,6 +61,15 @@ __all__ = [
 ]
 
 
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+# What `seal_at` appends: DataEnd (opcode 0x0F, crc 0), Footer (opcode 0x02, no summary), the closing magic.
+_SEAL = b"\x0f" + (4).to_bytes(8, "little") + bytes(4) + b"\x02" + (20).to_bytes(8, "little") + bytes(20) + MCAP_MAGIC
+
+
+class DiskFullError(ValueError):
+    """The disk (or the file-size limit) is full: the file was cut back to its last whole chunk and sealed."""
+
+
 class _DirectFile:
     """A write-through file for the mcap Writer: each `write` is an `os.write`, so finished chunks are in the
     kernel at once and survive a SIGKILL of this process (not a power cut unless `fsync_chunks`)."""
@@ -75,6 +88,18 @@ class _DirectFile:
 
     def tell(self) -> int:
         return self._pos
+
+    def seal_at(self, pos: int) -> bool:
+        """Cut the file back to `pos` (a record boundary) and end it with DataEnd + Footer + magic: a valid MCAP
+        without a summary (readers scan it). False when even those 50 bytes do not fit."""
+        try:
+            os.ftruncate(self._fd, pos)
+            os.lseek(self._fd, pos, os.SEEK_SET)
+            self._pos = pos
+            self.write(_SEAL)
+            return True
+        except OSError:
+            return False
 
     def flush(self) -> None:
         """Nothing is buffered here; kept because the mcap Writer calls it."""
@@ -126,6 +151,7 @@ class McapRecorder:
         fsync_chunks: bool = False,
         compression: str = "zstd",
         overwrite: bool = False,
+        wal: bool = False,
     ) -> None:
         if not isinstance(chunk_size, int) or chunk_size <= 0:
             raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
@@ -155,6 +181,10 @@ class McapRecorder:
         self._fsync = fsync_chunks
         self._compression = compressions[compression]
         self._overwrite = overwrite
+        self._use_wal = wal  # write-ahead side file (runtime/wal.py): a SIGKILL loses no written message
+        self._wal: WalWriter | None = None
+        self.wal_bytes_written = 0
+        self.wal_peak_bytes = 0
         self._lock = threading.Lock()
         # topic -> (channel id, schema key, message encoding); schema key -> schema id. Kept in registration
         # order so a split file re-registers them with the same ids.
@@ -168,6 +198,8 @@ class McapRecorder:
         self._messages_in_file = 0
         self._file_first_log_ns: int | None = None
         self._last_chunk_mono = time.monotonic()
+        self._good_pos = 0  # file offset after the last record run known to be complete (header or chunk)
+        self.disk_full: str | None = None
         self._bytes_in_closed_files = 0
         self._closed = False
         self._stream: _DirectFile | None = None
@@ -188,18 +220,30 @@ class McapRecorder:
         path = self._next_path()
         if path.exists() and not self._overwrite:
             raise ValueError(f"{path} already exists; choose another path or pass overwrite=True")
-        self._stream = _DirectFile(path)
+        try:
+            self._stream = _DirectFile(path)
+        except OSError as exc:
+            raise ValueError(f"cannot create recording {path}: {exc.strerror or exc}") from None
         self._writer = Writer(self._stream, chunk_size=self._chunk_size, compression=self._compression)
-        self._writer.start(profile="", library="mimir-runtime")
-        self._writer.add_metadata(METADATA_NAME, self._metadata)
-        self._writer.add_metadata(FILE_METADATA_NAME, {"index": str(len(self.files)), "name": path.name})
+        try:
+            self._writer.start(profile="", library="mimir-runtime")
+            self._writer.add_metadata(METADATA_NAME, self._metadata)
+            self._writer.add_metadata(FILE_METADATA_NAME, {"index": str(len(self.files)), "name": path.name})
+        except OSError as exc:
+            self._stream.close()
+            raise ValueError(f"cannot write recording {path}: {exc.strerror or exc}") from None
         for name, data in self._schemas:
             self._writer.register_schema(name=name, encoding=SCHEMA_ENCODING, data=data)
         for topic, (_cid, key, encoding) in self._channels.items():
             self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=self._schemas[key])
+        if self._use_wal:
+            self._wal = WalWriter(wal_path(path), fsync=self._fsync)
+            for topic, (cid, key, encoding) in self._channels.items():
+                self._wal.channel(WalChannel(cid, topic, key[0], SCHEMA_ENCODING, key[1], encoding))
         self.files.append(path)
         self._messages_in_file = 0
         self._file_first_log_ns = None
+        self._good_pos = self._stream.tell()
 
     def _finish_file(self) -> None:
         assert self._writer is not None and self._stream is not None
@@ -208,6 +252,11 @@ class McapRecorder:
             self._stream.fsync()
         self._bytes_in_closed_files += self._stream.tell()
         self._stream.close()
+        if self._wal is not None:  # the file is finished: nothing left to recover
+            self.wal_bytes_written += self._wal.bytes_written
+            self.wal_peak_bytes = max(self.wal_peak_bytes, self._wal.peak_bytes)
+            self._wal.close(delete=True)
+            self._wal = None
         self.durable_messages = sum(self.messages_per_topic.values())
         self._writer = None
         self._stream = None
@@ -253,14 +302,17 @@ class McapRecorder:
                     )
                 return known[0]
             assert self._writer is not None
-            if key not in self._schemas:
-                self._schemas[key] = self._writer.register_schema(
-                    name=schema_name, encoding=SCHEMA_ENCODING, data=key[1]
+            with self._disk_guard():
+                if key not in self._schemas:
+                    self._schemas[key] = self._writer.register_schema(
+                        name=schema_name, encoding=SCHEMA_ENCODING, data=key[1]
+                    )
+                cid = self._writer.register_channel(
+                    topic=topic, message_encoding=message_encoding, schema_id=self._schemas[key]
                 )
-            cid = self._writer.register_channel(
-                topic=topic, message_encoding=message_encoding, schema_id=self._schemas[key]
-            )
             self._channels[topic] = (cid, key, message_encoding)
+            if self._wal is not None:
+                self._wal.channel(WalChannel(cid, topic, schema_name, SCHEMA_ENCODING, key[1], message_encoding))
             return cid
 
     def write(self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0) -> None:
@@ -276,16 +328,20 @@ class McapRecorder:
             known = self._channels.get(topic)
             if known is None:
                 raise ValueError(f"no channel for topic {topic!r}; call channel() first")
-            self._maybe_split(log_time_ns)
-            assert self._writer is not None and self._stream is not None
-            before = self._stream.tell()
-            self._writer.add_message(
-                channel_id=known[0],
-                log_time=log_time_ns,
-                data=bytes(payload),
-                publish_time=publish_time_ns,
-                sequence=sequence,
-            )
+            with self._disk_guard():
+                self._maybe_split(log_time_ns)
+                assert self._writer is not None and self._stream is not None
+                before = self._stream.tell()
+                if self._wal is not None:
+                    self._wal.message(self._messages_in_file, known[0], log_time_ns, publish_time_ns, sequence,
+                                      bytes(payload))
+                self._writer.add_message(
+                    channel_id=known[0],
+                    log_time=log_time_ns,
+                    data=bytes(payload),
+                    publish_time=publish_time_ns,
+                    sequence=sequence,
+                )
             self.messages_per_topic[topic] += 1
             self.payload_bytes += len(payload)
             self._messages_in_file += 1
@@ -297,8 +353,7 @@ class McapRecorder:
                 self._flush_interval_s is not None
                 and time.monotonic() - self._last_chunk_mono >= self._flush_interval_s
             ):
-                self._writer.flush()
-                self._chunk_done()
+                self._flush_chunk()
 
     def write_json(
         self,
@@ -327,18 +382,60 @@ class McapRecorder:
         """Close the open chunk now (bounds loss in time when messages are rare)."""
         with self._lock:
             self._check_open()
-            assert self._writer is not None
+            self._flush_chunk()
+
+    def _flush_chunk(self) -> None:
+        assert self._writer is not None
+        with self._disk_guard():
             self._writer.flush()
-            self._chunk_done()
+        self._chunk_done()
+
+    @contextlib.contextmanager
+    def _disk_guard(self) -> Iterator[None]:
+        """ENOSPC / EFBIG / EDQUOT inside: seal the file (`_disk_full`) and raise DiskFullError instead."""
+        try:
+            yield
+        except OSError as exc:
+            if exc.errno not in DISK_FULL_ERRNOS:
+                raise
+            raise self._disk_full(exc) from None
+
+    def _disk_full(self, exc: OSError) -> DiskFullError:
+        """Seal the file at its last whole chunk, keep the side file for `recover`, refuse further writes."""
+        assert self._stream is not None
+        path = self.files[-1]
+        sealed = self._stream.seal_at(self._good_pos)
+        self._stream.close()
+        self._stream = None
+        self._writer = None
+        kept_wal = self._wal is not None
+        if self._wal is not None:
+            self._wal.close(delete=False)
+            self._wal = None
+        self._closed = True
+        total = sum(self.messages_per_topic.values())
+        self.disk_full = (
+            f"{path}: disk full ({os.strerror(exc.errno or 0)}) after {total} messages; "
+            + (f"cut back to its last whole chunk ({self.durable_messages} messages) and closed readable"
+               if sealed else "left unfinished (salvage it with `mimir mcap recover`)")
+            + ("; the side file keeps the rest for `mimir mcap recover`" if kept_wal else "")
+        )
+        return DiskFullError(self.disk_full)
 
     def _chunk_done(self) -> None:
         self.chunks_flushed += 1
         self.durable_messages = sum(self.messages_per_topic.values())
         self._last_chunk_mono = time.monotonic()
+        if self._stream is not None:
+            self._good_pos = self._stream.tell()
         if self._fsync and self._stream is not None:
             self._stream.fsync()
+        if self._wal is not None:  # after the chunk is in the kernel (and synced, with fsync_chunks)
+            self._wal.reset()
 
     def _check_open(self) -> None:
+        if self.disk_full:
+            raise DiskFullError(self.disk_full)
         if self._closed:
             raise ValueError(f"recorder for {self._base} is closed")
 
@@ -348,7 +445,8 @@ class McapRecorder:
         with self._lock:
             if self._closed:
                 return
-            self._finish_file()
+            with self._disk_guard():
+                self._finish_file()
             self._closed = True
 
     def __enter__(self) -> McapRecorder:
@@ -373,6 +471,8 @@ class McapRecorder:
                 "payload_bytes": self.payload_bytes,
                 "bytes_written": self.bytes_written,
                 "chunks_flushed": self.chunks_flushed,
+                "wal_bytes_written": self.wal_bytes_written + (self._wal.bytes_written if self._wal else 0),
+                "wal_peak_bytes": max(self.wal_peak_bytes, self._wal.peak_bytes if self._wal else 0),
                 "files": [str(p) for p in self.files],
             }
 
@@ -571,6 +671,8 @@ def recover(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -
             error = f"{type(exc).__name__}: {exc}"
         if not started:
             writer.start(profile="", library="mimir-runtime")
+        side = _merge_wal(src, writer, sum(per_topic.values()), channel_map, topic_of, per_topic)
+        counts["channels"] += side.pop("channels_added")
         writer.finish()
     os.replace(part, dst)
     total = sum(per_topic.values())
@@ -587,6 +689,41 @@ def recover(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -
         "error": error,
         "input_bytes": src.stat().st_size,
         "valid_bytes": valid_bytes,
+        **side,
+    }
+
+
+def _merge_wal(src: Path, writer: Writer, base: int, channel_map: dict[int, int], topic_of: dict[int, str],
+               per_topic: Counter[str]) -> dict[str, Any]:
+    """Append the side file's messages past the `base` messages the MCAP chunks held (runtime/wal.py)."""
+    wal = read_wal(wal_path(src))
+    out_cid = {topic_of[c]: channel_map[c] for c in channel_map}
+    wal_cid: dict[int, int] = {}
+    added = unknown = added_channels = 0
+    newer = [m for m in wal.messages if m.index >= base]
+    for m in newer:
+        ch = wal.channels.get(m.channel_id)
+        if ch is None:
+            unknown += 1
+            continue
+        cid = wal_cid.get(ch.id)
+        if cid is None:
+            cid = out_cid.get(ch.topic)
+            if cid is None:
+                sid = writer.register_schema(ch.schema_name, ch.schema_encoding, ch.schema_data)
+                cid = out_cid[ch.topic] = writer.register_channel(ch.topic, ch.message_encoding, sid)
+                added_channels += 1
+            wal_cid[ch.id] = cid
+        writer.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
+        per_topic[ch.topic] += 1
+        added += 1
+    return {
+        "wal": str(wal_path(src)) if wal_path(src).is_file() else None,
+        "wal_messages": added,
+        "wal_gap": (newer[0].index - base) if newer else 0,  # messages neither the chunks nor the side file hold
+        "wal_unknown_channel": unknown,
+        "wal_torn": wal.torn,
+        "channels_added": added_channels,
     }
 
 
@@ -600,6 +737,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     report = recover(args.input, args.output)
     tail = "tail truncated" if report["truncated"] else "file was complete"
+    if report["wal"]:
+        tail += f"; {report['wal_messages']} messages from the side file {report['wal']}"
+        if report["wal_gap"]:
+            tail += f" after a gap of {report['wal_gap']} lost messages"
     topics = ", ".join(f"{t}={n}" for t, n in sorted(report["per_topic"].items())) or "none"
     print(
         f"recovered {report['messages']} messages ({topics}) into {report['output']}; {tail}"

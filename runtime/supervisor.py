@@ -22,6 +22,7 @@ import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import weakref
@@ -131,6 +132,22 @@ class _Run:
 
 
 _SETPRIV = shutil.which("setpriv")  # util-linux; optional
+def _runtime_root(run_dir: Path) -> tuple[Path, bool]:
+    """The runtime root (%t) of a run: run_dir/runtime, or, when that is too long for unix socket paths
+    (sun_path is 108 bytes), a fresh 0700 directory in the temp dir that run_dir/runtime links to.
+    Returns (root, made_here)."""
+    runtime = run_dir / "runtime"
+    if len(os.fsencode(os.path.abspath(runtime))) <= 64:  # room for /mimir/<node>.sock
+        runtime.mkdir(parents=True, exist_ok=True)
+        return runtime, False
+    short = Path(tempfile.mkdtemp(prefix="mimir-rt-"))  # mode 0700
+    with contextlib.suppress(OSError):
+        if runtime.is_symlink() or not runtime.exists():
+            runtime.unlink(missing_ok=True)
+            runtime.symlink_to(short, target_is_directory=True)
+    return short, True
+
+
 _LIVE_SUPERVISORS: weakref.WeakSet[Supervisor] = weakref.WeakSet()
 
 
@@ -173,8 +190,9 @@ class Supervisor:
         self.default_cwd = Path(default_cwd)
         self.env_overrides = dict(env_overrides or {})
         self.tick_s = tick_s
-        for sub in ("logs", "state", "runtime", "cache"):
+        for sub in ("logs", "state", "cache"):
             (self.run_dir / sub).mkdir(parents=True, exist_ok=True)
+        self.runtime_root, self._own_runtime = _runtime_root(self.run_dir)  # %t: where unit sockets live
         self._t0 = time.monotonic()
         self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
@@ -270,6 +288,8 @@ class Supervisor:
                 run.log = None
         self._selector.close()
         self._events_file.close()
+        if self._own_runtime:  # a short private directory made for the sockets: nothing in it outlives the run
+            shutil.rmtree(self.runtime_root, ignore_errors=True)
         _LIVE_SUPERVISORS.discard(self)
 
     def __enter__(self) -> Supervisor:
@@ -661,7 +681,8 @@ class Supervisor:
     def _command(self, run: _Run) -> tuple[list[str], dict[str, str], str]:
         """ExecStart argv, environment and working directory for one start of a unit."""
         unit = run.unit
-        dirs = {key: self.run_dir / key for key in ("runtime", "state", "logs", "cache")}
+        dirs = {key: self.run_dir / key for key in ("state", "logs", "cache")}
+        dirs["runtime"] = self.runtime_root
         spec = {
             "n": unit.name, "N": unit.name.rsplit(".", 1)[0], "p": unit.prefix, "i": unit.instance,
             "I": unit.instance, "j": unit.prefix.rsplit("-", 1)[-1], "t": str(dirs["runtime"]),
@@ -689,6 +710,8 @@ class Supervisor:
                 paths = [dirs[key] / expand(n) for n in names]
                 for p in paths:
                     p.mkdir(parents=True, exist_ok=True)
+                    if key == "runtime":  # the unix sockets live here: 0700 keeps other users out
+                        os.chmod(p, unit.runtime_directory_mode)
                 env[var] = ":".join(str(p) for p in paths)
         for env_file in unit.environment_files:
             optional = env_file.startswith("-")

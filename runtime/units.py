@@ -187,6 +187,7 @@ class Unit:
     limit_core: str | None = None
     state_directory: tuple[str, ...] = ()
     runtime_directory: tuple[str, ...] = ()
+    runtime_directory_mode: int = 0o755  # RuntimeDirectoryMode= (systemd's default 0755)
     logs_directory: tuple[str, ...] = ()
     wanted_by: tuple[str, ...] = ()
     extra_args: tuple[str, ...] = ()  # appended by a launch profile; not a systemd key
@@ -341,9 +342,17 @@ def parse_unit(text: str, name: str, path: Path | None = None) -> Unit:
         limit_core=_last(svc, "LimitCORE") or None,
         state_directory=tuple(_list(svc, "StateDirectory")),
         runtime_directory=tuple(_list(svc, "RuntimeDirectory")),
+        runtime_directory_mode=_mode(_last(svc, "RuntimeDirectoryMode") or "0755", origin),
         logs_directory=tuple(_list(svc, "LogsDirectory")),
     )
     return Unit(**fields)
+
+
+def _mode(text: str, origin: str) -> int:
+    """An octal file mode such as 0700 (RuntimeDirectoryMode=)."""
+    if not re.fullmatch(r"[0-7]{3,4}", text):
+        raise ValueError(f"{origin}: RuntimeDirectoryMode={text!r} is not an octal mode like 0700")
+    return int(text, 8)
 
 
 def load_unit(units_dir: Path, name: str) -> Unit:

@@ -50,11 +50,12 @@ def crash_payload(index: int, size: int) -> bytes:
     return (index.to_bytes(8, "little") * (size // 8 + 1))[:size]
 
 
-def _crash_child(path: str, n_messages: int, chunk_size: int, payload_size: int, pause: bool) -> None:
+def _crash_child(path: str, n_messages: int, chunk_size: int, payload_size: int, pause: bool,
+                 wal: bool = False) -> None:
     """Child process of `bench_crash_recovery` and the crash tests: writes `crash_payload(i)` round-robin on
     CRASH_TOPICS and prints `durable D written W` whenever a chunk reached the kernel. With `pause` it stops
     after `n_messages` (open chunk still in memory) and waits to be SIGKILLed; it never closes the file."""
-    rec = McapRecorder(path, {"purpose": "crash-test"}, chunk_size=chunk_size, overwrite=True)
+    rec = McapRecorder(path, {"purpose": "crash-test"}, chunk_size=chunk_size, overwrite=True, wal=wal)
     for topic in CRASH_TOPICS:
         rec.channel(topic, "mimir.Test/1", {"type": "object"})
     last = -1
@@ -75,6 +76,7 @@ def bench_crash_recovery(
     chunk_size: int = 16 * 1024,
     payload_size: int = 64,
     timeout_s: float = 60.0,
+    wal: bool = False,
 ) -> dict[str, Any]:
     """SIGKILL a recorder child after `n_messages` writes, recover its file and report the recovered share.
 
@@ -84,7 +86,7 @@ def bench_crash_recovery(
     path = Path(directory) / "crash.mcap"
     code = (
         "from runtime.tools.bench_recording import _crash_child; "
-        f"_crash_child({str(path)!r}, {int(n_messages)}, {int(chunk_size)}, {int(payload_size)}, True)"
+        f"_crash_child({str(path)!r}, {int(n_messages)}, {int(chunk_size)}, {int(payload_size)}, True, {bool(wal)})"
     )
     root = Path(__file__).resolve().parents[2]
     env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -131,6 +133,8 @@ def bench_crash_recovery(
         "truncated": report["truncated"],
         "chunk_size": chunk_size,
         "payload_bytes": payload_size,
+        "wal": wal,
+        "wal_messages": report["wal_messages"],
         "recovered_path": report["output"],
         "crashed_path": str(path),
     }

@@ -2,8 +2,9 @@
 closed-loop, show a live table, and write runs/<stamp>/ (session.mcap, report.md, report.json, BEV pictures).
 
 Everything runs as real processes under the built-in supervisor (the same unit files systemd would use):
-recorder, slow guidance, fast planner and world, on a free loopback port range so several demos can share a
-machine. The demo itself is a connect-only zenoh tool that listens to the stats and episode topics.
+recorder, slow guidance, fast planner and world, on unix sockets in the run's own 0700 runtime directory
+(`--tcp`: a free loopback port range instead), so several demos can share a machine. The demo itself is a
+connect-only zenoh tool that listens to the stats and episode topics.
 """
 
 from __future__ import annotations
@@ -20,14 +21,14 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from perception.checkpoint import SHIPPED_DIR
+from perception.checkpoint import SHIPPED_DIR, check_pair
 from runtime.node import Node
 from runtime.profiles import resolve_profile, units_for_profile
 from runtime.recording import iter_messages, summary
 from runtime.supervisor import Supervisor
 from runtime.tools.stats import format_stats_table
 from runtime.tools.viz import render_recording
-from runtime.transport import LocalNetwork, free_base_port
+from runtime.transport import BASE_PORT_ENV, LocalNetwork, free_base_port, unix_dir_in
 from schemas.codec import MessageError, decode
 from schemas.messages import Episode, ModuleStats
 from schemas.service_table import stats_key
@@ -100,6 +101,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs", help="parent directory of runs/<stamp>/")
     parser.add_argument("--timeout", type=float, default=1500.0, help="give up after this many seconds")
     parser.add_argument("--pictures", type=int, default=16, help="BEV pictures to draw (0: none)")
+    parser.add_argument("--tcp", action="store_true",
+                        help="loopback TCP on a free port range instead of unix sockets in a 0700 directory")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -112,9 +115,10 @@ def run(args: argparse.Namespace) -> int:
     for kind, path in ckpts.items():
         if not path.is_file():
             raise ValueError(f"no {kind} checkpoint at {path} (train one: see docs/results.md, `make checkpoint`)")
+    check_pair(ckpts["guidance"], ckpts["planner"], args.preset)  # before any process starts: one line
     out = Path(args.out) / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=False)
-    port = free_base_port()
+    port = free_base_port() if args.tcp else None  # default: unix sockets in the units' 0700 RuntimeDirectory
     metadata = {
         "command": "mimir demo " + " ".join(shlex.quote(a) for a in sys.argv[2:]),
         "checkpoints": {k: {"path": str(p), "sha256_16": file_sha(p)} for k, p in ckpts.items()},
@@ -127,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     profile = resolve_profile("sim")
     profile = dataclasses.replace(
         profile,
-        env={**profile.env, "MIMIR_ZENOH_BASE_PORT": str(port)},
+        env={**profile.env, **({BASE_PORT_ENV: str(port)} if port else {})},
         unit_args={
             WORLD_UNIT: (*common, "--preset", args.preset, "--scenarios", ",".join(scenarios),
                          "--episodes", str(args.episodes), "--seeds", args.seeds, "--duration", str(args.duration),
@@ -140,8 +144,9 @@ def run(args: argparse.Namespace) -> int:
     )
     units = units_for_profile(profile)
     print(f"mimir demo: {args.episodes} episodes of {', '.join(scenarios)} in {args.mode} mode -> {out}", flush=True)
-    monitor = Monitor("default", LocalNetwork(base_port=port))
     supervisor = Supervisor(units, out / "launch")
+    network = LocalNetwork(base_port=port) if port else LocalNetwork(unix_dir=unix_dir_in(supervisor.runtime_root))
+    monitor = Monitor("default", network)
     t0 = time.monotonic()
     ok = False
     try:

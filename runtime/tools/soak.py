@@ -2,7 +2,7 @@
 a synthetic realtime world for N minutes; reports RSS (VmRSS from /proc/<pid>/status) of every process at start
 and end, restarts, plans received and guidance modes.
 
-    mimir soak --minutes 5 [--rate 8] [--json PATH]
+    mimir soak --standins [--minutes 5] [--rate 8] [--json PATH]   (the CLI entry is in runtime/tools/longrun.py)
 
 The stand-in models come from `runtime.tools.standins`; the world is this process, publishing
 `runtime.tools.standins.synthetic_frame` frames at --rate Hz, so the stack runs exactly as in the fault tests.
@@ -123,14 +123,8 @@ def soak(minutes: float, rate_hz: float = 8.0, run_dir: Path | None = None, prog
     }
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--minutes", type=float, default=5.0)
-    p.add_argument("--rate", type=float, default=8.0, help="frames per second")
-    p.add_argument("--run-dir", default=None, help="where logs and the recording go (default: a temp dir)")
-    p.add_argument("--json", default=None, help="also write the report to this file")
-
-
 def run(args: argparse.Namespace) -> int:
+    """`mimir soak --standins`: args.minutes, args.rate, args.run_dir, args.json."""
     try:
         result = soak(args.minutes, args.rate, Path(args.run_dir) if args.run_dir else None)
     except RuntimeError as exc:
