@@ -84,7 +84,7 @@ class PlannerConfig(PerceptionBackedConfig):
     def from_preset(cls, preset: Preset, **overrides: object) -> PlannerConfig:
         per = PerceptionConfig.from_preset(preset)
         cfg: dict = dict(perception=per, n_anchors=preset.n_anchors, horizon=preset.horizon_poses,
-                         heads=4 if preset.backbone == "tiny" else 8)
+                         heads=preset.heads.planner_heads)
         cfg.update(overrides)
         return cls(**cfg)
 
