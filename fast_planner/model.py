@@ -211,6 +211,7 @@ class Guidance(NamedTuple):
     has_goal: torch.Tensor
     goal_q: torch.Tensor | None  # (B, w): the one-vector goal embedding (goal_per_anchor False)
     g_feat: torch.Tensor  # (B, w): F_guidance, the BEV at mu scaled by the confidence in b
+    goal_emb: torch.Tensor | None  # (B, 2w + 2): embeddings of mu and b the per-anchor goal features share
 
 
 class PlannerNet(nn.Module):
@@ -264,14 +265,16 @@ class PlannerNet(nn.Module):
         has_goal = has_goal.float()
         if b is None or self.cfg.guidance == "deterministic":
             b = torch.zeros_like(mu)
-        goal_q = None
-        if not self.cfg.goal_per_anchor:
-            w = self.cfg.perception.width
-            emb = torch.cat((sine_embed(mu, w // 2, scale_m=self.cfg.goal_embed_scale_m),
-                             sine_embed(b, w // 2, scale_m=B_EMBED_SCALE_M)), dim=-1)
+        w, scale = self.cfg.perception.width, self.cfg.goal_embed_scale_m
+        goal_q = goal_emb = None
+        if self.cfg.goal_per_anchor:
+            goal_emb = torch.cat((sine_embed(mu, w // 2, scale_m=scale), b_features(b, w)), dim=-1)
+        else:
+            emb = torch.cat((sine_embed(mu, w // 2, scale_m=scale), sine_embed(b, w // 2, scale_m=B_EMBED_SCALE_M)),
+                            dim=-1)
             goal_q = self.goal_encoder(emb) * has_goal[:, None]
         g_feat = self.layers[0].inject.guidance_feature(per.bev, mu, b)
-        return Guidance(mu, b, has_goal, goal_q, g_feat)
+        return Guidance(mu, b, has_goal, goal_q, g_feat, goal_emb)
 
     def queries(self, noisy_xy: torch.Tensor, ref_xy: torch.Tensor, guidance: Guidance | None) -> torch.Tensor:
         """Anchor queries (B, A, w): the reference poses and their noise (or the noisy poses alone), plus the goal
@@ -290,8 +293,8 @@ class PlannerNet(nn.Module):
             return q + guidance.goal_q[:, None]
         w, scale = self.cfg.perception.width, self.cfg.goal_embed_scale_m
         delta = guidance.mu[:, None] - ref_xy[:, :, -1]  # (B, A, 2): where the goal is from each plan's end
-        shared = torch.cat((sine_embed(guidance.mu, w // 2, scale_m=scale), b_features(guidance.b, w)), dim=-1)
-        emb = torch.cat((sine_embed(delta, w // 2, scale_m=scale), shared[:, None].expand(-1, a, -1)), dim=-1)
+        emb = torch.cat((sine_embed(delta, w // 2, scale_m=scale), guidance.goal_emb[:, None].expand(-1, a, -1)),
+                        dim=-1)
         return q + self.goal_encoder(emb) * guidance.has_goal.view(-1, 1, 1)
 
     def _goal(self, guidance: Guidance | None) -> tuple | None:
