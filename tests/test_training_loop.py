@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -108,6 +109,23 @@ def test_train_cli_guidance_planner_and_resume(tmp_path, dataset, capsys) -> Non
     assert p.infer(sample, gi["mu"], gi["b"])["poses"].shape == (8, 3)
     assert cli_main(["train", "baseline", "nope", *common]) == 2
     assert "unknown baseline" in capsys.readouterr().err
+    # Mimir's recipe: the planner trained on the trained guidance's own (mu, b), precomputed once and cached
+    mix = [*common[:2], "--out", str(tmp_path / "mix"), *common[4:]]
+    (tmp_path / "mix").mkdir()
+    shutil.copy(out / "vocabulary.npz", tmp_path / "mix" / "vocabulary.npz")
+    args = ["train", "planner", "--epochs", "1", "--goals", str(out / "guidance.pt"), "--goal-share", "0.5", *mix]
+    assert cli_main(args) == 0
+    with np.load(tmp_path / "mix" / "planner_goals.npz") as z:
+        n = len(load_samples(dataset, PRESET))
+        assert z["goal_mu"].shape == (n, 2) and z["goal_b"].shape == (n, 2) and (z["goal_b"] > 0).all()
+        first = z["goal_mu"].copy()
+    assert "val_ade_guidance_m" in capsys.readouterr().out  # validation also plans with the guidance goal
+    assert read_checkpoint(tmp_path / "mix" / "planner.pt", "planner")["config"]["guidance_goal_share"] == 0.5
+    assert cli_main(args) == 0  # the cache is reused: same goals
+    with np.load(tmp_path / "mix" / "planner_goals.npz") as z:
+        np.testing.assert_array_equal(z["goal_mu"], first)
+    assert cli_main(["train", "baseline", "diffusiondrive", "--goals", str(out / "guidance.pt"), *mix]) == 2
+    assert "goal-conditioned planner" in capsys.readouterr().err
 
 
 def _run_ddp(dataset: Path, out: Path, timeout_s: float) -> subprocess.CompletedProcess:
