@@ -379,7 +379,8 @@ def rss_of(pids: dict[str, int | None]) -> dict[str, int | None]:
 
 # -- the two runs ------------------------------------------------------------------------------------------
 def _start(run_dir: Path | None, rate: float, minutes: float) -> tuple[Path, Launch, Watcher]:
-    run_dir = Path(run_dir or tempfile.mkdtemp(prefix="mimir-longrun-"))
+    # absolute: the launcher child runs in the package directory, where a relative --run-dir means nothing
+    run_dir = Path(run_dir or tempfile.mkdtemp(prefix="mimir-longrun-")).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     episodes = 100  # every holdout seed; the world lingers after the last one
     launch = Launch(run_dir, write_profile(run_dir, rate, episodes, 15.0))
