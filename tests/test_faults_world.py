@@ -7,7 +7,9 @@ past the plan's 4 s end, brakes to a stop along it (the reference holds the last
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from world.service import RealtimePacer
 from world.vehicle import PlanFollower
 
 DT = 0.1
@@ -78,3 +80,28 @@ def test_plan_age_shifts_the_reference() -> None:
     acc_fresh, _ = f.command(on_time, 0.0)
     acc_late, _ = f.command(late, 3.5)
     assert acc_late < acc_fresh - 1.0
+
+
+def test_realtime_world_resyncs_after_a_stall_instead_of_bursting() -> None:
+    """A stalled realtime world (SIGSTOP) publishes the next frame at once, then one per period: no burst of
+    overdue frames the planner could not plan (chaos run, frames 21-24 of one episode)."""
+    now = [100.0]
+    pacer = RealtimePacer(0.5, clock=lambda: now[0])
+    waits = []
+    for _ in range(3):  # on schedule: each frame waits out the rest of its period
+        pacer.advance()
+        now[0] += 0.1
+        waits.append(pacer.wait_s())
+        now[0] += waits[-1]
+    assert waits == [pytest.approx(0.4)] * 3 and pacer.resyncs == 0
+    pacer.advance()
+    now[0] += 4.4  # stopped for 4.4 s inside this frame
+    assert pacer.wait_s() == 0.0 and pacer.resyncs == 1 and pacer.dropped_periods == 7
+    pacer.advance()
+    now[0] += 0.1
+    wait = pacer.wait_s()
+    assert wait == pytest.approx(0.4)  # back to one frame per period, not 8 frames back to back
+    now[0] += wait
+    pacer.advance()
+    now[0] += 1.2  # a frame that took 1.2 s: 0.7 s behind, more than one period, so resynced too
+    assert pacer.wait_s() == 0.0 and pacer.resyncs == 2

@@ -22,7 +22,7 @@ from runtime.cli import main as cli_main
 from schemas.presets import get_preset
 from slow_guidance.model import load_guidance
 from training.data import load_samples, make_fake_arrays, write_fake_dataset
-from training.train import parse_target, synthetic_guidance
+from training.train import parse_config_set, parse_target, synthetic_guidance
 from training.vocabulary import Vocabulary, build_vocabulary
 
 torch.set_num_threads(1)
@@ -126,6 +126,24 @@ def test_train_cli_guidance_planner_and_resume(tmp_path, dataset, capsys) -> Non
         np.testing.assert_array_equal(z["goal_mu"], first)
     assert cli_main(["train", "baseline", "diffusiondrive", "--goals", str(out / "guidance.pt"), *mix]) == 2
     assert "goal-conditioned planner" in capsys.readouterr().err
+
+
+def test_config_set_overrides(tmp_path, dataset, capsys) -> None:
+    """`--set KEY=VALUE` reaches the trained config (the training-time ablations); bad keys get one line."""
+    assert parse_config_set(["noise=iid", "pose_embed_scale_m=100", "traj_x_range=[-16, 112]", "goal_gate=false"],
+                            "planner") == {"noise": "iid", "pose_embed_scale_m": 100, "traj_x_range": (-16, 112),
+                                           "goal_gate": False}
+    for bad, words in (("nosuchfield=1", "not a PlannerConfig field"), ("noise", "KEY=VALUE")):
+        with pytest.raises(ValueError, match=words):
+            parse_config_set([bad], "planner")
+    out = tmp_path / "out"
+    common = ["--data", str(dataset), "--out", str(out), "--vocab-size", "32", "--batch-size", "8",
+              "--max-steps", "1", "--no-progress", "--threads", "1", "--epochs", "1"]
+    assert cli_main(["train", "planner", *common, "--set", "output_ref=noisy", "--set", "noise=iid"]) == 0
+    cfg = read_checkpoint(out / "planner.pt", "planner")["config"]
+    assert (cfg["output_ref"], cfg["noise"]) == ("noisy", "iid")
+    assert cli_main(["train", "planner", *common, "--set", "noise=wobbly"]) == 2
+    assert "noise must be one of" in capsys.readouterr().err
 
 
 def _run_ddp(dataset: Path, out: Path, timeout_s: float) -> subprocess.CompletedProcess:

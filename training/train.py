@@ -8,6 +8,8 @@ anchors) is clustered once into OUT/vocabulary.npz and its id goes into every ch
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import math
 import os
 import time
@@ -64,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "for each sample (precomputed once into OUT/<name>_goals.npz), as Mimir does")
     parser.add_argument("--goal-share", type=float, default=1.0, help="with --goals: share of samples planned "
                         "with the guidance goal (the rest: synthetic GT + Laplace goals)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="config_set",
+                        help="override a network config field (repeatable; VALUE as JSON, else a string), e.g. "
+                        "--set noise=iid --set pose_embed_scale_m=100: the training-time ablations")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -230,8 +235,29 @@ def _vocabulary(out_dir: Path, train: SampleSet, vocab_size: int, n_anchors: int
     return voc
 
 
+def parse_config_set(pairs: list[str], network: str) -> dict[str, object]:
+    """`--set KEY=VALUE` pairs -> config overrides; KEY must be a field of the network's config (one-line error)."""
+    cls = {"guidance": GuidanceConfig, "planner": PlannerConfig}.get(network)
+    known = {f.name for f in dataclasses.fields(cls)} if cls else None
+    out: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set wants KEY=VALUE, got {pair!r}")
+        if known is not None and key not in known:
+            raise ValueError(f"--set {key}: not a {cls.__name__} field (fields: {', '.join(sorted(known))})")
+        try:
+            value: object = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out[key] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     name, network, overrides = parse_target(list(args.target))
+    overrides.update(parse_config_set(getattr(args, "config_set", []), network))
     if args.epochs < 1 or args.batch_size < 1:
         raise ValueError("--epochs and --batch-size must be >= 1")
     rank, world = _dist_info()

@@ -38,6 +38,36 @@ def episode_plan(scenarios: list[str], seeds: list[int], episodes: int) -> list[
     return [(scenarios[i % len(scenarios)], seeds[i]) for i in range(episodes)]
 
 
+class RealtimePacer:
+    """The realtime world's frame schedule: one frame per period of wall time, never a burst to catch up.
+
+    A world that stalled (SIGSTOP, a slow episode setup) and then published its overdue frames back to back
+    would drive several simulated frames in a few milliseconds, faster than any realtime planner can plan
+    them (the planner keeps only the newest frame), so those frames would go unplanned. Instead, a schedule
+    more than one period behind is re-anchored at now and the dropped periods are counted."""
+
+    def __init__(self, period_s: float, clock: Any = time.monotonic) -> None:
+        self.period_s, self._clock = period_s, clock
+        self.next_s = clock()
+        self.resyncs = 0
+        self.dropped_periods = 0
+
+    def advance(self) -> float:
+        """Move to the next frame's slot; -> when it is due (the plan wait's deadline)."""
+        self.next_s += self.period_s
+        return self.next_s
+
+    def wait_s(self) -> float:
+        """Seconds to sleep before the next frame; re-anchors the schedule after a stall."""
+        now = self._clock()
+        behind = now - self.next_s
+        if behind > self.period_s:
+            self.resyncs += 1
+            self.dropped_periods += int(behind // self.period_s)
+            self.next_s = now
+        return max(0.0, self.next_s - now)
+
+
 class WorldService:
     def __init__(self, node: Any, spec: SensorSpec, mode: str = "lockstep", rate_hz: float = 2.0,
                  plan_timeout_s: float = 30.0) -> None:
@@ -79,7 +109,7 @@ class WorldService:
             self._plans.clear()
             self._episode = index
         self._episode_pub.put(Episode(event="start", episode=index, scenario=scenario, seed=seed))
-        t_next = time.monotonic()
+        pacer = RealtimePacer(self.period_s)
         last_used = -1
         while not ep.done and not self.node.shutdown.is_set():
             t0 = time.perf_counter()
@@ -93,9 +123,9 @@ class WorldService:
                     self._cond.wait_for(lambda n=n: n in self._plans or self.node.shutdown.is_set(),
                                         timeout=self.plan_timeout_s)
                 else:
-                    t_next += self.period_s
+                    due = pacer.advance()
                     self._cond.wait_for(lambda n=n: n in self._plans or self.node.shutdown.is_set(),
-                                        timeout=max(0.0, t_next - time.monotonic()))
+                                        timeout=max(0.0, due - time.monotonic()))
                 newest = max((k for k in self._plans if k <= n), default=-1)
                 plan = self._plans.get(newest) if newest > last_used else None
             if plan is not None:
@@ -106,7 +136,10 @@ class WorldService:
             ep.advance()
             self.node.stats.frame_processed()
             if self.mode == "realtime":
-                time.sleep(max(0.0, t_next - time.monotonic()))
+                resyncs = pacer.resyncs
+                time.sleep(pacer.wait_s())
+                if pacer.resyncs > resyncs:
+                    self.node.stats.count("realtime_resyncs")
         result = ep.result(score=score)
         scores = {"route_completion": result.route_completion, "crashed": float(result.crashed),
                   "off_road": float(result.off_road)}
