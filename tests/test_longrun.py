@@ -78,3 +78,11 @@ def test_in_episode_fps_ignores_episode_boundaries() -> None:
     frames = [(100.0 + 0.5 * i, 0, i) for i in range(10)] + [(110.0 + 0.5 * i, 1, i) for i in range(10)]
     assert abs(in_episode_fps(frames, 0.0, 1e9) - 2.0) < 1e-9  # the 5.5 s setup gap does not count
     assert in_episode_fps(frames, 200.0, 300.0) == 0.0
+
+
+def test_long_runs_get_enough_episodes_to_keep_the_world_driving() -> None:
+    from runtime.tools.longrun import episodes_for
+
+    assert episodes_for(3, 15.0) == 100
+    assert episodes_for(30, 15.0) * 15.0 > 30 * 60  # the 30-minute soak never idles in its last window
+    assert episodes_for(10_000, 15.0) == 1000  # never past the holdout seeds

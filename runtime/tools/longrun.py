@@ -191,11 +191,18 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def episodes_for(minutes: float, duration: float) -> int:
+    """Enough holdout episodes to keep the world driving for the whole run (it lingers after the last one, and
+    an idle world would make the last FPS and RSS window meaningless); at most the 1000 holdout seeds."""
+    return min(1000, max(100, int(minutes * 60 / duration * 1.2) + 10))
+
+
 def write_profile(run_dir: Path, rate: float, episodes: int, duration: float) -> Path:
     """The sim units with the shipped checkpoints, a realtime world that drives `episodes` and lingers."""
     quiet = ["--log-level", "WARNING"]
     world = ["--rate", str(rate), "--episodes", str(episodes), "--duration", str(duration), "--seeds",
-             "900000:900100", "--no-score", "--linger", "--results", str(run_dir / "episodes.jsonl"), *quiet]
+             f"900000:{900000 + episodes}", "--no-score", "--linger", "--results", str(run_dir / "episodes.jsonl"),
+             *quiet]
     lines = ['name = "longrun"', 'units = ["mimir.target"]', "[env]", 'OMP_NUM_THREADS = "1"',
              f'[unit."{UNITS["world"]}"]', f"args = {json.dumps(world)}"]
     for unit in (UNITS["slow_guidance"], UNITS["fast_planner"], UNITS["recorder"]):
@@ -382,8 +389,7 @@ def _start(run_dir: Path | None, rate: float, minutes: float) -> tuple[Path, Lau
     # absolute: the launcher child runs in the package directory, where a relative --run-dir means nothing
     run_dir = Path(run_dir or tempfile.mkdtemp(prefix="mimir-longrun-")).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
-    episodes = 100  # every holdout seed; the world lingers after the last one
-    launch = Launch(run_dir, write_profile(run_dir, rate, episodes, 15.0))
+    launch = Launch(run_dir, write_profile(run_dir, rate, episodes_for(minutes, 15.0), 15.0))
     try:
         launch.wait_ready(300)
         watcher = Watcher(launch.unix_dir())
