@@ -6,6 +6,7 @@ drained by a worker thread that decodes, validates, counts rejects by reason and
 
 from __future__ import annotations
 
+import collections
 import logging
 import signal
 import threading
@@ -55,6 +56,29 @@ class TypedPublisher(Generic[M]):
         self._pub.put(payload)
 
 
+class LatestRing:
+    """The newest `depth` messages of a subscription, oldest first; put() says whether it pushed one out."""
+
+    def __init__(self, depth: int) -> None:
+        if depth < 1:
+            raise ValueError("subscription depth must be >= 1")
+        self._items: collections.deque[Any] = collections.deque(maxlen=depth)
+        self._cond = threading.Condition()
+
+    def put(self, item: Any) -> bool:
+        with self._cond:
+            full = len(self._items) == self._items.maxlen
+            self._items.append(item)
+            self._cond.notify()
+            return full
+
+    def get(self, timeout_s: float) -> Any | None:
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+
 class Node:
     """A process's presence on the bus. Use as a context manager or call close()."""
 
@@ -74,6 +98,7 @@ class Node:
         self.stats = NodeStats(name)
         self.shutdown = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._subscribers: list[Any] = []  # callback subscribers live as long as the node
         self._closed = False
         self._last_log: dict[str, float] = {}
         self._token = self.session.liveliness().declare_token(alive_key(self.namespace, name)) if listen else None
@@ -95,12 +120,23 @@ class Node:
         key_expr: str | None = None,
         message: type[Message] | None = None,
     ) -> None:
-        """Deliver decoded messages of `topic` to `handler` on a worker thread; keep only the newest `depth`."""
+        """Deliver decoded messages of `topic` to `handler` on a worker thread; keep only the newest `depth`.
+
+        Messages are decoded and validated on arrival (zenoh's callback thread), before they enter the ring, so a
+        burst of malformed payloads is counted and dropped without displacing the valid message the worker has
+        not taken yet (a ring of raw samples lost a real frame to a garbage flood in the chaos run). Valid
+        messages the worker did not take before newer ones arrived are counted as `superseded:<topic>`."""
         ke = key_expr or key(self.namespace, topic)
         msg_type = message or SERVICE_TABLE[topic].message
-        sub = self.session.declare_subscriber(ke, zenoh.handlers.RingChannel(depth))
-        self._spawn(self._pump, sub, lambda sample: self._deliver(sample, msg_type, handler, topic),
-                    name=f"sub:{topic}")
+        ring = LatestRing(depth)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            msg = self._decode(sample, msg_type, topic)
+            if msg is not None and ring.put(msg):
+                self.stats.count(f"superseded:{topic}")
+
+        self._subscribers.append(self.session.declare_subscriber(ke, on_sample))
+        self._spawn(self._pump_ring, ring, handler, name=f"sub:{topic}")
 
     def watch_peers(self, handler: Callable[[str, bool], None]) -> None:
         """handler(node_name, alive) on every liveliness PUT/DELETE under mimir/<ns>/alive/*."""
@@ -171,20 +207,27 @@ class Node:
                 return
             fn(sample)
 
-    def _deliver(self, sample: zenoh.Sample, msg_type: type[Message], handler: Callable[[Any], None],
-                 topic: str = "") -> None:
+    def _pump_ring(self, ring: LatestRing, handler: Callable[[Any], None]) -> None:
+        """Worker loop of one subscription: hand each decoded message to the handler until shutdown."""
+        while not self.shutdown.is_set():
+            msg = ring.get(timeout_s=0.2)
+            if msg is not None:
+                self._call(handler, msg)
+
+    def _decode(self, sample: zenoh.Sample, msg_type: type[Message], topic: str = "") -> Any | None:
+        """The sample's message, or None after counting the reason it was dropped."""
         self.stats.received(topic)
         t0 = time.perf_counter()
         try:
             msg = decode(sample.payload.to_bytes(), msg_type)
         except MessageError as exc:
             self.reject(exc.reason, str(sample.key_expr), exc.detail)
-            return
+            return None
         now_ns = time.monotonic_ns()
         self.stats.record("codec", (time.perf_counter() - t0) * 1e3)
         if msg.mono_ns <= now_ns:  # one machine: CLOCK_MONOTONIC is shared by all processes
             self.stats.record("transport", (now_ns - msg.mono_ns) / 1e6)
-        self._call(handler, msg)
+        return msg
 
     def reject(self, reason: str, where: str, detail: str = "") -> None:
         """Count a dropped message by reason; log it at most once per reason per second."""

@@ -30,6 +30,8 @@ def test_planner_windows_cut_out_stops_and_downtime() -> None:
               {"unit": "other", "kind": "ready", "wall": 12.0}, {"unit": PLANNER, "kind": "ready", "wall": 25.0}]
     up = planner_up_windows(events, [(30.0, 33.0)], 40.0)
     assert up == [(10.0, 20.0), (25.0, 30.0), (33.0, 40.0)]
+    # a SIGTERM sent at 18.5 ends the window there, not at the exit event 1.5 s later
+    assert planner_up_windows(events, [], 40.0, kills=[18.5, 50.0])[:1] == [(10.0, 18.5)]
     assert down_windows(up, 10.0, 41.0) == [(20.0, 25.0), (30.0, 33.0), (40.0, 41.0)]
 
 
@@ -41,10 +43,16 @@ def test_missing_plans_old_guidance_and_braking_are_counted() -> None:
     assert inv["frames_while_planner_up"] == 20 and inv["frames_missing_plan_while_planner_up"] == 5
     assert inv["plans_with_guidance_too_old"] == 2  # frames-old and seconds-old; mode none does not count
     assert inv["no_plan_stretches"] == 1 and inv["no_plan_stretches_speed_rose"] == 0
-    faster = speeds[:11] + [9.0, 10.0, 11.0, 12.0] + [12.0] * 5  # no plan, and it speeds up: a violation
-    assert check_invariants(_obs(faster, planned), [], margin_s=0.0)["no_plan_stretches_speed_rose"] == 1
+    assert inv["no_plan_stretches_within_plan_horizon"] == 1
+    faster = speeds[:11] + [9.0, 10.0, 11.0, 12.0] + [12.0] * 5  # speeds up along the last plan, within its
+    inv = check_invariants(_obs(faster, planned), [], margin_s=0.0)  # horizon: followed as designed, not judged
+    assert inv["no_plan_stretches_speed_rose"] == 0 and inv["no_plan_stretches_within_plan_horizon"] == 1
+    # 12 frames without a plan, still speeding up after the last plan's 8 frames ran out: a violation
+    beyond = [10.0] * 4 + [10.0 + 0.5 * i for i in range(12)] + [16.0] * 4
+    inv = check_invariants(_obs(beyond, set(range(20)) - set(range(4, 16))), [], margin_s=0.0)
+    assert inv["no_plan_stretches_speed_rose"] == 1 and inv["no_plan_stretches_within_plan_horizon"] == 0
     # with the planner's down windows as the witness, frames in them count even if a plan was seen
-    inv = check_invariants(_obs(faster, set(range(20))), [], margin_s=0.0, down=[(109.5, 114.5)])
+    inv = check_invariants(_obs(beyond, set(range(20))), [], margin_s=0.0, down=[(103.5, 115.5)])
     assert inv["no_plan_stretches"] == 1 and inv["no_plan_stretches_speed_rose"] == 1
     inv = check_invariants(_obs(speeds, planned), [(0.0, 105.0)], margin_s=0.0)
     assert inv["frames_while_planner_up"] == 6 and inv["frames_missing_plan_while_planner_up"] == 0

@@ -95,6 +95,38 @@ def test_ring_channel_keeps_only_the_newest(network: LocalNetwork) -> None:
         assert wait_until(lambda: len(got) == 2)
         time.sleep(0.3)
         assert got == [0, 29]
+        assert planner.stats.counters["superseded:sensors/frame"] == 28  # counted, not silently lost
+    finally:
+        release.set()
+        world.close()
+        planner.close()
+
+
+def test_garbage_flood_does_not_displace_a_valid_message(network: LocalNetwork) -> None:
+    """Malformed payloads are dropped on arrival, before the ring: the valid frame waiting behind a busy handler
+    is still delivered (the chaos run lost a real frame to a burst of garbage on sensors/frame)."""
+    world = Node("world", network=network, stats_period_s=0)
+    planner = Node("fast_planner", network=network, stats_period_s=0)
+    got: list[int] = []
+    release = threading.Event()
+
+    def slow(msg) -> None:
+        got.append(msg.frame_id)
+        release.wait(5.0)
+
+    try:
+        planner.subscribe("sensors/frame", slow, depth=1)
+        time.sleep(0.8)
+        pub = world.publisher("sensors/frame")
+        raw = world.session.declare_publisher(key("default", "sensors/frame"))
+        pub.put(synthetic_frame(0, 0.5))
+        assert wait_until(lambda: got == [0])
+        pub.put(synthetic_frame(1, 0.5))  # waits in the ring while the handler is busy
+        for i in range(60):
+            raw.put(b"\x93garbage" if i % 2 else bytes([0x81, 0xa6]) + b"schema")
+        assert wait_until(lambda: sum(planner.stats.rejected.values()) == 60)
+        release.set()
+        assert wait_until(lambda: got == [0, 1])
     finally:
         release.set()
         world.close()

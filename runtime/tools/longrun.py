@@ -51,6 +51,7 @@ from schemas.service_table import PROCESSES
 UNITS = {name: proc.unit for name, proc in PROCESSES.items()}  # node -> its systemd unit
 PLANNER = UNITS["fast_planner"]
 MAX_AGE_FRAMES, MAX_AGE_S = 3, 1.6  # the planner's goal cache defaults (fast_planner/service.py)
+PLAN_HORIZON_FRAMES = 8  # a plan's 8 poses at 0.5 s: the world follows the last plan for 8 of its 0.5 s frames
 GARBAGE_TOPICS = ("sensors/frame", "guidance", "plan", "truth")
 FAULTS = ("sigkill", "sigstop", "sigterm", "garbage")
 
@@ -213,9 +214,13 @@ def write_profile(run_dir: Path, rate: float, episodes: int, duration: float) ->
 
 
 # -- invariants --------------------------------------------------------------------------------------------
-def planner_up_windows(events: list[dict[str, Any]], stops: list[tuple[float, float]], end: float) -> list[
-        tuple[float, float]]:
-    """Wall-time windows in which the planner was READY and not SIGSTOPped."""
+def planner_up_windows(events: list[dict[str, Any]], stops: list[tuple[float, float]], end: float,
+                       kills: list[float] | None = None) -> list[tuple[float, float]]:
+    """Wall-time windows in which the planner was READY and not SIGSTOPped.
+
+    `kills`: when this run sent the planner SIGTERM or SIGKILL; its window ends there, not at the exit event
+    the launcher logs once the process is gone (a SIGTERMed planner drops the frame it was planning and takes
+    a second or more to close its session)."""
     windows: list[tuple[float, float]] = []
     up: float | None = None
     for ev in events:
@@ -228,6 +233,7 @@ def planner_up_windows(events: list[dict[str, Any]], stops: list[tuple[float, fl
             up = None
     if up is not None:
         windows.append((up, end))
+    windows = [(a, min([b, *(k for k in kills or () if a < k < b)])) for a, b in windows]
     out: list[tuple[float, float]] = []
     for a, b in windows:  # cut the SIGSTOP intervals out
         pieces = [(a, b)]
@@ -244,9 +250,10 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
     Braking is judged on stretches of >= 3 consecutive frames without a plan: with `down` (the planner's
     down windows, from the launcher's events) the frames inside them, which certainly had no plan; without
     it the frames this tool saw no plan for (a tool session may reconnect to a restarted planner later than
-    the world does, so in a live run the events are the better witness). A stretch must end slower than it
-    began ("speed rose" counts those that did not; the world may follow the last plan for its horizon, so
-    the speed need not fall at every frame), and one of >= 20 frames must end below 0.5 m/s."""
+    the world does, so in a live run the events are the better witness). The world follows the last plan for
+    its horizon (PLAN_HORIZON_FRAMES) and may speed up along it; a stretch that outlasts the horizon must end
+    slower than it was when the horizon ran out ("speed rose" counts those that did not), and one of >= 20
+    frames must end below 0.5 m/s."""
     with obs.lock:
         truth = dict(obs.truth)
         plans = dict(obs.plans)
@@ -266,7 +273,7 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
             return key not in plans
         return any(a <= truth[key][0] <= b for a, b in down)
 
-    stretches = violations = long_stretches = long_not_stopped = 0
+    stretches = violations = long_stretches = long_not_stopped = within_horizon = 0
     detail: list[dict[str, Any]] = []
     by_episode: dict[Any, list[int]] = {}
     for ep, fid in truth:
@@ -281,7 +288,10 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
             speeds = [truth[(ep, f + 1)][1] for f in run if (ep, f + 1) in truth]
             if len(run) >= 3 and len(speeds) >= 2:
                 stretches += 1
-                rose = speeds[-1] >= speeds[0]
+                # within the last plan's horizon the world follows that plan (it may speed up along it); past
+                # it, it must be braking: judged only on stretches that outlast the horizon
+                rose = len(run) > PLAN_HORIZON_FRAMES and speeds[-1] >= speeds[PLAN_HORIZON_FRAMES - 1]
+                within_horizon += len(run) <= PLAN_HORIZON_FRAMES
                 violations += rose
                 if len(run) >= 20:
                     long_stretches += 1
@@ -294,7 +304,8 @@ def check_invariants(obs: Observation, up: list[tuple[float, float]], margin_s: 
         "frames_seen": len(truth), "plans_seen": len(plans),
         "frames_while_planner_up": frames_up, "frames_missing_plan_while_planner_up": missing_up,
         "plans_with_guidance_too_old": len(too_old),
-        "no_plan_stretches": stretches, "no_plan_stretches_speed_rose": violations,
+        "no_plan_stretches": stretches, "no_plan_stretches_within_plan_horizon": within_horizon,
+        "no_plan_stretches_speed_rose": violations,
         "no_plan_stretches_ge_20_frames": long_stretches, "long_stretches_not_stopped": long_not_stopped,
         "modes": dict(Counter(m for _w, m, _a, _s in plans.values())),
         "missing_plan_frames": sorted(missing)[:20],
@@ -455,7 +466,8 @@ def chaos(minutes: float, seed: int, rate: float = 2.0, run_dir: Path | None = N
     finally:
         watcher.close()
         stopped = launch.stop()
-    up = planner_up_windows(launch.events, stops, end_wall)
+    kills = [f["wall"] for f in faults if f["unit"] == PLANNER and f["kind"] in ("sigterm", "sigkill")]
+    up = planner_up_windows(launch.events, stops, end_wall, kills)
     first_up = min((a for a, _b in up), default=end_wall)
     down = down_windows(up, first_up, end_wall)
     result = {
