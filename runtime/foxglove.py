@@ -1,32 +1,43 @@
-"""Foxglove visualisation messages (JSON, Foxglove's well-known schemas) built from plain numpy inputs.
+"""Our messages mapped onto the Foxglove SDK's well-known types, for the recording and the live view.
 
-The recorder writes these as `json` channels with schema encoding `jsonschema` and the schema names
-`foxglove.SceneUpdate` / `foxglove.FrameTransform`, which is what Foxglove's 3D panel recognises (runtime
-reference section 5). Application topics stay msgpack; only these channels are JSON.
+The SDK (`foxglove-sdk`) owns the schemas and the protobuf encoding; this module only decides what a frame
+looks like. `VizBuilder.feed` turns the recorder's samples (truth, plan, sensor frame, stats, episode) into
+`VizMessage`s: encoded bytes plus the schema to register, so the same bytes go into `session.mcap` (through
+our recorder, which keeps its zero-drop writer and WAL) and to the live WebSocket server (runtime/live.py).
 
 Frames: `world` (NAVSIM world frame, x/y metres, heading counter-clockwise) and `ego` (x forward, y left),
 linked by a FrameTransform world -> ego per frame. Foxglove is z-up right-handed, so NAVSIM axes map as is.
-Schema dicts follow the field structure of foxglove-sdk `schemas/jsonschema/*.json` (written out here, no
-external `$ref`, which Foxglove does not resolve).
+Plot channels (stats, plan, episode scores) are JSON with a small JSON schema: they are ours, not Foxglove's.
 """
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
+from foxglove import messages as fm
 
+from schemas.codec import decode
+from schemas.messages import Episode, ModuleStats, Plan, SensorFrame, Truth
 from schemas.world_types import EGO_LENGTH_M, EGO_WIDTH_M
 
-SCENE_UPDATE = "foxglove.SceneUpdate"
-FRAME_TRANSFORM = "foxglove.FrameTransform"
 WORLD_FRAME = "world"
 EGO_FRAME = "ego"
 SCENE_TOPIC = "viz/scene"
 TF_TOPIC = "viz/tf"
+CAMERA_TOPIC = "viz/camera"
+LIDAR_TOPIC = "viz/lidar_bev"
+PLAN_TOPIC = "viz/plan"
+EPISODE_TOPIC = "viz/episode"
+STATS_TOPIC = "viz/stats/"  # + node name
 LAPLACE_SIGMA_PER_B = math.sqrt(2.0)  # a Laplace(mu, b) has standard deviation sqrt(2) * b
+LIDAR_GAIN = 64  # LiDAR BEV cells hold hit counts (mostly 0-4): scaled so one hit is visible
+GUIDANCE_MODES = ("fresh", "mlp", "linear", "dac", "none")  # index = the plotted `guidance_mode_index`
 
 RGBA = tuple[float, float, float, float]
 EGO_RGBA: RGBA = (0.1, 0.45, 0.95, 0.9)
@@ -37,216 +48,30 @@ ELLIPSE_RGBA: RGBA = (0.9, 0.1, 0.1, 0.6)
 CANDIDATE_RGBA: RGBA = (0.3, 0.8, 0.3, 0.35)
 PLAN_RGBA: RGBA = (0.1, 0.9, 0.2, 1.0)
 
-# --------------------------------------------------------------------------------------------------------
-# JSON schemas (field structure of foxglove-sdk schemas/jsonschema).
-# --------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class VizMessage:
+    """One encoded visualisation message and the schema its channel is registered with."""
+
+    topic: str  # relative to the namespace prefix, e.g. "viz/scene"
+    schema_name: str
+    schema_encoding: str  # "protobuf" (SDK types) or "jsonschema"
+    schema_data: bytes
+    message_encoding: str  # "protobuf" or "json"
+    data: bytes
 
 
-def _obj(title: str, properties: dict[str, Any], required: Sequence[str] | None = None) -> dict[str, Any]:
-    return {
-        "title": title,
-        "type": "object",
-        "properties": properties,
-        "required": list(properties if required is None else required),
-    }
+def sdk_message(topic: str, msg: Any) -> VizMessage:
+    """Encode an SDK message with the schema the SDK ships for its type."""
+    schema = type(msg).get_schema()
+    return VizMessage(topic, schema.name, schema.encoding, bytes(schema.data), "protobuf", msg.encode())
 
 
-def _num() -> dict[str, str]:
-    return {"type": "number"}
-
-
-def _array(items: dict[str, Any]) -> dict[str, Any]:
-    return {"type": "array", "items": items}
-
-
-def _enum(title: str, values: dict[str, int]) -> dict[str, Any]:
-    return {"title": title, "oneOf": [{"title": k, "const": v} for k, v in values.items()]}
-
-
-def _time_schema(title: str = "time", signed_sec: bool = False) -> dict[str, Any]:
-    sec: dict[str, Any] = {"type": "integer"} if signed_sec else {"type": "integer", "minimum": 0}
-    return {
-        "type": "object",
-        "title": title,
-        "properties": {"sec": sec, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
-        "required": ["sec", "nsec"],
-    }
-
-
-def _vector3() -> dict[str, Any]:
-    return _obj("foxglove.Vector3", {"x": _num(), "y": _num(), "z": _num()})
-
-
-def _point3() -> dict[str, Any]:
-    return _obj("foxglove.Point3", {"x": _num(), "y": _num(), "z": _num()})
-
-
-def _quaternion() -> dict[str, Any]:
-    return _obj("foxglove.Quaternion", {"x": _num(), "y": _num(), "z": _num(), "w": _num()})
-
-
-def _pose() -> dict[str, Any]:
-    return _obj("foxglove.Pose", {"position": _vector3(), "orientation": _quaternion()})
-
-
-def _color() -> dict[str, Any]:
-    return _obj("foxglove.Color", {"r": _num(), "g": _num(), "b": _num(), "a": _num()})
-
-
-def _primitive_schemas() -> dict[str, dict[str, Any]]:
-    index = _array({"type": "integer", "minimum": 0})
-    return {
-        "arrows": _obj(
-            "foxglove.ArrowPrimitive",
-            {
-                "pose": _pose(),
-                "shaft_length": _num(),
-                "shaft_diameter": _num(),
-                "head_length": _num(),
-                "head_diameter": _num(),
-                "color": _color(),
-            },
-        ),
-        "cubes": _obj("foxglove.CubePrimitive", {"pose": _pose(), "size": _vector3(), "color": _color()}),
-        "spheres": _obj("foxglove.SpherePrimitive", {"pose": _pose(), "size": _vector3(), "color": _color()}),
-        "cylinders": _obj(
-            "foxglove.CylinderPrimitive",
-            {"pose": _pose(), "size": _vector3(), "bottom_scale": _num(), "top_scale": _num(), "color": _color()},
-        ),
-        "lines": _obj(
-            "foxglove.LinePrimitive",
-            {
-                "type": _enum("foxglove.LineType", {"LINE_STRIP": 0, "LINE_LOOP": 1, "LINE_LIST": 2}),
-                "pose": _pose(),
-                "thickness": _num(),
-                "scale_invariant": {"type": "boolean"},
-                "points": _array(_point3()),
-                "color": _color(),
-                "colors": _array(_color()),
-                "indices": index,
-            },
-        ),
-        "triangles": _obj(
-            "foxglove.TriangleListPrimitive",
-            {
-                "pose": _pose(),
-                "points": _array(_point3()),
-                "color": _color(),
-                "colors": _array(_color()),
-                "indices": index,
-            },
-        ),
-        "texts": _obj(
-            "foxglove.TextPrimitive",
-            {
-                "pose": _pose(),
-                "billboard": {"type": "boolean"},
-                "font_size": _num(),
-                "scale_invariant": {"type": "boolean"},
-                "color": _color(),
-                "text": {"type": "string"},
-            },
-        ),
-        "models": _obj(
-            "foxglove.ModelPrimitive",
-            {
-                "pose": _pose(),
-                "scale": _vector3(),
-                "color": _color(),
-                "override_color": {"type": "boolean"},
-                "url": {"type": "string"},
-                "media_type": {"type": "string"},
-                "data": {"type": "string", "contentEncoding": "base64"},
-            },
-        ),
-    }
-
-
-def scene_update_schema() -> dict[str, Any]:
-    """JSON schema of foxglove.SceneUpdate (deletions + entities with every primitive list)."""
-    entity_props: dict[str, Any] = {
-        "timestamp": _time_schema(),
-        "frame_id": {"type": "string"},
-        "id": {"type": "string"},
-        "lifetime": _time_schema("duration", signed_sec=True),
-        "frame_locked": {"type": "boolean"},
-        "metadata": _array(_obj("foxglove.KeyValuePair", {"key": {"type": "string"}, "value": {"type": "string"}})),
-    }
-    entity_props.update({name: _array(schema) for name, schema in _primitive_schemas().items()})
-    deletion = _obj(
-        "foxglove.SceneEntityDeletion",
-        {
-            "timestamp": _time_schema(),
-            "type": _enum("foxglove.SceneEntityDeletionType", {"MATCHING_ID": 0, "ALL": 1}),
-            "id": {"type": "string"},
-        },
-    )
-    schema = _obj(
-        SCENE_UPDATE,
-        {"deletions": _array(deletion), "entities": _array(_obj("foxglove.SceneEntity", entity_props))},
-    )
-    schema["description"] = "An update to the entities displayed in a 3D scene"
-    return schema
-
-
-def frame_transform_schema() -> dict[str, Any]:
-    """JSON schema of foxglove.FrameTransform."""
-    return _obj(
-        FRAME_TRANSFORM,
-        {
-            "timestamp": _time_schema(),
-            "parent_frame_id": {"type": "string"},
-            "child_frame_id": {"type": "string"},
-            "translation": _vector3(),
-            "rotation": _quaternion(),
-        },
-    )
-
-
-SCENE_UPDATE_SCHEMA = scene_update_schema()
-FRAME_TRANSFORM_SCHEMA = frame_transform_schema()
-SCHEMAS: dict[str, dict[str, Any]] = {SCENE_UPDATE: SCENE_UPDATE_SCHEMA, FRAME_TRANSFORM: FRAME_TRANSFORM_SCHEMA}
-
-
-def schema_errors(obj: Any, schema: dict[str, Any], where: str = "$") -> list[str]:
-    """Check `obj` against the JSON-schema subset used above (type, properties, required, items, oneOf/const,
-    minimum/maximum); returns readable errors, empty when it conforms. No `jsonschema` dependency needed."""
-    errors: list[str] = []
-    if "oneOf" in schema:
-        if not any(not schema_errors(obj, option, where) for option in schema["oneOf"]):
-            errors.append(f"{where}: {obj!r} matches none of {schema.get('title', 'oneOf')}")
-        return errors
-    if "const" in schema:
-        if obj != schema["const"] or isinstance(obj, bool) != isinstance(schema["const"], bool):
-            errors.append(f"{where}: expected {schema['const']!r}, got {obj!r}")
-        return errors
-    kind = schema.get("type")
-    checks = {
-        "object": lambda v: isinstance(v, dict),
-        "array": lambda v: isinstance(v, list),
-        "string": lambda v: isinstance(v, str),
-        "boolean": lambda v: isinstance(v, bool),
-        "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
-        "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
-    }
-    if kind is not None and not checks[kind](obj):
-        return [f"{where}: expected {kind}, got {type(obj).__name__}"]
-    if kind in ("integer", "number"):
-        if "minimum" in schema and obj < schema["minimum"]:
-            errors.append(f"{where}: {obj} < minimum {schema['minimum']}")
-        if "maximum" in schema and obj > schema["maximum"]:
-            errors.append(f"{where}: {obj} > maximum {schema['maximum']}")
-    if kind == "object":
-        for key in schema.get("required", []):
-            if key not in obj:
-                errors.append(f"{where}: missing required {key!r}")
-        for key, sub in schema.get("properties", {}).items():
-            if key in obj:
-                errors.extend(schema_errors(obj[key], sub, f"{where}.{key}"))
-    if kind == "array" and "items" in schema:
-        for i, item in enumerate(obj):
-            errors.extend(schema_errors(item, schema["items"], f"{where}[{i}]"))
-    return errors
+def json_message(topic: str, schema: dict[str, Any], obj: dict[str, Any]) -> VizMessage:
+    """A plottable JSON message; NaN/inf are refused (Foxglove's JSON decoder would choke)."""
+    data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    schema_data = json.dumps(schema, sort_keys=True, separators=(",", ":")).encode()
+    return VizMessage(topic, schema["title"], "jsonschema", schema_data, "json", data)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -254,74 +79,61 @@ def schema_errors(obj: Any, schema: dict[str, Any], where: str = "$") -> list[st
 # --------------------------------------------------------------------------------------------------------
 
 
-def timestamp(stamp_ns: int) -> dict[str, int]:
-    """Foxglove time {sec, nsec} from integer nanoseconds."""
+def timestamp(stamp_ns: int) -> fm.Timestamp:
+    """Foxglove time from integer nanoseconds."""
     if not isinstance(stamp_ns, (int, np.integer)) or isinstance(stamp_ns, bool) or stamp_ns < 0:
         raise ValueError(f"stamp_ns must be a non-negative integer, got {stamp_ns!r}")
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    return {"sec": sec, "nsec": nsec}
+    return fm.Timestamp(sec, nsec)
 
 
-def quaternion_from_yaw(yaw: float) -> dict[str, float]:
+def quaternion_from_yaw(yaw: float) -> fm.Quaternion:
     """Rotation about +z (counter-clockwise heading)."""
     half = 0.5 * float(yaw)
-    return {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)}
+    return fm.Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
 
 
-def pose(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
-    return {"position": {"x": float(x), "y": float(y), "z": float(z)}, "orientation": quaternion_from_yaw(yaw)}
+def pose(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> fm.Pose:
+    return fm.Pose(position=fm.Vector3(x=float(x), y=float(y), z=float(z)), orientation=quaternion_from_yaw(yaw))
 
 
-def color(rgba: Sequence[float]) -> dict[str, float]:
+def color(rgba: Sequence[float]) -> fm.Color:
     if len(rgba) != 4:
         raise ValueError(f"colour must be (r, g, b, a), got {rgba!r}")
     r, g, b, a = (float(c) for c in rgba)
-    return {"r": r, "g": g, "b": b, "a": a}
+    return fm.Color(r=r, g=g, b=b, a=a)
 
 
 def cube(
     x: float, y: float, yaw: float, length: float, width: float, height: float, rgba: Sequence[float]
-) -> dict[str, Any]:
+) -> fm.CubePrimitive:
     """A box centred at (x, y, height/2), `length` along its heading."""
-    return {
-        "pose": pose(x, y, 0.5 * height, yaw),
-        "size": {"x": float(length), "y": float(width), "z": float(height)},
-        "color": color(rgba),
-    }
+    return fm.CubePrimitive(
+        pose=pose(x, y, 0.5 * height, yaw),
+        size=fm.Vector3(x=float(length), y=float(width), z=float(height)),
+        color=color(rgba),
+    )
 
 
 def line(
     points: np.ndarray, rgba: Sequence[float], thickness: float = 0.2, loop: bool = False, z: float = 0.05
-) -> dict[str, Any]:
+) -> fm.LinePrimitive:
     """A LINE_STRIP (or LINE_LOOP) through (N, 2) or (N, 3) points; thickness in metres."""
     pts = _finite_array(points, "line points", ndim=2)
     if pts.shape[1] not in (2, 3):
         raise ValueError(f"line points must be (N, 2) or (N, 3), got {pts.shape}")
     zs = pts[:, 2] if pts.shape[1] == 3 else np.full(len(pts), z)
-    return {
-        "type": 1 if loop else 0,
-        "pose": pose(0.0, 0.0),
-        "thickness": float(thickness),
-        "scale_invariant": False,
-        "points": [
-            {"x": float(px), "y": float(py), "z": float(pz)}
+    kind = fm.LinePrimitiveLineType.LineLoop if loop else fm.LinePrimitiveLineType.LineStrip
+    return fm.LinePrimitive(
+        type=kind,
+        pose=pose(0.0, 0.0),
+        thickness=float(thickness),
+        color=color(rgba),
+        points=[
+            fm.Point3(x=float(px), y=float(py), z=float(pz))
             for px, py, pz in zip(pts[:, 0], pts[:, 1], zs, strict=True)
         ],
-        "color": color(rgba),
-        "colors": [],
-        "indices": [],
-    }
-
-
-def text(x: float, y: float, label: str, rgba: Sequence[float] = (1, 1, 1, 1), font_size: float = 14.0) -> dict:
-    return {
-        "pose": pose(x, y, 2.0),
-        "billboard": True,
-        "font_size": float(font_size),
-        "scale_invariant": True,
-        "color": color(rgba),
-        "text": str(label),
-    }
+    )
 
 
 def entity(
@@ -329,38 +141,18 @@ def entity(
     frame_id: str,
     stamp_ns: int,
     *,
-    cubes: Iterable[dict] = (),
-    lines: Iterable[dict] = (),
-    texts: Iterable[dict] = (),
+    cubes: Sequence[fm.CubePrimitive] = (),
+    lines: Sequence[fm.LinePrimitive] = (),
     metadata: dict[str, str] | None = None,
-    lifetime_ns: int = 0,
-) -> dict[str, Any]:
-    """A SceneEntity with every primitive list present (the schema requires them all)."""
-    return {
-        "timestamp": timestamp(stamp_ns),
-        "frame_id": frame_id,
-        "id": entity_id,
-        "lifetime": timestamp(lifetime_ns),
-        "frame_locked": False,
-        "metadata": [{"key": str(k), "value": str(v)} for k, v in (metadata or {}).items()],
-        "arrows": [],
-        "cubes": list(cubes),
-        "spheres": [],
-        "cylinders": [],
-        "lines": list(lines),
-        "triangles": [],
-        "texts": list(texts),
-        "models": [],
-    }
-
-
-def deletion(entity_id: str, stamp_ns: int) -> dict[str, Any]:
-    """Delete entity `entity_id` (MATCHING_ID) on the same topic."""
-    return {"timestamp": timestamp(stamp_ns), "type": 0, "id": entity_id}
-
-
-def scene_update(entities: Iterable[dict], deletions: Iterable[dict] = ()) -> dict[str, Any]:
-    return {"deletions": list(deletions), "entities": list(entities)}
+) -> fm.SceneEntity:
+    return fm.SceneEntity(
+        timestamp=timestamp(stamp_ns),
+        frame_id=frame_id,
+        id=entity_id,
+        cubes=list(cubes),
+        lines=list(lines),
+        metadata=[fm.KeyValuePair(key=str(k), value=str(v)) for k, v in (metadata or {}).items()],
+    )
 
 
 def _finite_array(value: Any, name: str, shape: tuple[int | None, ...] | None = None, ndim: int | None = None):
@@ -378,31 +170,30 @@ def _finite_array(value: Any, name: str, shape: tuple[int | None, ...] | None = 
 
 
 # --------------------------------------------------------------------------------------------------------
-# Scene pieces from the runtime's numpy data.
+# The 3D scene.
 # --------------------------------------------------------------------------------------------------------
 
 
-def frame_transform(ego_pose: np.ndarray, stamp_ns: int, parent: str = WORLD_FRAME, child: str = EGO_FRAME) -> dict:
+def frame_transform(
+    ego_pose: np.ndarray, stamp_ns: int, parent: str = WORLD_FRAME, child: str = EGO_FRAME
+) -> fm.FrameTransform:
     """world -> ego transform from the ego pose (x, y, heading) in the world frame."""
     x, y, yaw = _finite_array(ego_pose, "ego_pose", shape=(3,))
-    return {
-        "timestamp": timestamp(stamp_ns),
-        "parent_frame_id": parent,
-        "child_frame_id": child,
-        "translation": {"x": float(x), "y": float(y), "z": 0.0},
-        "rotation": quaternion_from_yaw(yaw),
-    }
+    return fm.FrameTransform(
+        timestamp=timestamp(stamp_ns),
+        parent_frame_id=parent,
+        child_frame_id=child,
+        translation=fm.Vector3(x=float(x), y=float(y), z=0.0),
+        rotation=quaternion_from_yaw(yaw),
+    )
 
 
-def ego_entity(
-    ego_pose: np.ndarray, stamp_ns: int, length: float = EGO_LENGTH_M, width: float = EGO_WIDTH_M
-) -> dict[str, Any]:
-    """The ego box in the world frame."""
+def ego_entity(ego_pose: np.ndarray, stamp_ns: int) -> fm.SceneEntity:
     x, y, yaw = _finite_array(ego_pose, "ego_pose", shape=(3,))
-    return entity("ego", WORLD_FRAME, stamp_ns, cubes=[cube(x, y, yaw, length, width, 1.6, EGO_RGBA)])
+    return entity("ego", WORLD_FRAME, stamp_ns, cubes=[cube(x, y, yaw, EGO_LENGTH_M, EGO_WIDTH_M, 1.6, EGO_RGBA)])
 
 
-def agents_entity(agents: np.ndarray, stamp_ns: int, frame_id: str = WORLD_FRAME) -> dict[str, Any]:
+def agents_entity(agents: np.ndarray, stamp_ns: int) -> fm.SceneEntity:
     """One box per agent row (x, y, heading, speed, length, width); NaN rows (absent agents) are skipped."""
     arr = np.asarray(agents, dtype=np.float64)
     if arr.size == 0:
@@ -413,18 +204,18 @@ def agents_entity(agents: np.ndarray, stamp_ns: int, frame_id: str = WORLD_FRAME
     if not np.all(np.isfinite(present)):
         raise ValueError("agents contain inf")
     cubes = [cube(a[0], a[1], a[2], a[4], a[5], 1.5, AGENT_RGBA) for a in present]
-    return entity("agents", frame_id, stamp_ns, cubes=cubes, metadata={"count": str(len(cubes))})
+    return entity("agents", WORLD_FRAME, stamp_ns, cubes=cubes, metadata={"count": str(len(cubes))})
 
 
-def lanes_entity(lanes: Sequence[np.ndarray], stamp_ns: int, frame_id: str = WORLD_FRAME) -> dict[str, Any]:
-    """Lane centrelines (or boundaries) as thin line strips."""
+def lanes_entity(lanes: Sequence[np.ndarray], stamp_ns: int) -> fm.SceneEntity:
+    """Lane centrelines as thin line strips in the world frame."""
     lines = []
     for i, lane in enumerate(lanes):
         pts = _finite_array(lane, f"lane {i}", ndim=2)
         if pts.shape[0] < 2 or pts.shape[1] != 2:
             raise ValueError(f"lane {i} must be an (N>=2, 2) polyline, got {pts.shape}")
         lines.append(line(pts, LANE_RGBA, thickness=0.15, z=0.0))
-    return entity("lanes", frame_id, stamp_ns, lines=lines)
+    return entity("lanes", WORLD_FRAME, stamp_ns, lines=lines)
 
 
 def ellipse_points(center: np.ndarray, semi_axes: np.ndarray, segments: int = 48) -> np.ndarray:
@@ -436,35 +227,27 @@ def ellipse_points(center: np.ndarray, semi_axes: np.ndarray, segments: int = 48
 
 
 def goal_entity(
-    mu: np.ndarray,
-    b: np.ndarray,
-    stamp_ns: int,
-    frame_id: str = EGO_FRAME,
-    sigma_scale: float = LAPLACE_SIGMA_PER_B,
-    cross_size: float = 1.5,
-    segments: int = 48,
-) -> dict[str, Any]:
-    """Goal `mu` as a cross and its Laplace uncertainty as an ellipse with semi-axes `sigma_scale * b`
-    (default sqrt(2) b, i.e. the 1-sigma contour; pass 1.0 for the b contour)."""
+    mu: np.ndarray, b: np.ndarray, stamp_ns: int, sigma_scale: float = LAPLACE_SIGMA_PER_B, cross_size: float = 1.5
+) -> fm.SceneEntity:
+    """Goal `mu` (ego frame) as a cross and its Laplace uncertainty as an ellipse of semi-axes
+    `sigma_scale * b` (default sqrt(2) b, the 1-sigma contour)."""
     mu_arr = _finite_array(mu, "goal mu", shape=(2,))
     b_arr = _finite_array(b, "goal b", shape=(2,))
     if np.any(b_arr <= 0):
         raise ValueError(f"goal b must be > 0, got {b_arr.tolist()}")
-    if not sigma_scale > 0:
-        raise ValueError(f"sigma_scale must be > 0, got {sigma_scale}")
     h = 0.5 * cross_size
     cx, cy = mu_arr
-    cross = [
+    lines = [
         line(np.array([[cx - h, cy - h], [cx + h, cy + h]]), GOAL_RGBA, thickness=0.25),
         line(np.array([[cx - h, cy + h], [cx + h, cy - h]]), GOAL_RGBA, thickness=0.25),
+        line(ellipse_points(mu_arr, sigma_scale * b_arr), ELLIPSE_RGBA, thickness=0.15, loop=True),
     ]
-    ring = line(ellipse_points(mu_arr, sigma_scale * b_arr, segments), ELLIPSE_RGBA, thickness=0.15, loop=True)
     meta = {
         "mu": f"{cx:.3f},{cy:.3f}",
         "b": f"{b_arr[0]:.3f},{b_arr[1]:.3f}",
         "ellipse_semi_axes": f"{sigma_scale * b_arr[0]:.3f},{sigma_scale * b_arr[1]:.3f}",
     }
-    return entity("goal", frame_id, stamp_ns, lines=[*cross, ring], metadata=meta)
+    return entity("goal", EGO_FRAME, stamp_ns, lines=lines, metadata=meta)
 
 
 def _trajectory_points(poses: np.ndarray) -> np.ndarray:
@@ -472,11 +255,8 @@ def _trajectory_points(poses: np.ndarray) -> np.ndarray:
     return np.vstack([np.zeros((1, 2)), poses[:, :2]])
 
 
-def candidates_entity(
-    candidates: np.ndarray, stamp_ns: int, scores: np.ndarray | None = None, frame_id: str = EGO_FRAME
-) -> dict[str, Any]:
-    """The diffusion candidates (K, T, 3) as faint strips; with scores, opacity follows the min-max
-    normalised score so the better ones stand out."""
+def candidates_entity(candidates: np.ndarray, stamp_ns: int, scores: np.ndarray | None = None) -> fm.SceneEntity:
+    """The diffusion candidates (K, T, 3) as faint strips; opacity follows the min-max normalised score."""
     cands = _finite_array(candidates, "candidates", ndim=3)
     if cands.shape[2] != 3 or cands.shape[1] < 1:
         raise ValueError(f"candidates must have shape (K, T, 3), got {cands.shape}")
@@ -489,16 +269,16 @@ def candidates_entity(
     lines = [
         line(_trajectory_points(c), (r, g, bl, float(a)), thickness=0.1) for c, a in zip(cands, alphas, strict=True)
     ]
-    return entity("candidates", frame_id, stamp_ns, lines=lines, metadata={"count": str(len(lines))})
+    return entity("candidates", EGO_FRAME, stamp_ns, lines=lines, metadata={"count": str(len(lines))})
 
 
-def plan_entity(plan: np.ndarray, stamp_ns: int, mode: str | None = None, frame_id: str = EGO_FRAME) -> dict:
+def plan_entity(plan: np.ndarray, stamp_ns: int, mode: str | None = None) -> fm.SceneEntity:
     """The chosen plan (T, 3) as a thick strip, with the guidance mode in its metadata."""
     poses = _finite_array(plan, "plan", ndim=2)
     if poses.shape[1] != 3 or poses.shape[0] < 1:
         raise ValueError(f"plan must have shape (T, 3), got {poses.shape}")
     meta = {} if mode is None else {"guidance_mode": mode}
-    return entity("plan", frame_id, stamp_ns, lines=[line(_trajectory_points(poses), PLAN_RGBA, 0.35)], metadata=meta)
+    return entity("plan", EGO_FRAME, stamp_ns, lines=[line(_trajectory_points(poses), PLAN_RGBA, 0.35)], metadata=meta)
 
 
 def frame_scene(
@@ -512,39 +292,210 @@ def frame_scene(
     plan: np.ndarray | None = None,
     candidate_scores: np.ndarray | None = None,
     guidance_mode: str | None = None,
-) -> dict[str, Any]:
-    """One SceneUpdate for a frame. A missing goal (mode `none`) or plan deletes the previous one, so the
-    viewer never shows a stale goal as if it were current."""
+) -> fm.SceneUpdate:
+    """One SceneUpdate for a frame. A missing goal (mode `none`), candidates or plan deletes the previous one,
+    so the viewer never shows a stale goal as if it were current."""
     if (goal_mu is None) != (goal_b is None):
         raise ValueError("goal_mu and goal_b must be given together")
     entities = [ego_entity(ego_pose, stamp_ns)]
-    deletions = []
+    gone = []
     if agents is not None:
         entities.append(agents_entity(agents, stamp_ns))
     if lanes is not None:
         entities.append(lanes_entity(lanes, stamp_ns))
-    if goal_mu is not None:
-        entities.append(goal_entity(goal_mu, goal_b, stamp_ns))
-    else:
-        deletions.append(deletion("goal", stamp_ns))
-    if candidates is not None:
-        entities.append(candidates_entity(candidates, stamp_ns, candidate_scores))
-    else:
-        deletions.append(deletion("candidates", stamp_ns))
-    if plan is not None:
-        entities.append(plan_entity(plan, stamp_ns, guidance_mode))
-    else:
-        deletions.append(deletion("plan", stamp_ns))
-    return scene_update(entities, deletions)
+    for name, present, build in (
+        ("goal", goal_mu is not None, lambda: goal_entity(goal_mu, goal_b, stamp_ns)),
+        ("candidates", candidates is not None, lambda: candidates_entity(candidates, stamp_ns, candidate_scores)),
+        ("plan", plan is not None, lambda: plan_entity(plan, stamp_ns, guidance_mode)),
+    ):
+        if present:
+            entities.append(build())
+        else:
+            gone.append(
+                fm.SceneEntityDeletion(
+                    timestamp=timestamp(stamp_ns), id=name, type=fm.SceneEntityDeletionType.MatchingId
+                )
+            )
+    return fm.SceneUpdate(entities=entities, deletions=gone)
 
 
-def frame_messages(prefix: str = "", **scene: Any) -> list[tuple[str, str, dict[str, Any], dict[str, Any]]]:
-    """(topic, schema name, schema, message) for a frame, ready for `McapRecorder.write_json`:
-    the world -> ego transform and the SceneUpdate. `scene` takes `frame_scene`'s arguments."""
-    if "stamp_ns" not in scene or "ego_pose" not in scene:
-        raise ValueError("frame_messages needs stamp_ns and ego_pose")
-    tf = frame_transform(scene["ego_pose"], scene["stamp_ns"])
-    return [
-        (f"{prefix}{TF_TOPIC}", FRAME_TRANSFORM, FRAME_TRANSFORM_SCHEMA, tf),
-        (f"{prefix}{SCENE_TOPIC}", SCENE_UPDATE, SCENE_UPDATE_SCHEMA, frame_scene(**scene)),
-    ]
+# --------------------------------------------------------------------------------------------------------
+# Images.
+# --------------------------------------------------------------------------------------------------------
+
+
+def camera_image(camera: np.ndarray, stamp_ns: int, quality: int = 90) -> fm.CompressedImage:
+    """The front camera (H, W, 3) uint8 RGB as a JPEG CompressedImage."""
+    img = np.asarray(camera)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ValueError(f"camera must be (H, W, 3) uint8, got {img.shape} {img.dtype}")
+    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("camera image could not be JPEG-encoded")
+    return fm.CompressedImage(
+        timestamp=timestamp(stamp_ns), frame_id="camera_front", data=jpeg.tobytes(), format="jpeg"
+    )
+
+
+def lidar_image(lidar_bev: np.ndarray, stamp_ns: int) -> fm.CompressedImage:
+    """The LiDAR BEV histogram (1, H, W) uint8 hit counts as a lossless PNG, counts scaled by LIDAR_GAIN."""
+    hist = np.asarray(lidar_bev)
+    if hist.dtype != np.uint8 or hist.ndim != 3 or hist.shape[0] != 1 or min(hist.shape[1:]) < 1:
+        raise ValueError(f"lidar_bev must be (1, H, W) uint8, got {hist.shape} {hist.dtype}")
+    picture = np.minimum(hist[0].astype(np.uint16) * LIDAR_GAIN, 255).astype(np.uint8)
+    ok, png = cv2.imencode(".png", picture)
+    if not ok:
+        raise ValueError("lidar image could not be PNG-encoded")
+    return fm.CompressedImage(timestamp=timestamp(stamp_ns), frame_id="lidar_bev", data=png.tobytes(), format="png")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Plot channels: our stats, as JSON with a JSON schema.
+# --------------------------------------------------------------------------------------------------------
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+_P50_P99 = {"type": "object", "properties": {"p50_ms": _NUM, "p95_ms": _NUM, "p99_ms": _NUM, "count": _INT}}
+STATS_SCHEMA: dict[str, Any] = {
+    "title": "mimir.viz.ModuleStats",
+    "type": "object",
+    "description": "Per-node FPS and per-module latency percentiles, 1 Hz",
+    "properties": {
+        "node": {"type": "string"},
+        "fps": _NUM,
+        "window_s": _NUM,
+        "latency": {"type": "object", "additionalProperties": _P50_P99},
+        "frames_in": _INT,
+        "frames_processed": _INT,
+        "frames_dropped": _INT,
+        "rss_mb": _NUM,
+    },
+}
+PLAN_SCHEMA: dict[str, Any] = {
+    "title": "mimir.viz.PlanStats",
+    "type": "object",
+    "description": "Per-plan guidance age and mode, latencies and candidate scores",
+    "properties": {
+        "frame_id": _INT,
+        "guidance_mode": {"type": "string", "enum": list(GUIDANCE_MODES)},
+        "guidance_mode_index": _INT,
+        "guidance_age_frames": _INT,
+        "guidance_age_s": _NUM,
+        "e2e_latency_ms": _NUM,
+        "latency_ms": _NUM,
+        "best_score": _NUM,
+        "candidate_scores": {"type": "array", "items": _NUM},
+        "valid": {"type": "boolean"},
+    },
+}
+EPISODE_SCHEMA: dict[str, Any] = {
+    "title": "mimir.viz.EpisodeScores",
+    "type": "object",
+    "description": "Episode start/end with the scores the world publishes (EPDMS, PDMS, route completion, ...)",
+    "properties": {
+        "episode": _INT,
+        "event": {"type": "string"},
+        "scenario": {"type": "string"},
+        "seed": _INT,
+        "scores": {"type": "object", "additionalProperties": _NUM},
+    },
+}
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def stats_message(s: ModuleStats) -> VizMessage:
+    body = {
+        "node": s.node,
+        "fps": _finite(s.fps),
+        "window_s": s.window_s,
+        "latency": {m: v.model_dump() for m, v in s.latency.items()},
+        "frames_in": s.frames_in,
+        "frames_processed": s.frames_processed,
+        "frames_dropped": s.frames_dropped,
+        "rss_mb": s.rss_mb,
+    }
+    return json_message(STATS_TOPIC + s.node, STATS_SCHEMA, body)
+
+
+def plan_message(p: Plan) -> VizMessage:
+    scores = [float(v) for v in np.asarray(p.candidate_scores, dtype=np.float64) if math.isfinite(v)]
+    body = {
+        "frame_id": p.frame_id,
+        "guidance_mode": p.guidance_mode,
+        "guidance_mode_index": GUIDANCE_MODES.index(p.guidance_mode),
+        "guidance_age_frames": p.guidance_age_frames,
+        "guidance_age_s": p.guidance_age_s,
+        "e2e_latency_ms": p.e2e_latency_ms,
+        "latency_ms": p.latency_ms,
+        "candidate_scores": scores,
+        "valid": p.valid,
+    }
+    if scores:
+        body["best_score"] = max(scores)
+    return json_message(PLAN_TOPIC, PLAN_SCHEMA, body)
+
+
+def episode_message(e: Episode) -> VizMessage:
+    scores = {k: float(v) for k, v in e.scores.items() if math.isfinite(v)}
+    body = {"episode": e.episode, "event": e.event, "scenario": e.scenario, "seed": e.seed, "scores": scores}
+    return json_message(EPISODE_TOPIC, EPISODE_SCHEMA, body)
+
+
+# --------------------------------------------------------------------------------------------------------
+# From the recorder's samples to visualisation messages.
+# --------------------------------------------------------------------------------------------------------
+
+
+class VizBuilder:
+    """Joins a plan with its frame's truth (ego, agents) into the scene; maps every other sample on its own.
+
+    Stateless but for the last 64 truths; one instance per recorder. Bad samples raise ValueError or
+    MessageError for the caller to count, never anything else."""
+
+    def __init__(self) -> None:
+        self._truth: dict[tuple[int, int], Truth] = {}
+
+    def feed(self, topic: str, payload: bytes) -> list[VizMessage]:
+        """`topic` is the service-table name (`plan`, `truth`, `sensors/frame`, `stats/<node>`, `episode`)."""
+        if topic == "truth":
+            t = decode(payload, Truth)
+            self._truth[(t.episode, t.frame_id)] = t
+            if len(self._truth) > 64:
+                self._truth.pop(next(iter(self._truth)))
+            return []
+        if topic == "plan":
+            return self._plan(decode(payload, Plan))
+        if topic == "sensors/frame":
+            f = decode(payload, SensorFrame)
+            return [
+                sdk_message(CAMERA_TOPIC, camera_image(f.camera, f.stamp_ns)),
+                sdk_message(LIDAR_TOPIC, lidar_image(f.lidar_bev, f.stamp_ns)),
+            ]
+        if topic.startswith("stats/"):
+            return [stats_message(decode(payload, ModuleStats))]
+        if topic == "episode":
+            return [episode_message(decode(payload, Episode))]
+        return []
+
+    def _plan(self, p: Plan) -> list[VizMessage]:
+        out = [plan_message(p)]
+        truth = next((t for (_e, f), t in reversed(self._truth.items()) if f == p.frame_id), None)
+        if truth is None:
+            return out
+        goal = p.guidance_mode != "none"
+        ego = np.asarray(truth.ego_state[:3])
+        scene = frame_scene(
+            p.stamp_ns,
+            ego,
+            agents=np.asarray(truth.agents),
+            goal_mu=np.asarray(p.mu) if goal else None,
+            goal_b=np.asarray(p.b) if goal else None,
+            candidates=None if p.candidates is None else np.asarray(p.candidates),
+            candidate_scores=np.asarray(p.candidate_scores) if p.candidates is not None else None,
+            plan=np.asarray(p.poses),
+            guidance_mode=p.guidance_mode,
+        )
+        return [sdk_message(TF_TOPIC, frame_transform(ego, p.stamp_ns)), sdk_message(SCENE_TOPIC, scene), *out]

@@ -21,16 +21,14 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
-import numpy as np
 import zenoh
 
 from runtime import foxglove
+from runtime.live import DEFAULT_LIVE_PORT, LiveView, check_port, port_from_env
 from runtime.node import Node
 from runtime.recording import DiskFullError, McapRecorder
 from runtime.service_base import add_common_arguments, network_from_args, serve, setup_process
 from schemas.arrays import MessageError
-from schemas.codec import decode
-from schemas.messages import Plan, Truth
 from schemas.service_table import all_key, json_schema, prefix, topic_of_key
 
 log = logging.getLogger("mimir.recorder")
@@ -40,7 +38,10 @@ QUEUE_LIMIT = 20000
 def git_commit() -> str:
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
             cwd=Path(__file__).resolve().parent,
         )
         return out.stdout.strip() or "unknown"
@@ -62,6 +63,7 @@ class Recorder:
         split_seconds: float | None = None,
         viz: bool = True,
         wal: bool = True,
+        live: LiveView | None = None,
     ) -> None:
         self.node = node
         self.failure: str | None = None  # set when the disk filled up: the recording stopped, the file is sealed
@@ -77,12 +79,18 @@ class Recorder:
                 out = out / time.strftime(f"session-%Y%m%d-%H%M%S-{os.getpid()}.mcap")
         meta = {"commit": git_commit(), "namespace": node.namespace, **(metadata or {})}
         self.mcap = McapRecorder(
-            out, meta, chunk_size=chunk_size, split_bytes=split_bytes, split_seconds=split_seconds,
-            flush_interval_s=1.0, wal=wal,
+            out,
+            meta,
+            chunk_size=chunk_size,
+            split_bytes=split_bytes,
+            split_seconds=split_seconds,
+            flush_interval_s=1.0,
+            wal=wal,
         )
         self.viz = viz
         self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=QUEUE_LIMIT)
-        self._truth: dict[tuple[int, int], Truth] = {}
+        self._builder = foxglove.VizBuilder()
+        self.live = live
         self._viz_prefix = prefix(node.namespace)
         self.written = 0
         self._writer = threading.Thread(target=self._write_loop, name="recorder:writer", daemon=True)
@@ -133,37 +141,25 @@ class Recorder:
         self.written += 1
         self.node.stats.frame_processed()
         if self.viz and topic is not None:
-            self._viz(topic.name, payload)
+            self._viz(key_expr, payload)
 
-    def _viz(self, topic: str, payload: bytes) -> None:
+    def _viz(self, key_expr: str, payload: bytes) -> None:
+        """Foxglove channels (runtime/foxglove.py) into the same file, and to the live view when it is on."""
         try:
-            if topic == "truth":
-                t = decode(payload, Truth)
-                self._truth[(t.episode, t.frame_id)] = t
-                if len(self._truth) > 64:
-                    self._truth.pop(next(iter(self._truth)))
-            elif topic == "plan":
-                p = decode(payload, Plan)
-                truth = next((t for (e, f), t in reversed(self._truth.items()) if f == p.frame_id), None)
-                if truth is None:
-                    return
-                goal = p.guidance_mode != "none"
-                for viz_topic, schema_name, schema, msg in foxglove.frame_messages(
-                    self._viz_prefix,
-                    stamp_ns=p.stamp_ns,
-                    ego_pose=np.asarray(truth.ego_state[:3]),
-                    agents=np.asarray(truth.agents),
-                    goal_mu=np.asarray(p.mu) if goal else None,
-                    goal_b=np.asarray(p.b) if goal else None,
-                    candidates=None if p.candidates is None else np.asarray(p.candidates),
-                    candidate_scores=np.asarray(p.candidate_scores) if p.candidates is not None else None,
-                    plan=np.asarray(p.poses),
-                    guidance_mode=p.guidance_mode,
-                ):
-                    self.mcap.write_json(viz_topic, schema_name, schema, msg, log_time_ns=time.time_ns(),
-                                         publish_time_ns=time.monotonic_ns())
+            messages = self._builder.feed(key_expr[len(self._viz_prefix) :], payload)
         except (MessageError, ValueError) as exc:
-            self.node.reject("viz_error", topic, str(exc))
+            self.node.reject("viz_error", key_expr, str(exc))
+            return
+        for msg in messages:
+            topic = self._viz_prefix + msg.topic
+            log_ns = time.time_ns()
+            self.mcap.raw_channel(topic, msg.schema_name, msg.schema_encoding, msg.schema_data, msg.message_encoding)
+            self.mcap.write(topic, msg.data, log_time_ns=log_ns, publish_time_ns=time.monotonic_ns())
+            if self.live is not None:
+                try:
+                    self.live.log(topic, msg, log_ns)
+                except Exception as exc:  # a live-view failure must never stop the recording
+                    self.node.reject("live_error", topic, str(exc))
 
     def close(self) -> dict[str, Any]:
         with contextlib.suppress(zenoh.ZError):
@@ -171,6 +167,8 @@ class Recorder:
         self._queue.put(None)
         self._writer.join(timeout=30)
         self.mcap.close()
+        if self.live is not None:
+            self.live.close()
         return self.mcap.counters()
 
 
@@ -182,8 +180,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split-s", type=float, default=None, help="start a new file after this many seconds")
     parser.add_argument("--chunk-kb", type=int, default=64, help="MCAP chunk size (a kill loses <= one chunk)")
     parser.add_argument("--no-viz", action="store_true", help="skip the Foxglove visualisation channels")
-    parser.add_argument("--no-wal", action="store_true",
-                        help="no write-ahead side file (a SIGKILL then loses the open chunk, up to ~1 s)")
+    parser.add_argument(
+        "--live-port",
+        type=int,
+        default=None,
+        help="serve a Foxglove live view on ws://127.0.0.1:PORT (default: off, or $MIMIR_LIVE_PORT; "
+        f"Foxglove's usual port is {DEFAULT_LIVE_PORT}; 0: any free port)",
+    )
+    parser.add_argument(
+        "--no-wal",
+        action="store_true",
+        help="no write-ahead side file (a SIGKILL then loses the open chunk, up to ~1 s)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -194,8 +202,15 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--metadata is not JSON: {exc}") from None
     if not isinstance(metadata, dict):
         raise ValueError("--metadata must be a JSON object")
+    live_port = port_from_env() if args.live_port is None else check_port(args.live_port)
+    if live_port is not None and args.no_viz:
+        raise ValueError("--live-port needs the visualisation channels (drop --no-viz)")
     node = Node("recorder", args.namespace, network_from_args(args))
+    live = None
     try:
+        if live_port is not None:
+            live = LiveView(live_port)
+            log.warning("live view: open Foxglove and connect to %s", live.url)
         recorder = Recorder(
             node,
             args.out,
@@ -205,8 +220,11 @@ def run(args: argparse.Namespace) -> int:
             split_seconds=args.split_s,
             viz=not args.no_viz,
             wal=not args.no_wal,
+            live=live,
         )
     except BaseException:
+        if live is not None:
+            live.close()
         node.close()  # an open zenoh session must not be left to the interpreter's finalizers
         raise
     try:

@@ -45,6 +45,9 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 METADATA_NAME = "mimir"
 FILE_METADATA_NAME = "mimir.file"
 SCHEMA_ENCODING = "jsonschema"
+# What the recorder writes: msgpack application topics; json and protobuf (Foxglove SDK) visualisation topics.
+SCHEMA_ENCODINGS = frozenset({"jsonschema", "protobuf"})
+MESSAGE_ENCODINGS = frozenset({"msgpack", "json", "protobuf"})
 DEFAULT_FILE_NAME = "session.mcap"
 _U64_MAX = 2**64 - 1
 _U32_MAX = 2**32 - 1
@@ -186,10 +189,10 @@ class McapRecorder:
         self.wal_bytes_written = 0
         self.wal_peak_bytes = 0
         self._lock = threading.Lock()
-        # topic -> (channel id, schema key, message encoding); schema key -> schema id. Kept in registration
-        # order so a split file re-registers them with the same ids.
-        self._channels: dict[str, tuple[int, tuple[str, bytes], str]] = {}
-        self._schemas: dict[tuple[str, bytes], int] = {}
+        # topic -> (channel id, schema key, message encoding); schema key (name, data, schema encoding) -> schema
+        # id. Kept in registration order so a split file re-registers them with the same ids.
+        self._channels: dict[str, tuple[int, tuple[str, bytes, str], str]] = {}
+        self._schemas: dict[tuple[str, bytes, str], int] = {}
         self.files: list[Path] = []
         self.messages_per_topic: Counter[str] = Counter()
         self.payload_bytes = 0
@@ -232,14 +235,14 @@ class McapRecorder:
         except OSError as exc:
             self._stream.close()
             raise ValueError(f"cannot write recording {path}: {exc.strerror or exc}") from None
-        for name, data in self._schemas:
-            self._writer.register_schema(name=name, encoding=SCHEMA_ENCODING, data=data)
+        for name, data, schema_encoding in self._schemas:
+            self._writer.register_schema(name=name, encoding=schema_encoding, data=data)
         for topic, (_cid, key, encoding) in self._channels.items():
             self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=self._schemas[key])
         if self._use_wal:
             self._wal = WalWriter(wal_path(path), fsync=self._fsync)
             for topic, (cid, key, encoding) in self._channels.items():
-                self._wal.channel(WalChannel(cid, topic, key[0], SCHEMA_ENCODING, key[1], encoding))
+                self._wal.channel(WalChannel(cid, topic, key[0], key[2], key[1], encoding))
         self.files.append(path)
         self._messages_in_file = 0
         self._file_first_log_ns = None
@@ -284,13 +287,27 @@ class McapRecorder:
         self, topic: str, schema_name: str, json_schema: dict[str, Any], message_encoding: str = "msgpack"
     ) -> int:
         """Register `topic` once (later calls with the same schema return the same id)."""
-        if not isinstance(topic, str) or not topic:
-            raise ValueError(f"topic must be a non-empty string, got {topic!r}")
         if not isinstance(json_schema, dict):
             raise ValueError(f"json_schema for {topic} must be a dict, got {type(json_schema).__name__}")
         if message_encoding not in ("msgpack", "json"):
             raise ValueError(f"message_encoding must be 'msgpack' or 'json', got {message_encoding!r}")
-        key = (schema_name, json.dumps(json_schema, sort_keys=True, separators=(",", ":")).encode())
+        data = json.dumps(json_schema, sort_keys=True, separators=(",", ":")).encode()
+        return self.raw_channel(topic, schema_name, SCHEMA_ENCODING, data, message_encoding)
+
+    def raw_channel(
+        self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes, message_encoding: str
+    ) -> int:
+        """Register `topic` with a schema given as bytes (e.g. a Foxglove SDK protobuf descriptor set)."""
+        if not isinstance(topic, str) or not topic:
+            raise ValueError(f"topic must be a non-empty string, got {topic!r}")
+        if message_encoding not in MESSAGE_ENCODINGS or schema_encoding not in SCHEMA_ENCODINGS:
+            raise ValueError(
+                f"encodings must be a schema encoding in {sorted(SCHEMA_ENCODINGS)} and a message encoding in "
+                f"{sorted(MESSAGE_ENCODINGS)}, got {schema_encoding!r}/{message_encoding!r}"
+            )
+        if not isinstance(schema_data, (bytes, bytearray)):
+            raise ValueError(f"schema data for {topic} must be bytes, got {type(schema_data).__name__}")
+        key = (schema_name, bytes(schema_data), schema_encoding)
         with self._lock:
             self._check_open()
             known = self._channels.get(topic)
@@ -305,14 +322,14 @@ class McapRecorder:
             with self._disk_guard():
                 if key not in self._schemas:
                     self._schemas[key] = self._writer.register_schema(
-                        name=schema_name, encoding=SCHEMA_ENCODING, data=key[1]
+                        name=schema_name, encoding=schema_encoding, data=key[1]
                     )
                 cid = self._writer.register_channel(
                     topic=topic, message_encoding=message_encoding, schema_id=self._schemas[key]
                 )
             self._channels[topic] = (cid, key, message_encoding)
             if self._wal is not None:
-                self._wal.channel(WalChannel(cid, topic, schema_name, SCHEMA_ENCODING, key[1], message_encoding))
+                self._wal.channel(WalChannel(cid, topic, schema_name, schema_encoding, key[1], message_encoding))
             return cid
 
     def write(self, topic: str, payload: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0) -> None:
@@ -333,8 +350,9 @@ class McapRecorder:
                 assert self._writer is not None and self._stream is not None
                 before = self._stream.tell()
                 if self._wal is not None:
-                    self._wal.message(self._messages_in_file, known[0], log_time_ns, publish_time_ns, sequence,
-                                      bytes(payload))
+                    self._wal.message(
+                        self._messages_in_file, known[0], log_time_ns, publish_time_ns, sequence, bytes(payload)
+                    )
                 self._writer.add_message(
                     channel_id=known[0],
                     log_time=log_time_ns,
@@ -416,8 +434,11 @@ class McapRecorder:
         total = sum(self.messages_per_topic.values())
         self.disk_full = (
             f"{path}: disk full ({os.strerror(exc.errno or 0)}) after {total} messages; "
-            + (f"cut back to its last whole chunk ({self.durable_messages} messages) and closed readable"
-               if sealed else "left unfinished (salvage it with `mimir mcap recover`)")
+            + (
+                f"cut back to its last whole chunk ({self.durable_messages} messages) and closed readable"
+                if sealed
+                else "left unfinished (salvage it with `mimir mcap recover`)"
+            )
             + ("; the side file keeps the rest for `mimir mcap recover`" if kept_wal else "")
         )
         return DiskFullError(self.disk_full)
@@ -693,8 +714,9 @@ def recover(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]) -
     }
 
 
-def _merge_wal(src: Path, writer: Writer, base: int, channel_map: dict[int, int], topic_of: dict[int, str],
-               per_topic: Counter[str]) -> dict[str, Any]:
+def _merge_wal(
+    src: Path, writer: Writer, base: int, channel_map: dict[int, int], topic_of: dict[int, str], per_topic: Counter[str]
+) -> dict[str, Any]:
     """Append the side file's messages past the `base` messages the MCAP chunks held (runtime/wal.py)."""
     wal = read_wal(wal_path(src))
     out_cid = {topic_of[c]: channel_map[c] for c in channel_map}

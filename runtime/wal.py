@@ -15,6 +15,8 @@ record (CRC or length) ends the read.
 
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import os
 import struct
@@ -92,15 +94,25 @@ class WalWriter:
         return _REC.pack(kind, len(body), zlib.crc32(body)) + body
 
     def channel(self, ch: WalChannel) -> None:
-        body = json.dumps({"id": ch.id, "topic": ch.topic, "schema_name": ch.schema_name,
-                           "schema_encoding": ch.schema_encoding, "schema_data": ch.schema_data.decode(),
-                           "message_encoding": ch.message_encoding}, separators=(",", ":")).encode()
+        record: dict[str, object] = {
+            "id": ch.id,
+            "topic": ch.topic,
+            "schema_name": ch.schema_name,
+            "schema_encoding": ch.schema_encoding,
+            "message_encoding": ch.message_encoding,
+        }
+        try:  # JSON schemas stay readable text; binary ones (protobuf descriptor sets) travel as base64
+            record["schema_data"] = ch.schema_data.decode()
+        except UnicodeDecodeError:
+            record["schema_data_b64"] = base64.b64encode(ch.schema_data).decode()
+        body = json.dumps(record, separators=(",", ":")).encode()
         rec = self._record(KIND_CHANNEL, body)
         self._channels[ch.id] = rec
         self._write(rec)
 
-    def message(self, index: int, channel_id: int, log_time: int, publish_time: int, sequence: int,
-                data: bytes) -> None:
+    def message(
+        self, index: int, channel_id: int, log_time: int, publish_time: int, sequence: int, data: bytes
+    ) -> None:
         body = _MSG.pack(index, channel_id, log_time, publish_time, sequence) + data
         self._write(self._record(KIND_MESSAGE, body))
 
@@ -137,7 +149,7 @@ def read_wal(path: str | os.PathLike[str]) -> WalContents:
             out.torn, out.error = True, "torn record header"
             break
         kind, length, crc = _REC.unpack_from(data, pos)
-        body = data[pos + _REC.size: pos + _REC.size + length]
+        body = data[pos + _REC.size : pos + _REC.size + length]
         if len(body) != length or zlib.crc32(body) != crc:
             out.torn, out.error = True, "torn or corrupt record"
             break
@@ -145,15 +157,20 @@ def read_wal(path: str | os.PathLike[str]) -> WalContents:
         if kind == KIND_CHANNEL:
             try:
                 d = json.loads(body)
-                out.channels[int(d["id"])] = WalChannel(int(d["id"]), d["topic"], d["schema_name"],
-                                                        d["schema_encoding"], d["schema_data"].encode(),
-                                                        d["message_encoding"])
-            except (ValueError, KeyError, TypeError) as exc:
+                schema_data = (
+                    base64.b64decode(d["schema_data_b64"], validate=True)
+                    if "schema_data_b64" in d
+                    else d["schema_data"].encode()
+                )
+                out.channels[int(d["id"])] = WalChannel(
+                    int(d["id"]), d["topic"], d["schema_name"], d["schema_encoding"], schema_data, d["message_encoding"]
+                )
+            except (ValueError, KeyError, TypeError, binascii.Error) as exc:
                 out.torn, out.error = True, f"bad channel record: {exc}"
                 break
         elif kind == KIND_MESSAGE and length >= _MSG.size:
             index, cid, log_t, pub_t, seq = _MSG.unpack_from(body, 0)
-            out.messages.append(WalMessage(index, cid, log_t, pub_t, seq, bytes(body[_MSG.size:])))
+            out.messages.append(WalMessage(index, cid, log_t, pub_t, seq, bytes(body[_MSG.size :])))
         else:
             out.torn, out.error = True, f"unknown record kind {kind}"
             break

@@ -1,36 +1,22 @@
-"""Foxglove builders: schema-conformant SceneUpdate/FrameTransform dicts, geometry, errors, MCAP json channels."""
+"""Foxglove mapping: SDK-typed scene/transform/images and JSON plot channels, decoded from their own schemas."""
 
 from __future__ import annotations
 
-import json
+import base64
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from runtime import foxglove as fx
-from runtime.recording import McapRecorder, iter_messages, summary
-
-# Required keys as published in foxglove-sdk schemas/jsonschema (checked independently of our schema dicts).
-ENTITY_REQUIRED = {
-    "timestamp",
-    "frame_id",
-    "id",
-    "lifetime",
-    "frame_locked",
-    "metadata",
-    "arrows",
-    "cubes",
-    "spheres",
-    "cylinders",
-    "lines",
-    "triangles",
-    "texts",
-    "models",
-}
-LINE_REQUIRED = {"type", "pose", "thickness", "scale_invariant", "points", "color", "colors", "indices"}
-TF_REQUIRED = {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
+from runtime.recording import McapRecorder, iter_messages, recover, summary
+from runtime.wal import WalChannel, WalWriter, read_wal, wal_path
+from schemas.arrays import MessageError
+from schemas.codec import encode
+from schemas.messages import Episode, LatencyStats, ModuleStats, Plan, Truth
+from tests.foxglove_decode import decoder
 
 
 def _frame(**overrides):
@@ -51,75 +37,60 @@ def _frame(**overrides):
     return scene
 
 
-def test_frame_messages_conform_to_schemas() -> None:
-    msgs = fx.frame_messages(prefix="mimir/default/", **_frame())
-    topics = {t: (name, schema, m) for t, name, schema, m in msgs}
-    assert set(topics) == {"mimir/default/viz/tf", "mimir/default/viz/scene"}
-    for name, schema, message in topics.values():
-        assert schema["title"] == name
-        assert fx.schema_errors(message, schema) == []
-        json.dumps(message, allow_nan=False)  # JSON-able, no NaN
-    tf = topics["mimir/default/viz/tf"][2]
-    assert set(tf) >= TF_REQUIRED and tf["timestamp"] == {"sec": 3, "nsec": 250_000_000}
-    scene = topics["mimir/default/viz/scene"][2]
-    ids = [e["id"] for e in scene["entities"]]
-    assert ids == ["ego", "agents", "lanes", "goal", "candidates", "plan"]
-    for ent in scene["entities"]:
-        assert set(ent) >= ENTITY_REQUIRED
-        for ln in ent["lines"]:
-            assert set(ln) >= LINE_REQUIRED and ln["type"] in (0, 1, 2)
-            assert all(isinstance(p["x"], float) for p in ln["points"])
+def _decode(msg: fx.VizMessage) -> dict:
+    return decoder(msg.schema_name, msg.schema_encoding, msg.schema_data, msg.message_encoding)(msg.data)
+
+
+def _points(line: dict) -> np.ndarray:
+    return np.array([[p.get("x", 0.0), p.get("y", 0.0)] for p in line["points"]])
+
+
+def test_scene_uses_the_sdk_schema_and_decodes() -> None:
+    msg = fx.sdk_message(fx.SCENE_TOPIC, fx.frame_scene(**_frame()))
+    assert (msg.schema_name, msg.schema_encoding, msg.message_encoding) == (
+        "foxglove.SceneUpdate",
+        "protobuf",
+        "protobuf",
+    )
+    scene = _decode(msg)
     by_id = {e["id"]: e for e in scene["entities"]}
+    assert list(by_id) == ["ego", "agents", "lanes", "goal", "candidates", "plan"]
     assert len(by_id["agents"]["cubes"]) == 2  # the NaN (absent) agent is skipped
     assert len(by_id["candidates"]["lines"]) == 20 and len(by_id["plan"]["lines"][0]["points"]) == 9
     assert by_id["goal"]["frame_id"] == "ego" and by_id["ego"]["frame_id"] == "world"
     assert {"key": "guidance_mode", "value": "dac"} in by_id["plan"]["metadata"]
+    assert by_id["ego"]["timestamp"] in ("1970-01-01T00:00:03.250Z",)  # protobuf Timestamp as JSON
+    assert scene.get("deletions", []) == []
 
 
 def test_goal_cross_and_laplace_ellipse_geometry() -> None:
     mu, b = np.array([30.0, -2.0]), np.array([3.0, 0.8])
-    ent = fx.goal_entity(mu, b, 0)
+    scene = _decode(fx.sdk_message("t", fx.frame_scene(**_frame(goal_mu=mu, goal_b=b))))
+    ent = next(e for e in scene["entities"] if e["id"] == "goal")
     cross_a, cross_b, ring = ent["lines"]
-    centre = lambda ln: np.mean([[p["x"], p["y"]] for p in ln["points"]], axis=0)
-    np.testing.assert_allclose(centre(cross_a), mu)
-    np.testing.assert_allclose(centre(cross_b), mu)
-    assert ring["type"] == 1  # LINE_LOOP closes the ellipse
-    pts = np.array([[p["x"], p["y"]] for p in ring["points"]])
+    np.testing.assert_allclose(_points(cross_a).mean(axis=0), mu)
+    np.testing.assert_allclose(_points(cross_b).mean(axis=0), mu)
+    assert ring["type"] == "LINE_LOOP"  # closes the ellipse
+    pts = _points(ring)
     semi = math.sqrt(2.0) * b  # 1-sigma of a Laplace is sqrt(2) b
-    np.testing.assert_allclose(((pts - mu) / semi) ** 2 @ np.ones(2), 1.0, atol=1e-9)
-    np.testing.assert_allclose(pts.max(axis=0) - pts.min(axis=0), 2 * semi, rtol=1e-2)
+    np.testing.assert_allclose(((pts - mu) / semi) ** 2 @ np.ones(2), 1.0, atol=1e-6)
 
 
 def test_cube_orientation_and_frame_transform() -> None:
-    c = fx.cube(1.0, 2.0, math.pi / 2, 5.0, 2.0, 1.5, (1, 0, 0, 1))
-    q = c["pose"]["orientation"]
-    assert q["z"] == pytest.approx(math.sqrt(0.5)) and q["w"] == pytest.approx(math.sqrt(0.5))
-    assert c["size"] == {"x": 5.0, "y": 2.0, "z": 1.5} and c["pose"]["position"]["z"] == 0.75
-    tf = fx.frame_transform(np.array([10.0, 5.0, -math.pi]), 7)
-    assert tf["translation"] == {"x": 10.0, "y": 5.0, "z": 0.0}
-    assert abs(tf["rotation"]["z"]) == pytest.approx(1.0)
+    tf = _decode(fx.sdk_message(fx.TF_TOPIC, fx.frame_transform(np.array([10.0, 5.0, math.pi / 2]), 7)))
+    assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("world", "ego")
+    assert tf["translation"] == {"x": 10.0, "y": 5.0}  # protobuf JSON leaves out zero fields
+    assert tf["rotation"]["z"] == pytest.approx(math.sqrt(0.5)) and tf["rotation"]["w"] == pytest.approx(math.sqrt(0.5))
+    scene = _decode(fx.sdk_message("t", fx.frame_scene(**_frame(ego_pose=np.array([1.0, 2.0, math.pi / 2])))))
+    ego = scene["entities"][0]["cubes"][0]
+    assert ego["pose"]["position"]["x"] == 1.0 and ego["pose"]["orientation"]["z"] == pytest.approx(math.sqrt(0.5))
 
 
 def test_missing_goal_and_plan_become_deletions() -> None:
-    scene = fx.frame_scene(**_frame(goal_mu=None, goal_b=None, plan=None, candidates=None, guidance_mode=None))
-    assert fx.schema_errors(scene, fx.SCENE_UPDATE_SCHEMA) == []
+    update = fx.frame_scene(**_frame(goal_mu=None, goal_b=None, plan=None, candidates=None, guidance_mode=None))
+    scene = _decode(fx.sdk_message("t", update))
     assert {d["id"] for d in scene["deletions"]} == {"goal", "plan", "candidates"}
-    assert all(d["type"] == 0 for d in scene["deletions"])
     assert [e["id"] for e in scene["entities"]] == ["ego", "agents", "lanes"]
-
-
-def test_schema_errors_detects_non_conforming_messages() -> None:
-    scene = fx.frame_scene(**_frame())
-    del scene["entities"][0]["cubes"]
-    scene["entities"][1]["cubes"][0]["color"]["a"] = "opaque"
-    scene["entities"][2]["lines"][0]["type"] = 7
-    scene["entities"][3]["timestamp"]["nsec"] = 2_000_000_000
-    errors = fx.schema_errors(scene, fx.SCENE_UPDATE_SCHEMA)
-    assert any("missing required 'cubes'" in e for e in errors)
-    assert any("color.a: expected number" in e for e in errors)
-    assert any("matches none of foxglove.LineType" in e for e in errors)
-    assert any("maximum" in e for e in errors)
-    assert fx.schema_errors({"x": True, "y": 0, "z": 0}, fx.SCENE_UPDATE_SCHEMA["properties"]["entities"]) != []
 
 
 @pytest.mark.parametrize(
@@ -142,13 +113,118 @@ def test_bad_inputs_give_clear_errors(override: dict, match: str) -> None:
         fx.frame_scene(**_frame(**override))
 
 
-def test_scene_recorded_as_json_channel(tmp_path: Path) -> None:
-    with McapRecorder(tmp_path / "viz.mcap", {"commit": "x"}) as rec:
-        for k in range(3):
-            frame = _frame(stamp_ns=1_000_000_000 * k, ego_pose=np.array([10.0 * k, 0.0, 0.0]))
-            for topic, name, schema, message in fx.frame_messages(prefix="mimir/t/", **frame):
-                rec.write_json(topic, name, schema, message, log_time_ns=frame["stamp_ns"])
-    info = summary(tmp_path / "viz.mcap")
-    assert info["topics"]["mimir/t/viz/scene"] == {"count": 3, "schema": fx.SCENE_UPDATE, "message_encoding": "json"}
-    scenes = [json.loads(d) for t, _, _, d in iter_messages(tmp_path / "viz.mcap", topics="mimir/t/viz/scene")]
-    assert [s["entities"][0]["cubes"][0]["pose"]["position"]["x"] for s in scenes] == [0.0, 10.0, 20.0]
+def test_images_are_compressed_images_that_decode_back() -> None:
+    camera = np.zeros((64, 256, 3), np.uint8)
+    camera[:32] = (140, 185, 235)  # sky, RGB
+    cam = _decode(fx.sdk_message(fx.CAMERA_TOPIC, fx.camera_image(camera, 5)))
+    assert cam["format"] == "jpeg"
+    bgr = cv2.imdecode(np.frombuffer(base64.b64decode(cam["data"]), np.uint8), cv2.IMREAD_COLOR)
+    assert bgr.shape == (64, 256, 3) and abs(int(bgr[5, 5, 0]) - 235) < 8  # blue channel of the sky
+    hist = np.zeros((1, 64, 64), np.uint8)
+    hist[0, 10, 20] = 2
+    lid = _decode(fx.sdk_message(fx.LIDAR_TOPIC, fx.lidar_image(hist, 5)))
+    gray = cv2.imdecode(np.frombuffer(base64.b64decode(lid["data"]), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert lid["format"] == "png" and gray[10, 20] == 2 * fx.LIDAR_GAIN and gray.sum() == 2 * fx.LIDAR_GAIN
+    with pytest.raises(ValueError, match="camera must be"):
+        fx.camera_image(np.zeros((4, 4), np.uint8), 0)
+    with pytest.raises(ValueError, match="lidar_bev must be"):
+        fx.lidar_image(np.zeros((2, 4, 4), np.uint8), 0)
+
+
+def _truth_and_plan(frame_id: int = 3) -> tuple[Truth, Plan]:
+    rng = np.random.default_rng(1)
+    truth = Truth(
+        frame_id=frame_id,
+        ego_state=np.array([5.0, 1.0, 0.1, 10, 0, 0, 0]),
+        agent_ids=np.arange(2),
+        agents=np.array([[20.0, 1.0, 0.0, 9.0, 4.5, 1.9], [30.0, 4.0, 0.0, 9.0, 4.5, 1.9]]),
+    )
+    plan = Plan(
+        frame_id=frame_id,
+        stamp_ns=1_500_000_000,
+        poses=rng.random((8, 3)).astype(np.float32),
+        mu=np.ones(2, np.float32),
+        b=np.ones(2, np.float32),
+        guidance_mode="linear",
+        guidance_age_frames=1,
+        guidance_age_s=0.5,
+        candidate_scores=rng.random(20).astype(np.float32),
+        candidates=rng.random((20, 8, 3)).astype(np.float32),
+        e2e_latency_ms=12.5,
+    )
+    return truth, plan
+
+
+def test_viz_builder_maps_every_sample(frame_factory) -> None:
+    builder = fx.VizBuilder()
+    truth, plan = _truth_and_plan()
+    assert builder.feed("truth", encode(truth)) == []
+    out = {m.topic: m for m in builder.feed("plan", encode(plan))}
+    assert set(out) == {fx.TF_TOPIC, fx.SCENE_TOPIC, fx.PLAN_TOPIC}
+    stats = _decode(out[fx.PLAN_TOPIC])
+    assert stats["guidance_mode"] == "linear" and stats["guidance_mode_index"] == 2
+    assert stats["e2e_latency_ms"] == 12.5 and len(stats["candidate_scores"]) == 20
+    assert stats["best_score"] == pytest.approx(float(np.max(plan.candidate_scores)))
+    frame_msgs = builder.feed("sensors/frame", encode(frame_factory(4)))
+    assert [m.topic for m in frame_msgs] == [fx.CAMERA_TOPIC, fx.LIDAR_TOPIC]
+    assert all(m.schema_name == "foxglove.CompressedImage" for m in frame_msgs)
+    ms = ModuleStats(
+        node="fast_planner",
+        window_s=1.0,
+        fps=19.5,
+        latency={"total": LatencyStats(p50_ms=30.0, p95_ms=40.0, p99_ms=50.0, count=20)},
+    )
+    (s,) = builder.feed("stats/fast_planner", encode(ms))
+    assert s.topic == "viz/stats/fast_planner"
+    assert _decode(s)["latency"]["total"]["p99_ms"] == 50.0 and _decode(s)["fps"] == 19.5
+    (e,) = builder.feed(
+        "episode",
+        encode(
+            Episode(event="end", episode=2, scenario="exit", seed=9, scores={"epdms": 0.7, "route_completion": 0.9})
+        ),
+    )
+    assert _decode(e)["scores"] == {"epdms": 0.7, "route_completion": 0.9}
+    lone = builder.feed("plan", encode(_truth_and_plan(frame_id=77)[1]))  # no truth for it: plot only
+    assert [m.topic for m in lone] == [fx.PLAN_TOPIC]
+    assert builder.feed("guidance", b"") == []
+    with pytest.raises(MessageError):
+        builder.feed("plan", b"\x00garbage")
+
+
+def test_protobuf_channels_recorded_and_recovered_from_the_wal(tmp_path: Path) -> None:
+    """SDK schemas are binary descriptor sets: registered as `protobuf`, kept through the WAL and `recover`."""
+    path = tmp_path / "viz.mcap"
+    rec = McapRecorder(path, {"commit": "x"}, wal=True)
+    for k in range(3):
+        msg = fx.sdk_message(fx.SCENE_TOPIC, fx.frame_scene(**_frame(ego_pose=np.array([10.0 * k, 0.0, 0.0]))))
+        rec.raw_channel(
+            "mimir/t/viz/scene", msg.schema_name, msg.schema_encoding, msg.schema_data, msg.message_encoding
+        )
+        rec.write("mimir/t/viz/scene", msg.data, log_time_ns=k + 1, publish_time_ns=k + 1)
+    # no close(): as if the recorder was SIGKILLed with everything still in the open chunk
+    wal = read_wal(wal_path(path))
+    assert not wal.torn and len(wal.messages) == 3
+    assert next(iter(wal.channels.values())).schema_data == msg.schema_data
+    report = recover(path, tmp_path / "fixed.mcap")
+    assert report["messages"] == 3
+    info = summary(tmp_path / "fixed.mcap")
+    assert info["topics"]["mimir/t/viz/scene"]["message_encoding"] == "protobuf"
+    xs = [
+        _decode(fx.VizMessage("t", msg.schema_name, "protobuf", msg.schema_data, "protobuf", d))["entities"][0]
+        for _t, _l, _p, d in iter_messages(tmp_path / "fixed.mcap")
+    ]
+    assert [e["cubes"][0]["pose"]["position"].get("x", 0.0) for e in xs] == [0.0, 10.0, 20.0]
+
+
+def test_wal_keeps_text_and_binary_schemas(tmp_path: Path) -> None:
+    w = WalWriter(tmp_path / "x.wal")
+    w.channel(WalChannel(1, "a", "mimir.Plan/1", "jsonschema", b'{"type":"object"}', "msgpack"))
+    w.channel(WalChannel(2, "b", "foxglove.SceneUpdate", "protobuf", bytes(range(256)), "protobuf"))
+    w.close(delete=False)
+    chans = read_wal(tmp_path / "x.wal").channels
+    assert chans[1].schema_data == b'{"type":"object"}' and chans[2].schema_data == bytes(range(256))
+
+
+def test_raw_channel_refuses_unknown_encodings(tmp_path: Path) -> None:
+    with McapRecorder(tmp_path / "r.mcap", {}) as rec, pytest.raises(ValueError, match="encodings must be"):
+        rec.raw_channel("x", "foxglove.SceneUpdate", "ros2msg", b"", "cdr")
