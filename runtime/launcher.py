@@ -26,7 +26,6 @@ its process group escapes), only Type=notify/simple/exec, the watchdog is armed 
 and `mimir` as an ExecStart binary runs as `sys.executable -m runtime.cli` so it works inside a venv.
 """
 
-
 from __future__ import annotations
 
 import argparse
@@ -38,6 +37,7 @@ import time
 from collections.abc import Mapping
 from pathlib import Path
 
+from runtime.live import RECORDER_UNIT, add_live_arguments, live_port_of, with_live
 from runtime.profiles import resolve_profile, units_for_profile
 from runtime.supervisor import Supervisor
 from runtime.transport import BASE_PORT_ENV, check_ports_free, free_base_port, unix_dir_in
@@ -46,21 +46,40 @@ from runtime.units import DEFAULT_UNITS_DIR, REPO_ROOT
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of `mimir launch`."""
-    parser.add_argument("--profile", default="sim",
-                        help="launch profile: a name in deploy/profiles/ (sim, vehicle) or a .toml path")
-    parser.add_argument("--units", type=Path, default=DEFAULT_UNITS_DIR,
-                        help="directory with the unit files (default: deploy/systemd)")
-    parser.add_argument("--run-dir", type=Path, default=None,
-                        help="where logs, state and events.jsonl go (default: runs/launch-<stamp>)")
-    parser.add_argument("--duration", type=float, default=None,
-                        help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
-    parser.add_argument("--status-every", type=float, default=5.0,
-                        help="seconds between status tables (default 5)")
-    parser.add_argument("--set-env", action="append", default=[], metavar="VAR=VALUE",
-                        help="extra environment for every unit (repeatable)")
-    parser.add_argument("--tcp", nargs="?", const=0, type=int, default=None, metavar="BASE_PORT",
-                        help="loopback TCP instead of the default unix sockets in the 0700 runtime directory "
-                             "(BASE_PORT, or a free range when omitted)")
+    parser.add_argument(
+        "--profile", default="sim", help="launch profile: a name in deploy/profiles/ (sim, vehicle) or a .toml path"
+    )
+    parser.add_argument(
+        "--units", type=Path, default=DEFAULT_UNITS_DIR, help="directory with the unit files (default: deploy/systemd)"
+    )
+    parser.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="where logs, state and events.jsonl go (default: runs/launch-<stamp>)",
+    )
+    parser.add_argument(
+        "--duration", type=float, default=None, help="stop after this many seconds (default: run until SIGINT/SIGTERM)"
+    )
+    parser.add_argument("--status-every", type=float, default=5.0, help="seconds between status tables (default 5)")
+    parser.add_argument(
+        "--set-env",
+        action="append",
+        default=[],
+        metavar="VAR=VALUE",
+        help="extra environment for every unit (repeatable)",
+    )
+    parser.add_argument(
+        "--tcp",
+        nargs="?",
+        const=0,
+        type=int,
+        default=None,
+        metavar="BASE_PORT",
+        help="loopback TCP instead of the default unix sockets in the 0700 runtime directory "
+        "(BASE_PORT, or a free range when omitted)",
+    )
+    add_live_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,6 +99,11 @@ def run(args: argparse.Namespace) -> int:
     if args.tcp is not None:
         env[BASE_PORT_ENV] = str(args.tcp or free_base_port())
     profile = resolve_profile(args.profile)
+    live_port = live_port_of(args)
+    if live_port is not None:
+        if RECORDER_UNIT not in {u.name for u in units_for_profile(profile, Path(args.units))}:
+            raise ValueError(f"--live needs {RECORDER_UNIT}, which profile {profile.name} does not start")
+        profile = with_live(profile, live_port)
     units = units_for_profile(profile, Path(args.units))
     run_dir = args.run_dir or REPO_ROOT / "runs" / time.strftime("launch-%Y%m%d-%H%M%S")
     _check_endpoints({**os.environ, **profile.env, **env})
@@ -89,11 +113,20 @@ def run(args: argparse.Namespace) -> int:
     previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda *_: start_requested.set())
     try:
         with Supervisor(units, run_dir, env) as supervisor:
-            print(f"mimir launch: profile {profile.name} ({', '.join(supervisor.order)}); run dir {run_dir}",
-                  flush=True)
-            print(f"mimir launch: endpoints: {_endpoints_line({**os.environ, **profile.env, **env}, supervisor)}",
-                  flush=True)
+            print(
+                f"mimir launch: profile {profile.name} ({', '.join(supervisor.order)}); run dir {run_dir}", flush=True
+            )
+            print(
+                f"mimir launch: endpoints: {_endpoints_line({**os.environ, **profile.env, **env}, supervisor)}",
+                flush=True,
+            )
             supervisor.start(wait=False)
+            if live_port is not None:
+                print(
+                    f"mimir launch: live view: open Foxglove, connect to ws://127.0.0.1:{live_port}, and import "
+                    "the layout deploy/foxglove/mimir-layout.json",
+                    flush=True,
+                )
             _print_table(supervisor, 0.0)
             launched = time.monotonic()
             while not stop_requested.is_set() and not supervisor.wait_for(supervisor.is_settled, 0.2):

@@ -8,8 +8,13 @@ reads slower than we log loses the oldest messages of its own small backlog (the
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import errno
 import ipaddress
 import os
+import socket
+from typing import Any
 
 import foxglove
 
@@ -44,6 +49,49 @@ def port_from_env(default: int | None = None) -> int | None:
     if not raw.isdigit():
         raise ValueError(f"{LIVE_PORT_ENV}={raw!r} must be a port number")
     return check_port(int(raw))
+
+
+RECORDER_UNIT = "mimir-recorder.service"
+
+
+def add_live_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--live [--live-port P]` for `mimir demo` and `mimir launch`."""
+    parser.add_argument(
+        "--live",
+        action="store_true",
+        help="serve a Foxglove live view on ws://127.0.0.1:PORT (loopback only; off by default)",
+    )
+    parser.add_argument(
+        "--live-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help=f"port of the live view (default {DEFAULT_LIVE_PORT}; implies --live)",
+    )
+
+
+def live_port_of(args: argparse.Namespace) -> int | None:
+    """The requested live-view port, checked free on 127.0.0.1 before any process starts; None when off."""
+    if not args.live and args.live_port is None:
+        return None
+    port = check_port(DEFAULT_LIVE_PORT if args.live_port is None else args.live_port)
+    if port == 0:
+        raise ValueError("--live-port must be a fixed port in 1..65535 here, so the viewer knows where to connect")
+    if port:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError as exc:
+                why = "in use" if exc.errno == errno.EADDRINUSE else (exc.strerror or str(exc))
+                raise ValueError(f"live view port 127.0.0.1:{port} is {why}; pick another with --live-port") from None
+    return port
+
+
+def with_live(profile: Any, port: int) -> Any:
+    """The launch profile with the recorder unit serving the live view on `port`."""
+    args = dict(profile.unit_args)
+    args[RECORDER_UNIT] = (*args.get(RECORDER_UNIT, ()), "--live-port", str(port))
+    return dataclasses.replace(profile, unit_args=args)
 
 
 class LiveView:

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from perception.checkpoint import SHIPPED_DIR, check_pair
+from runtime.live import DEFAULT_LIVE_PORT, RECORDER_UNIT, add_live_arguments, live_port_of, with_live
 from runtime.node import Node
 from runtime.profiles import resolve_profile, units_for_profile
 from runtime.recording import iter_messages, summary
@@ -101,8 +102,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs", help="parent directory of runs/<stamp>/")
     parser.add_argument("--timeout", type=float, default=1500.0, help="give up after this many seconds")
     parser.add_argument("--pictures", type=int, default=16, help="BEV pictures to draw (0: none)")
-    parser.add_argument("--tcp", action="store_true",
-                        help="loopback TCP on a free port range instead of unix sockets in a 0700 directory")
+    parser.add_argument(
+        "--tcp",
+        action="store_true",
+        help="loopback TCP on a free port range instead of unix sockets in a 0700 directory",
+    )
+    add_live_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -116,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         if not path.is_file():
             raise ValueError(f"no {kind} checkpoint at {path} (train one: see docs/results.md, `make checkpoint`)")
     check_pair(ckpts["guidance"], ckpts["planner"], args.preset)  # before any process starts: one line
+    live_port = live_port_of(args)
     out = Path(args.out) / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=False)
     port = free_base_port() if args.tcp else None  # default: unix sockets in the units' 0700 RuntimeDirectory
@@ -133,15 +139,30 @@ def run(args: argparse.Namespace) -> int:
         profile,
         env={**profile.env, **({BASE_PORT_ENV: str(port)} if port else {})},
         unit_args={
-            WORLD_UNIT: (*common, "--preset", args.preset, "--scenarios", ",".join(scenarios),
-                         "--episodes", str(args.episodes), "--seeds", args.seeds, "--duration", str(args.duration),
-                         "--rate", str(args.rate), "--results", str(out / "episodes.jsonl")),
+            WORLD_UNIT: (
+                *common,
+                "--preset",
+                args.preset,
+                "--scenarios",
+                ",".join(scenarios),
+                "--episodes",
+                str(args.episodes),
+                "--seeds",
+                args.seeds,
+                "--duration",
+                str(args.duration),
+                "--rate",
+                str(args.rate),
+                "--results",
+                str(out / "episodes.jsonl"),
+            ),
             "mimir-slow-guidance.service": (*common, "--preset", args.preset, "--checkpoint", str(ckpts["guidance"])),
             "mimir-fast-planner.service": (*common, "--preset", args.preset, "--checkpoint", str(ckpts["planner"])),
-            "mimir-recorder.service": ("--log-level", "WARNING", "--out", str(out),
-                                       "--metadata", json.dumps(metadata)),
+            RECORDER_UNIT: ("--log-level", "WARNING", "--out", str(out), "--metadata", json.dumps(metadata)),
         },
     )
+    if live_port is not None:
+        profile = with_live(profile, live_port)
     units = units_for_profile(profile)
     print(f"mimir demo: {args.episodes} episodes of {', '.join(scenarios)} in {args.mode} mode -> {out}", flush=True)
     supervisor = Supervisor(units, out / "launch")
@@ -153,6 +174,12 @@ def run(args: argparse.Namespace) -> int:
         print("starting recorder, guidance, planner and world (loading models takes a few seconds) ...", flush=True)
         if not supervisor.start(timeout=240):
             raise ValueError("the stack did not start: " + "; ".join(s.line() for s in supervisor.status()))
+        if live_port is not None:
+            print(
+                f"live view: open Foxglove, connect to ws://127.0.0.1:{live_port}, import the layout "
+                "deploy/foxglove/mimir-layout.json",
+                flush=True,
+            )
         ok = watch(supervisor, monitor, args, t0)
     finally:
         supervisor.stop()
@@ -161,10 +188,19 @@ def run(args: argparse.Namespace) -> int:
         monitor.close()
     report = write_report(out, args, latest, episodes, time.monotonic() - t0)
     print(f"\nwrote {out}/report.md, report.json, session.mcap and {report['pictures']} BEV pictures")
-    print(f"overall: EPDMS {report['overall'].get('epdms', float('nan')):.3f}, "
-          f"collisions {report['overall']['collisions']}, route completion "
-          f"{report['overall'].get('route_completion', 0):.2f}")
+    print(
+        f"overall: EPDMS {report['overall'].get('epdms', float('nan')):.3f}, "
+        f"collisions {report['overall']['collisions']}, route completion "
+        f"{report['overall'].get('route_completion', 0):.2f}"
+    )
     return 0 if ok else 1
+
+
+def live_port_of_args(args: argparse.Namespace) -> int | None:
+    """The live port a run asked for (already checked free by `run`)."""
+    if not getattr(args, "live", False) and getattr(args, "live_port", None) is None:
+        return None
+    return DEFAULT_LIVE_PORT if args.live_port is None else args.live_port
 
 
 def watch(supervisor: Any, monitor: Monitor, args: argparse.Namespace, t0: float) -> bool:
@@ -179,6 +215,8 @@ def watch(supervisor: Any, monitor: Monitor, args: argparse.Namespace, t0: float
         world = status[WORLD_UNIT]
         if interactive or now - last_print >= 10.0:
             text = live_text(latest, episodes, args.episodes, now - t0)
+            if live_port_of_args(args) is not None:
+                text += f"\nlive view: ws://127.0.0.1:{live_port_of_args(args)} (Foxglove)"
             print(("\x1b[2J\x1b[H" if interactive else "\n") + text, flush=True)
             last_print = now
         if world.active_state in ("inactive", "failed") and world.sub_state in ("dead", "failed"):
@@ -211,8 +249,9 @@ def recorded_stats(path: Path) -> dict[str, ModuleStats]:
     return out
 
 
-def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleStats], episodes: list[Episode],
-                 wall_s: float) -> dict[str, Any]:
+def write_report(
+    out: Path, args: argparse.Namespace, latest: dict[str, ModuleStats], episodes: list[Episode], wall_s: float
+) -> dict[str, Any]:
     for node, s in recorded_stats(out / "session.mcap").items():
         if node not in latest or s.frames_processed > latest[node].frames_processed:
             latest = {**latest, node: s}  # a later snapshot than the live one, or the only one
@@ -221,10 +260,15 @@ def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleSt
     if path.is_file():
         results = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     modules = {
-        node: {"fps": capacity_fps(s), "rate_hz_last_window": s.fps, "frames_processed": s.frames_processed,
-               "frames_dropped": s.frames_dropped,
-               "rejected": s.rejected, "rss_mb": s.rss_mb,
-               "latency_ms": {m: {"p50": v.p50_ms, "p99": v.p99_ms} for m, v in s.latency.items()}}
+        node: {
+            "fps": capacity_fps(s),
+            "rate_hz_last_window": s.fps,
+            "frames_processed": s.frames_processed,
+            "frames_dropped": s.frames_dropped,
+            "rejected": s.rejected,
+            "rss_mb": s.rss_mb,
+            "latency_ms": {m: {"p50": v.p50_ms, "p99": v.p99_ms} for m, v in s.latency.items()},
+        }
         for node, s in sorted(latest.items())
     }
     modes: dict[str, int] = {}
@@ -238,20 +282,33 @@ def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleSt
     overall = summarise(results)
     try:
         rec = summary(out / "session.mcap")
-        recording = {"file": "session.mcap", "messages": rec["message_count"],
-                     "topics": {t: v["count"] for t, v in rec["topics"].items()}}
+        recording = {
+            "file": "session.mcap",
+            "messages": rec["message_count"],
+            "topics": {t: v["count"] for t, v in rec["topics"].items()},
+        }
     except (FileNotFoundError, ValueError) as exc:
         recording = {"error": str(exc)}
     pictures = []
     if args.pictures > 0 and "error" not in recording:
         try:
-            pictures = [p.name for p in render_recording(out / "session.mcap", out / "bev", every=6,
-                                                         max_pictures=args.pictures)]
+            pictures = [
+                p.name for p in render_recording(out / "session.mcap", out / "bev", every=6, max_pictures=args.pictures)
+            ]
         except (ValueError, OSError) as exc:
             print(f"mimir demo: pictures failed: {exc}", file=sys.stderr)
-    report = {"mode": args.mode, "preset": args.preset, "wall_s": wall_s, "episodes": results,
-              "per_scenario": per_scenario, "overall": overall, "guidance_modes": modes, "modules": modules,
-              "recording": recording, "pictures": len(pictures)}
+    report = {
+        "mode": args.mode,
+        "preset": args.preset,
+        "wall_s": wall_s,
+        "episodes": results,
+        "per_scenario": per_scenario,
+        "overall": overall,
+        "guidance_modes": modes,
+        "modules": modules,
+        "recording": recording,
+        "pictures": len(pictures),
+    }
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(markdown_report(report, pictures))
     return report
@@ -268,8 +325,7 @@ def summarise(rs: list[dict[str, Any]]) -> dict[str, float]:
     scored = [r["mean_epdms"] for r in rs if r.get("mean_epdms") is not None]
     km = sum(r["distance_m"] for r in rs) / 1000.0
     crashes = sum(bool(r["crashed"]) for r in rs)
-    out = {"episodes": len(rs), "collisions": crashes, "off_road": sum(bool(r["off_road"]) for r in rs),
-           "km": km}
+    out = {"episodes": len(rs), "collisions": crashes, "off_road": sum(bool(r["off_road"]) for r in rs), "km": km}
     if rs:
         out["route_completion"] = sum(r["route_completion"] for r in rs) / len(rs)
         out["collisions_per_km"] = crashes / km if km > 0 else 0.0
@@ -284,28 +340,57 @@ def markdown_report(report: dict[str, Any], pictures: list[str]) -> str:
     def f(v: Any, spec: str = ".3f") -> str:
         return format(v, spec) if isinstance(v, int | float) else "-"
 
-    lines = [f"# mimir demo ({report['mode']}, preset {report['preset']})", "",
-             f"{len(report['episodes'])} episodes in {report['wall_s']:.0f} s wall.", "",
-             "## Per scenario", "", "| scenario | episodes | EPDMS | PDMS | route completion | collisions | off-road |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# mimir demo ({report['mode']}, preset {report['preset']})",
+        "",
+        f"{len(report['episodes'])} episodes in {report['wall_s']:.0f} s wall.",
+        "",
+        "## Per scenario",
+        "",
+        "| scenario | episodes | EPDMS | PDMS | route completion | collisions | off-road |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for scen, s in [*report["per_scenario"].items(), ("**overall**", report["overall"])]:
-        lines.append(f"| {scen} | {s['episodes']} | {f(s.get('epdms'))} | {f(s.get('pdms'))} | "
-                     f"{f(s.get('route_completion'), '.2f')} | {s['collisions']} | {s['off_road']} |")
-    lines += ["", "## Guidance modes (plans per mode)", "",
-              ", ".join(f"{k}: {v}" for k, v in sorted(report["guidance_modes"].items())) or "-", "",
-              "## Modules", "", "FPS = 1000 / median per-frame work of the node (its capacity); latencies over the "
-              "last 4096 frames.", "", "| node | FPS | module latencies p50 / p99 ms |", "|---|---|---|"]
+        lines.append(
+            f"| {scen} | {s['episodes']} | {f(s.get('epdms'))} | {f(s.get('pdms'))} | "
+            f"{f(s.get('route_completion'), '.2f')} | {s['collisions']} | {s['off_road']} |"
+        )
+    lines += [
+        "",
+        "## Guidance modes (plans per mode)",
+        "",
+        ", ".join(f"{k}: {v}" for k, v in sorted(report["guidance_modes"].items())) or "-",
+        "",
+        "## Modules",
+        "",
+        "FPS = 1000 / median per-frame work of the node (its capacity); latencies over the last 4096 frames.",
+        "",
+        "| node | FPS | module latencies p50 / p99 ms |",
+        "|---|---|---|",
+    ]
     for node, m in report["modules"].items():
         lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(m["latency_ms"].items()))
         lines.append(f"| {node} | {f(m['fps'], '.1f')} | {lat} |")
-    lines += ["", "## Episodes", "", "| # | scenario | seed | frames | EPDMS | route | crashed | modes |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Episodes",
+        "",
+        "| # | scenario | seed | frames | EPDMS | route | crashed | modes |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in report["episodes"]:
-        lines.append(f"| {r['episode']} | {r['scenario']} | {r['seed']} | {r['frames']} | {f(r.get('mean_epdms'))} | "
-                     f"{r['route_completion']:.2f} | {r['crashed']} | {r.get('modes', {})} |")
+        lines.append(
+            f"| {r['episode']} | {r['scenario']} | {r['seed']} | {r['frames']} | {f(r.get('mean_epdms'))} | "
+            f"{r['route_completion']:.2f} | {r['crashed']} | {r.get('modes', {})} |"
+        )
     lines += ["", "## Recording", "", f"`session.mcap`: {report['recording']}", ""]
     if pictures:
-        lines += ["## BEV pictures", "", "Goal as a cross, its Laplace uncertainty as a 2b ellipse, the 20 "
-                  "candidates faint, the chosen plan coloured by guidance mode.", ""]
+        lines += [
+            "## BEV pictures",
+            "",
+            "Goal as a cross, its Laplace uncertainty as a 2b ellipse, the 20 "
+            "candidates faint, the chosen plan coloured by guidance mode.",
+            "",
+        ]
         lines += [f"![{p}](bev/{p})" for p in pictures]
     return "\n".join(lines) + "\n"
