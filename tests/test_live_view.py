@@ -66,7 +66,9 @@ class Feeder(threading.Thread):
     def __init__(self, node: Node) -> None:
         super().__init__(daemon=True)
         self.node, self.stop = node, threading.Event()
-        self.pubs = {t: node.publisher(t) for t in ("sensors/frame", "truth", "plan")}
+        self.pubs = {t: node.publisher(t) for t in ("sensors/frame", "truth")}
+        self.plan_pub = node.session.declare_publisher("mimir/default/plan")
+        self.plan_bytes: list[bytes] = []  # exactly what went out, to compare with the recording
         self.stats = node.session.declare_publisher("mimir/default/stats/fast_planner")
         self.sent = 0
 
@@ -77,7 +79,9 @@ class Feeder(threading.Thread):
         while not self.stop.is_set() and n < 400:
             self.pubs["truth"].put(_truth(n))
             self.pubs["sensors/frame"].put(synthetic_frame(n))
-            self.pubs["plan"].put(_plan(n))
+            payload = encode(_plan(n))
+            self.plan_bytes.append(payload)
+            self.plan_pub.put(payload)
             ms = ModuleStats(
                 node="fast_planner",
                 window_s=1.0,
@@ -158,8 +162,11 @@ def test_a_foxglove_client_watches_the_live_view(tmp_path: Path) -> None:
     assert got["viz/stats/fast_planner"][-1]["latency"]["total"]["p99_ms"] == 50.0
     assert got["viz/plan"][-1]["guidance_mode"] == "fresh" and len(got["viz/plan"][-1]["candidate_scores"]) == 20
     # the same channels went into the recording, next to every application message
-    topics = [t for t, _l, _p, _d in iter_messages(tmp_path / "rec" / "session.mcap")]
+    recorded = list(iter_messages(tmp_path / "rec" / "session.mcap"))
+    topics = [t for t, _l, _p, _d in recorded]
     assert topics.count("mimir/default/plan") == feeder.sent == topics.count("mimir/default/viz/plan")
+    # the msgpack application channel holds the published bytes unchanged
+    assert [d for t, _l, _p, d in recorded if t == "mimir/default/plan"] == feeder.plan_bytes
 
 
 def test_the_old_subprotocol_name_alone_is_refused_and_nothing_breaks() -> None:
@@ -272,3 +279,16 @@ def test_a_slow_viewer_loses_frames_instead_of_queueing_them() -> None:
         live.close()
     print(f"slow viewer: {received} of {sent} frames")
     assert 0 < received < sent, received
+
+
+def test_launch_and_demo_pass_the_live_port_to_the_recorder_unit() -> None:
+    from runtime.live import RECORDER_UNIT, with_live
+    from runtime.profiles import resolve_profile, units_for_profile
+
+    for name in ("sim", "vehicle"):
+        units = {u.name: u for u in units_for_profile(with_live(resolve_profile(name), 8799))}
+        assert units[RECORDER_UNIT].extra_args[-2:] == ("--live-port", "8799"), name
+        assert all("--live-port" not in u.extra_args for n, u in units.items() if n != RECORDER_UNIT)
+    plain = {u.name: u for u in units_for_profile(resolve_profile("sim"))}
+    rec = plain[RECORDER_UNIT]
+    assert "--live-port" not in rec.extra_args and "--live-port" not in rec.exec_start  # off by default

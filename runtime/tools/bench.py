@@ -234,7 +234,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 SECTIONS = ("codec", "goal_cache", "networks", "transport", "multirate")
-ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording", "live")  # the last five only with --only
+ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording")  # the last four only with --only
 
 
 def _progress(text: str) -> None:
@@ -294,10 +294,6 @@ def run(args: argparse.Namespace) -> int:
         with tempfile.TemporaryDirectory(prefix="mimir-bench-recording-") as tmp:
             result["recording"] = {"write": bench_write(tmp, n_messages=200 if quick else 2000),
                                    "crash": bench_crash_recovery(tmp, n_messages=500 if quick else 3000)}
-    if "live" in sections:
-        from runtime.tools.bench_live import bench_live
-
-        result["live"] = bench_live(rounds=1 if quick else 2, progress=_progress)
     result["load_avg_end"] = list(os.getloadavg())
     text = json.dumps(result, indent=2)
     print(text)
