@@ -32,9 +32,10 @@ SCENE_TOPIC = "viz/scene"
 TF_TOPIC = "viz/tf"
 CAMERA_TOPIC = "viz/camera"
 LIDAR_TOPIC = "viz/lidar_bev"
-PLAN_TOPIC = "viz/plan"
-EPISODE_TOPIC = "viz/episode"
-STATS_TOPIC = "viz/stats/"  # + node name
+PLAN_TOPIC = "viz/plan_stats"
+EPISODE_TOPIC = "viz/episode_scores"
+STATS_TOPIC = "viz/module_stats/"  # + node name
+# plot topics never end in `/plan` or `/episode` nor hold `/stats/`: tools match application topics by those
 LAPLACE_SIGMA_PER_B = math.sqrt(2.0)  # a Laplace(mu, b) has standard deviation sqrt(2) * b
 LIDAR_GAIN = 64  # LiDAR BEV cells hold hit counts (mostly 0-4): scaled so one hit is visible
 GUIDANCE_MODES = ("fresh", "mlp", "linear", "dac", "none")  # index = the plotted `guidance_mode_index`

@@ -27,12 +27,12 @@ FOXGLOVE_TOPICS = {
     "viz/tf": "foxglove.FrameTransform",
     "viz/camera": "foxglove.CompressedImage",
     "viz/lidar_bev": "foxglove.CompressedImage",
-    "viz/plan": "mimir.viz.PlanStats",
-    "viz/episode": "mimir.viz.EpisodeScores",
-    "viz/stats/fast_planner": "mimir.viz.ModuleStats",
-    "viz/stats/slow_guidance": "mimir.viz.ModuleStats",
-    "viz/stats/world": "mimir.viz.ModuleStats",
-    "viz/stats/recorder": "mimir.viz.ModuleStats",
+    "viz/plan_stats": "mimir.viz.PlanStats",
+    "viz/episode_scores": "mimir.viz.EpisodeScores",
+    "viz/module_stats/fast_planner": "mimir.viz.ModuleStats",
+    "viz/module_stats/slow_guidance": "mimir.viz.ModuleStats",
+    "viz/module_stats/world": "mimir.viz.ModuleStats",
+    "viz/module_stats/recorder": "mimir.viz.ModuleStats",
 }
 
 
@@ -122,9 +122,9 @@ def check_foxglove_channels(path: Path, png: Path) -> None:
             decoded.setdefault(short, []).append(dec(message.data))
     assert set(decoded) == set(FOXGLOVE_TOPICS), set(decoded) ^ set(FOXGLOVE_TOPICS)
     assert any({"ego", "agents", "plan"} <= {e["id"] for e in s["entities"]} for s in decoded["viz/scene"])
-    ends = [e for e in decoded["viz/episode"] if e["event"] == "end"]
-    assert len(ends) == 2 and all("route_completion" in e["scores"] for e in ends), decoded["viz/episode"]
-    assert {"fresh"} <= {p["guidance_mode"] for p in decoded["viz/plan"]}
+    ends = [e for e in decoded["viz/episode_scores"] if e["event"] == "end"]
+    assert len(ends) == 2 and all("route_completion" in e["scores"] for e in ends), decoded["viz/episode_scores"]
+    assert {"fresh"} <= {p["guidance_mode"] for p in decoded["viz/plan_stats"]}
     k = len(decoded["viz/camera"]) // 2
     cam_msg, lidar_msg = decoded["viz/camera"][k], decoded["viz/lidar_bev"][k]
     assert cam_msg["timestamp"] == lidar_msg["timestamp"]

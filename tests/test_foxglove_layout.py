@@ -64,7 +64,7 @@ def test_layout_names_only_recorded_channels_and_fields() -> None:
                 assert series["enabled"] is True
                 used.add(topic)
     assert {"mimir/default/viz/scene", "mimir/default/viz/camera", "mimir/default/viz/lidar_bev"} <= used
-    assert {f"mimir/default/viz/stats/{n}" for n in NODES} <= used
+    assert {f"mimir/default/viz/module_stats/{n}" for n in NODES} <= used
 
 
 def test_every_panel_is_placed_once() -> None:

@@ -32,7 +32,7 @@ from tests.foxglove_decode import decoder
 from tests.procs import free_base_port
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
-WANT = ("viz/scene", "viz/camera", "viz/lidar_bev", "viz/stats/fast_planner", "viz/plan")
+WANT = ("viz/scene", "viz/camera", "viz/lidar_bev", "viz/module_stats/fast_planner", "viz/plan_stats")
 
 
 def _plan(n: int) -> Plan:
@@ -159,12 +159,13 @@ def test_a_foxglove_client_watches_the_live_view(tmp_path: Path) -> None:
     cam = got["viz/camera"][-1]
     assert cam["format"] == "jpeg" and base64.b64decode(cam["data"])[:2] == b"\xff\xd8"
     assert got["viz/lidar_bev"][-1]["format"] == "png"
-    assert got["viz/stats/fast_planner"][-1]["latency"]["total"]["p99_ms"] == 50.0
-    assert got["viz/plan"][-1]["guidance_mode"] == "fresh" and len(got["viz/plan"][-1]["candidate_scores"]) == 20
+    assert got["viz/module_stats/fast_planner"][-1]["latency"]["total"]["p99_ms"] == 50.0
+    plan_stats = got["viz/plan_stats"][-1]
+    assert plan_stats["guidance_mode"] == "fresh" and len(plan_stats["candidate_scores"]) == 20
     # the same channels went into the recording, next to every application message
     recorded = list(iter_messages(tmp_path / "rec" / "session.mcap"))
     topics = [t for t, _l, _p, _d in recorded]
-    assert topics.count("mimir/default/plan") == feeder.sent == topics.count("mimir/default/viz/plan")
+    assert topics.count("mimir/default/plan") == feeder.sent == topics.count("mimir/default/viz/plan_stats")
     # the msgpack application channel holds the published bytes unchanged
     assert [d for t, _l, _p, d in recorded if t == "mimir/default/plan"] == feeder.plan_bytes
 

@@ -175,7 +175,7 @@ def test_viz_builder_maps_every_sample(frame_factory) -> None:
         latency={"total": LatencyStats(p50_ms=30.0, p95_ms=40.0, p99_ms=50.0, count=20)},
     )
     (s,) = builder.feed("stats/fast_planner", encode(ms))
-    assert s.topic == "viz/stats/fast_planner"
+    assert s.topic == "viz/module_stats/fast_planner"
     assert _decode(s)["latency"]["total"]["p99_ms"] == 50.0 and _decode(s)["fps"] == 19.5
     (e,) = builder.feed(
         "episode",
