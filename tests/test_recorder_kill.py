@@ -5,7 +5,8 @@ process plays the world at 10 Hz and collects plans. After MIMIR_RECORDER_KILL_S
 recorder is SIGKILLed, `recover` salvages its file (merging the write-ahead side file) and the recovered
 frames and plans are compared with what was published / received before the kill. Run once with the side
 file (the default) and once with `--no-wal` to price it: recorder CPU (utime + stime from /proc), bytes of
-the MCAP file and of the side file. Slow: `pytest tests/test_recorder_kill.py -m slow -s`.
+the MCAP file and of the side file. Slow: `pytest tests/test_recorder_kill.py -m slow -s`
+(`MIMIR_RECORDER_KILL_VIZ=1`: with the Foxglove visualisation channels on, as `mimir demo` records).
 """
 
 from __future__ import annotations
@@ -50,7 +51,9 @@ def cpu_s(pid: int) -> float:
 
 def run_and_kill(tmp: Path, seconds: float, wal: bool) -> dict[str, object]:
     port = free_base_port()
-    rec_args = ["--no-viz", "--log-level", "WARNING"] + ([] if wal else ["--no-wal"])
+    # MIMIR_RECORDER_KILL_VIZ=1: with the Foxglove channels (camera JPEG, LiDAR PNG, plot channels per message)
+    viz = os.environ.get("MIMIR_RECORDER_KILL_VIZ") == "1"
+    rec_args = ([] if viz else ["--no-viz"]) + ["--log-level", "WARNING"] + ([] if wal else ["--no-wal"])
     (tmp / "p.toml").write_text(
         f'units = ["{RECORDER}", "{GUIDANCE}", "{PLANNER}"]\n'
         f'[env]\nMIMIR_ZENOH_BASE_PORT = "{port}"\n'
@@ -121,13 +124,14 @@ def run_and_kill(tmp: Path, seconds: float, wal: bool) -> dict[str, object]:
         payload_bytes += len(data)
         if topic.endswith("/sensors/frame"):
             frames.append(int(msgpack.unpackb(data, raw=False)["frame_id"]))
-        elif topic.endswith("/plan"):
+        elif topic.endswith("/plan"):  # the viz channels end in plan_stats etc., never in /plan
             plan_frames.append(int(msgpack.unpackb(data, raw=False)["frame_id"]))
     first = min(frames)
     sent_rec = [k for k in sent if k >= first]
     planned_rec = [k for k in planned if k >= first]
     return {
         "wal": wal,
+        "viz": viz,
         "seconds": round(t1 - t0, 1),
         "frames_sent_before_kill": len(sent_rec),
         "frames_recovered": len(set(frames) & set(sent_rec)),
