@@ -10,7 +10,9 @@ guidance computed at frame k (pose P_k, time t_k) gives `mu`, `b` in ego frame k
 
 Guidance that is not newer than the cached one, from another vocabulary, or malformed is rejected and
 counted; it never replaces good guidance. Hot-path maths is on Python floats (numpy's per-call cost on
-2-vectors would dominate); the vocabulary search is one vectorised pass over precomputed columns.
+2-vectors would dominate); the vocabulary search (`VocabularyIndex`) runs on separate contiguous x and y
+columns with precomputed norms, because numpy's ops on (K, 2) arrays (broadcasting over a last axis of 2,
+reductions over pairs, a gemv with two columns) take slow paths on some builds and CPUs (issue 14).
 """
 
 from __future__ import annotations
@@ -90,6 +92,63 @@ def _vec(value: object, size: int, name: str, positive: bool = False) -> np.ndar
     return arr
 
 
+class VocabularyIndex:
+    """Nearest-point search over a (K, 2) vocabulary, laid out so numpy only runs 1-D contiguous loops.
+
+    The (K, 2) layout is never touched on the query path: x, y and |v|^2 / 2 are separate contiguous
+    float64 columns, and the score |v|^2/2 - v.p (same order as |v - p|^2, |p|^2 being common) is four
+    1-D ufunc calls into preallocated buffers, so a query allocates nothing of size K. Not thread-safe:
+    one index serves one thread (its buffers are reused).
+    """
+
+    def __init__(self, vocabulary: np.ndarray) -> None:
+        vocab = np.asarray(vocabulary, dtype=np.float64)
+        if vocab.ndim != 2 or vocab.shape[1] != 2 or vocab.shape[0] < 1:
+            raise ValueError(f"vocabulary must have shape (K, 2) with K >= 1; got {vocab.shape}")
+        self.x = np.ascontiguousarray(vocab[:, 0])
+        self.y = np.ascontiguousarray(vocab[:, 1])
+        self.half_sq_norm = 0.5 * (self.x * self.x + self.y * self.y)
+        self._score = np.empty(self.x.shape[0], dtype=np.float64)
+        self._tmp = np.empty(self.x.shape[0], dtype=np.float64)
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+    def point(self, index: int) -> tuple[float, float]:
+        """Vocabulary point `index` as Python floats."""
+        return float(self.x[index]), float(self.y[index])
+
+    def scores(self, px: float, py: float) -> np.ndarray:
+        """|v|^2/2 - v.p for every point (a view of an internal buffer, overwritten by the next call)."""
+        score, tmp = self._score, self._tmp
+        np.multiply(self.x, px, out=score)
+        np.multiply(self.y, py, out=tmp)
+        np.add(score, tmp, out=score)
+        np.subtract(self.half_sq_norm, score, out=score)
+        return score
+
+    def nearest(self, px: float, py: float) -> int:
+        """Index of the vocabulary point nearest to (px, py) (the first one on ties)."""
+        return int(np.argmin(self.scores(px, py)))
+
+    def nearest_masked(self, px: float, py: float, penalty: np.ndarray) -> int:
+        """Nearest point among those where `penalty` (0 or +inf per point) is 0; penalty must have a 0."""
+        score = self.scores(px, py)
+        np.add(score, penalty, out=score)
+        return int(np.argmin(score))
+
+    def choose(self, px: float, py: float, compliant: np.ndarray, penalty: np.ndarray) -> int:
+        """DAC-KE's choice: -1 when the nearest point is compliant (keep p), else the nearest compliant one.
+
+        One score pass serves both searches: the penalty is added in place to the scores just computed.
+        """
+        score = self.scores(px, py)
+        if compliant[int(np.argmin(score))]:
+            return -1
+        np.add(score, penalty, out=score)
+        return int(np.argmin(score))
+
+
 @dataclass(frozen=True)
 class _Cached:
     """Guidance with what every query needs precomputed (world-frame goal, frame k cos/sin, DAC mask)."""
@@ -162,12 +221,9 @@ class GoalCache:
         self.tau = float(tau)
         self.b_inflation_per_s = float(b_inflation_per_s)
         self.use_b_next = use_b_next
-        # Nearest neighbour by |v|^2/2 - v.p (|p|^2 is common to all), precomputed norms and reused
-        # buffers: the query path allocates nothing of size K (so one cache serves one thread).
+        # The query path searches the column layout only (one index per cache, so one cache per thread).
         self.vocabulary = np.ascontiguousarray(vocab)
-        self._half_sq_norm = 0.5 * np.einsum("ij,ij->i", vocab, vocab)
-        self._scratch = np.empty(vocab.shape[0], dtype=np.float64)
-        self._point = np.empty(2, dtype=np.float64)
+        self.index = VocabularyIndex(vocab)
         self._guidance: _Cached | None = None
         self._v0 = (0.0, 0.0)  # world frame, m/s
         self._acc = (0.0, 0.0)  # world frame, m/s^2
@@ -283,14 +339,8 @@ class GoalCache:
                 kx, ky = se2_apply_inverse_xy(wx, wy, g.pose[0], g.pose[1], g.cos_k, g.sin_k)
                 vocab_index, detail = self._dac_choose(kx, ky, g)
                 if vocab_index >= 0:
-                    wx, wy = se2_apply_xy(
-                        float(self.vocabulary[vocab_index, 0]),
-                        float(self.vocabulary[vocab_index, 1]),
-                        g.pose[0],
-                        g.pose[1],
-                        g.cos_k,
-                        g.sin_k,
-                    )
+                    vx, vy = self.index.point(vocab_index)
+                    wx, wy = se2_apply_xy(vx, vy, g.pose[0], g.pose[1], g.cos_k, g.sin_k)
         nx, ny = se2_apply_inverse_xy(wx, wy, px, py, math.cos(ph), math.sin(ph))
         b = g.b_stale + self.b_inflation_per_s * dt if self.b_inflation_per_s > 0 else g.b_stale.copy()
         self._modes[mode] += 1
@@ -301,20 +351,8 @@ class GoalCache:
         if not g.any_compliant:
             self._events["dac_no_compliant"] += 1
             return -1, "dac_no_compliant"
-        # score = |v|^2/2 - v.p has the order of |v - p|^2: one gemv and one subtraction, no allocation.
-        point = self._point
-        point[0] = kx
-        point[1] = ky
-        score = self._scratch
-        np.dot(self.vocabulary, point, out=score)
-        np.subtract(self._half_sq_norm, score, out=score)
-        nearest = int(np.argmin(score))
-        assert g.compliant is not None
-        if g.compliant[nearest]:
-            return -1, ""
-        assert g.penalty is not None
-        score += g.penalty
-        return int(np.argmin(score)), ""
+        assert g.compliant is not None and g.penalty is not None
+        return self.index.choose(kx, ky, g.compliant, g.penalty), ""
 
     # ------------------------------------------------------------------ stats
 

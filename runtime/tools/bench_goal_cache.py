@@ -6,6 +6,11 @@ frame k (new random goal, ego pose, DAC scores), `update_plan` with the plan of 
 lanes around a curving road, plus noise), so some linear points land off-road and the masked search runs.
 Timings use time.perf_counter_ns; the query alone gives the `*_us_*` keys, update_guidance is reported
 separately (it runs once per guidance, not once per frame).
+
+`LegacyGoalCache` is the pre-issue-14 search on the (K, 2) layout (a two-column gemv); `bench_goal_cache`
+times it on the same guidance and frames, interleaved with the current cache (`legacy_dac_us_*`), and the
+vocabulary search alone for both (`vocab_search_us_*`, `legacy_vocab_search_us_*`), so before/after ratios
+come from one run on one machine. The tests use it as the reference the new layout must agree with.
 """
 
 from __future__ import annotations
@@ -16,7 +21,41 @@ import time
 
 import numpy as np
 
-from runtime.goal_cache import GoalCache, GuidanceSample
+from runtime.goal_cache import GoalCache, GuidanceSample, _Cached
+
+
+class LegacyGoalCache(GoalCache):
+    """The goal cache with the search it had before issue 14: a gemv over the (K, 2) vocabulary.
+
+    Kept as the numerical reference for the column layout and for the before/after bench rows.
+    """
+
+    def __init__(self, vocabulary: np.ndarray, vocab_id: str, **kwargs: object) -> None:
+        super().__init__(vocabulary, vocab_id, **kwargs)  # type: ignore[arg-type]
+        vocab = self.vocabulary
+        self._half_sq_norm = 0.5 * np.einsum("ij,ij->i", vocab, vocab)
+        self._scratch = np.empty(vocab.shape[0], dtype=np.float64)
+        self._point = np.empty(2, dtype=np.float64)
+
+    def legacy_search(self, kx: float, ky: float, compliant: np.ndarray, penalty: np.ndarray) -> int:
+        """The old vocabulary search: -1 keeps the point, else the nearest compliant index."""
+        point = self._point
+        point[0] = kx
+        point[1] = ky
+        score = self._scratch
+        np.dot(self.vocabulary, point, out=score)
+        np.subtract(self._half_sq_norm, score, out=score)
+        if compliant[int(np.argmin(score))]:
+            return -1
+        score += penalty
+        return int(np.argmin(score))
+
+    def _dac_choose(self, kx: float, ky: float, g: _Cached) -> tuple[int, str]:
+        if not g.any_compliant:
+            self._events["dac_no_compliant"] += 1
+            return -1, "dac_no_compliant"
+        assert g.compliant is not None and g.penalty is not None
+        return self.legacy_search(kx, ky, g.compliant, g.penalty), ""
 
 
 def _percentiles_us(samples_ns: list[int]) -> tuple[float, float]:
@@ -42,7 +81,11 @@ def _dac_scores(rng: np.random.Generator, vocab: np.ndarray) -> np.ndarray:
 
 
 def bench_goal_cache(vocab_size: int = 8192, n_queries: int = 2000, seed: int = 0) -> dict:
-    """p50/p99 microseconds of `query` on a stale (odd) frame for the linear and DAC extensions."""
+    """p50/p99 microseconds of `query` on a stale (odd) frame for the linear and DAC extensions.
+
+    Also, interleaved trial by trial on the same inputs: the legacy (K, 2) cache's DAC query
+    (`legacy_dac_us_*`) and the vocabulary search alone, new and legacy (`vocab_search_us_*`).
+    """
     if vocab_size < 1 or n_queries < 1:
         raise ValueError(f"vocab_size and n_queries must be >= 1; got {vocab_size}, {n_queries}")
     rng = np.random.default_rng(seed)
@@ -51,8 +94,12 @@ def bench_goal_cache(vocab_size: int = 8192, n_queries: int = 2000, seed: int = 
     frame_dt_s = 0.5
     for extension in ("linear", "dac"):
         cache = GoalCache(vocab, "bench", extension=extension)
+        legacy = LegacyGoalCache(vocab, "bench", extension=extension) if extension == "dac" else None
         query_ns: list[int] = []
         update_ns: list[int] = []
+        legacy_ns: list[int] = []
+        search_ns: list[int] = []
+        legacy_search_ns: list[int] = []
         snapped = 0
         pose = np.zeros(3)
         for trial in range(n_queries):
@@ -82,11 +129,26 @@ def bench_goal_cache(vocab_size: int = 8192, n_queries: int = 2000, seed: int = 
             next_pose = pose + np.array(
                 [speed * frame_dt_s * math.cos(pose[2]), speed * frame_dt_s * math.sin(pose[2]), 0.0]
             )
-            t0 = time.perf_counter_ns()
-            answer = cache.query(k + 1, (k + 1) * frame_dt_s, next_pose)
-            query_ns.append(time.perf_counter_ns() - t0)
+            if legacy is not None:
+                legacy.update_guidance(guidance)
+                legacy.update_plan(plan, pose)
+            # alternate which implementation runs first, so neither always gets the warm cache lines
+            order = (cache, legacy) if trial % 2 == 0 else (legacy, cache)
+            answers = {}
+            for impl in order:
+                if impl is None:
+                    continue
+                t0 = time.perf_counter_ns()
+                answers[id(impl)] = impl.query(k + 1, (k + 1) * frame_dt_s, next_pose)
+                (query_ns if impl is cache else legacy_ns).append(time.perf_counter_ns() - t0)
+            answer = answers[id(cache)]
             if answer.mode != extension:
                 raise RuntimeError(f"bench query served {answer.mode!r}, expected {extension!r}")
+            if legacy is not None:
+                old = answers[id(legacy)]
+                if old.vocab_index != answer.vocab_index:
+                    raise RuntimeError(f"legacy and new DAC-KE disagree: {old.vocab_index} vs {answer.vocab_index}")
+                _time_search(cache, legacy, answer.mu, trial, search_ns, legacy_search_ns)
             snapped += answer.vocab_index >= 0
         p50, p99 = _percentiles_us(query_ns)
         u50, u99 = _percentiles_us(update_ns)
@@ -96,7 +158,31 @@ def bench_goal_cache(vocab_size: int = 8192, n_queries: int = 2000, seed: int = 
         result[f"{extension}_update_guidance_us_p99"] = u99
         if extension == "dac":
             result["dac_snapped_fraction"] = snapped / n_queries
+            for key, samples in (
+                ("legacy_dac", legacy_ns),
+                ("vocab_search", search_ns),
+                ("legacy_vocab_search", legacy_search_ns),
+            ):
+                p50, p99 = _percentiles_us(samples)
+                result[f"{key}_us_p50"] = p50
+                result[f"{key}_us_p99"] = p99
+            result["dac_speedup_p50"] = result["legacy_dac_us_p50"] / result["dac_us_p50"]
+            result["vocab_search_speedup_p50"] = result["legacy_vocab_search_us_p50"] / result["vocab_search_us_p50"]
     return result
+
+
+def _time_search(
+    cache: GoalCache, legacy: LegacyGoalCache, point: np.ndarray, trial: int, new_ns: list[int], old_ns: list[int]
+) -> None:
+    """Time the vocabulary search alone (nearest, then the masked nearest when it is not compliant), both layouts."""
+    g = cache._guidance
+    assert g is not None and g.compliant is not None and g.penalty is not None
+    px, py = float(point[0]), float(point[1])
+    runs = ((cache.index.choose, new_ns), (legacy.legacy_search, old_ns))
+    for fn, out in runs if trial % 2 == 0 else runs[::-1]:
+        t0 = time.perf_counter_ns()
+        fn(px, py, g.compliant, g.penalty)
+        out.append(time.perf_counter_ns() - t0)
 
 
 if __name__ == "__main__":
