@@ -315,10 +315,13 @@ class PlannerNet(nn.Module):
             xy = traj[..., :2].detach()
         return outs
 
-    def _noised(self, ref_xy: torch.Tensor, t: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-        """ref (B,A,T,2) metres noised to timestep t in normalised space (clamped to [-1, 1]), back in metres."""
+    def _noised(self, ref_xy: torch.Tensor, t: torch.Tensor, generator: torch.Generator | None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        """ref (B,A,T,2) metres noised to timestep t in normalised space (clamped to [-1, 1]), back in metres.
+        `noise` given (an exported graph takes it as an input) replaces the draw from `generator`."""
         x0 = self.normalize(ref_xy)
-        noise = diffusion_noise(tuple(x0.shape), self.cfg.noise, generator).to(x0.device)
+        if noise is None:
+            noise = diffusion_noise(tuple(x0.shape), self.cfg.noise, generator).to(x0.device)
         return self.denormalize(self.schedule.add_noise(x0, noise, t).clamp(-1, 1))
 
     def forward_train(self, inputs: dict[str, torch.Tensor], mu: torch.Tensor | None, b: torch.Tensor | None,
@@ -392,7 +395,13 @@ class PlannerNet(nn.Module):
         return self._cache.get(("film", t), sources, compute)
 
     def _steps(self) -> list[int]:
-        return torch.linspace(self.cfg.trunc_t, 0, self.cfg.infer_steps).round().long().tolist()
+        """The DDIM timesteps, memoised per (trunc_t, infer_steps): a plain list an exporter can trace through."""
+        key = (self.cfg.trunc_t, self.cfg.infer_steps)
+        memo = getattr(self, "_steps_memo", None)
+        if memo is None or memo[0] != key:
+            memo = (key, torch.linspace(self.cfg.trunc_t, 0, self.cfg.infer_steps).round().long().tolist())
+            self._steps_memo = memo
+        return list(memo[1])
 
     def _next_step(self, traj: torch.Tensor, x_t: torch.Tensor, t: int, t_prev: int
                    ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -401,15 +410,15 @@ class PlannerNet(nn.Module):
         x_prev = self.schedule.step(x0_hat, self.normalize(x_t), t, t_prev)
         return self.denormalize(x_prev), traj[..., :2]
 
-    def _sample_fast(self, per: PerceptionOutput, guidance: Guidance | None, generator: torch.Generator
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _sample_fast(self, per: PerceptionOutput, guidance: Guidance | None, generator: torch.Generator | None,
+                     noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """`_sample_with` for eval mode without autograd: step-invariant terms computed once per inference,
-        timestep terms once per weights; the same arithmetic otherwise."""
+        timestep terms once per weights; the same arithmetic otherwise. `noise` as in `_noised`."""
         bsz = per.bev.shape[0]
         dev = self.anchors.device
         steps = self._steps()
         ref = self.anchors[None].expand(bsz, -1, -1, -1)
-        noisy = self._noised(ref, torch.full((bsz,), steps[0], device=dev), generator)
+        noisy = self._noised(ref, torch.full((bsz,), steps[0], device=dev), generator, noise)
         g_feat = None if guidance is None else guidance.g_feat
         has_goal = None if guidance is None else guidance.has_goal
         ctxs = [layer.infer_context(per, g_feat, has_goal) for layer in self.layers]

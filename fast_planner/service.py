@@ -13,6 +13,7 @@ import threading
 import time
 
 from fast_planner.step import PlannerModel, guidance_sample, plan_frame
+from perception.runtime_options import add_runtime_arguments, check_runtime, require_onnxruntime
 from runtime.goal_cache import GoalCache
 from runtime.node import Node
 from runtime.service_base import (
@@ -141,6 +142,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--checkpoint", default=None, help="planner checkpoint (default: the shipped one)")
     parser.add_argument("--preset", default="tiny", help="the checkpoint's preset (checked on load)")
+    add_runtime_arguments(parser)
     parser.add_argument("--model-factory", default=None, help="module:function returning a PlannerModel")
     parser.add_argument("--extension", choices=("dac", "linear", "mlp"), default="dac", help="goal extension")
     parser.add_argument("--max-age-frames", type=int, default=3)
@@ -149,12 +151,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_model(args: argparse.Namespace) -> PlannerModel:
+    """The planner network (checkpoint or factory), on the chosen runtime (eager: as loaded)."""
+    if check_runtime(args.runtime) == "onnx":
+        require_onnxruntime()  # before loading the checkpoint: a missing package is a one-line error
     if args.model_factory:
-        return load_factory(args.model_factory)()
-    from fast_planner.model import load_planner
-    from perception.checkpoint import shipped_checkpoint
+        model = load_factory(args.model_factory)()
+    else:
+        from fast_planner.model import load_planner
+        from perception.checkpoint import shipped_checkpoint
 
-    return load_planner(args.checkpoint or shipped_checkpoint("planner", args.preset), preset=args.preset)
+        model = load_planner(args.checkpoint or shipped_checkpoint("planner", args.preset), preset=args.preset)
+    if args.runtime == "onnx":
+        from fast_planner.onnx_model import OnnxPlanner
+
+        return OnnxPlanner(model, onnx_dir=args.onnx_dir, threads=args.threads)
+    return model
 
 
 def run(args: argparse.Namespace) -> int:
@@ -172,5 +183,9 @@ def run(args: argparse.Namespace) -> int:
         realtime_grace_s=args.realtime_grace,
         max_age_frames=args.max_age_frames,
     )
-    serve(node, f"{args.mode}, extension {args.extension}, vocab {model.vocab_id}", service.healthy)
+    serve(
+        node,
+        f"{args.mode}, extension {args.extension}, vocab {model.vocab_id}, runtime {args.runtime}",
+        service.healthy,
+    )
     return 0

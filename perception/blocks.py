@@ -156,6 +156,8 @@ class WeightCache:
         self._store: dict[object, tuple[tuple, object]] = {}
 
     def get(self, name: object, sources: list[torch.Tensor], compute):  # noqa: ANN001, ANN201 - any value
+        if torch.compiler.is_compiling():  # torch.export / torch.compile trace fake tensors: no storage to key on
+            return compute()
         key = tuple((t.data_ptr(), t._version) for t in sources)
         hit = self._store.get(name)
         if hit is not None and hit[0] == key:

@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "checkpoint train": ("training.make_checkpoint", "train the shipped checkpoint (guidance + planner side by side)"),
     "checkpoint convert": ("training.checkpoint_cli", "rewrite trusted legacy pickle checkpoints as safetensors"),
     "checkpoint check": ("training.checkpoint_cli", "verify checkpoint files (format, digest, vocabulary)"),
+    "onnx export": ("runtime.tools.onnx_export", "export the networks' ONNX graphs for `--runtime onnx` ahead of time"),
     "record": ("runtime.recorder", "record a live stack to MCAP"),
     "replay": ("runtime.tools.replay", "replay a recording through one node and compare its outputs"),
     "mcap recover": ("runtime.recording", "salvage an unfinished MCAP file"),

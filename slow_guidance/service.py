@@ -11,6 +11,7 @@ import logging
 import threading
 import time
 
+from perception.runtime_options import add_runtime_arguments, check_runtime, require_onnxruntime
 from runtime.node import Node
 from runtime.service_base import (
     add_common_arguments,
@@ -79,16 +80,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--checkpoint", default=None, help="guidance checkpoint (default: the shipped one)")
     parser.add_argument("--preset", default="tiny", help="the checkpoint's preset (checked on load)")
+    add_runtime_arguments(parser)
     parser.add_argument("--model-factory", default=None, help="module:function returning a GuidanceModel")
 
 
 def build_model(args: argparse.Namespace) -> GuidanceModel:
+    """The guidance network (checkpoint or factory), on the chosen runtime (eager: as loaded)."""
+    if check_runtime(args.runtime) == "onnx":
+        require_onnxruntime()  # before loading the checkpoint: a missing package is a one-line error
     if args.model_factory:
-        return load_factory(args.model_factory)()
-    from perception.checkpoint import shipped_checkpoint
-    from slow_guidance.model import load_guidance
+        model = load_factory(args.model_factory)()
+    else:
+        from perception.checkpoint import shipped_checkpoint
+        from slow_guidance.model import load_guidance
 
-    return load_guidance(args.checkpoint or shipped_checkpoint("guidance", args.preset), preset=args.preset)
+        model = load_guidance(args.checkpoint or shipped_checkpoint("guidance", args.preset), preset=args.preset)
+    if args.runtime == "onnx":
+        from slow_guidance.onnx_model import OnnxGuidance
+
+        return OnnxGuidance(model, onnx_dir=args.onnx_dir, threads=args.threads)
+    return model
 
 
 def run(args: argparse.Namespace) -> int:
@@ -97,5 +108,9 @@ def run(args: argparse.Namespace) -> int:
     model = build_model(args)
     node = Node("slow_guidance", args.namespace, network_from_args(args))
     service = GuidanceService(node, model, every_k=args.every_k)
-    serve(node, f"guidance every {args.every_k or 'free-running'} frame(s), vocab {model.vocab_id}", service.healthy)
+    serve(
+        node,
+        f"guidance every {args.every_k or 'free-running'} frame(s), vocab {model.vocab_id}, runtime {args.runtime}",
+        service.healthy,
+    )
     return 0

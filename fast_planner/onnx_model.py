@@ -1,0 +1,180 @@
+"""The planner on ONNX Runtime (`--runtime onnx`): the same `infer` as `PlannerNet.infer`, other kernels.
+
+Two graphs: `perception` (camera, LiDAR, ego status -> BEV, ego and agent queries) and `decoder` (guidance
+injection and the truncated diffusion, -> candidate scores and trajectories). The diffusion noise is an input
+(drawn here from the same seeded generator as eager), and goal-free planning runs the same graph with
+has_goal = 0: every goal term is multiplied by has_goal, which is what guidance dropout trains. The per-module
+timings are `perception` and `diffusion` (the injection terms run inside the decoder graph).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from fast_planner.model import PlannerNet, diffusion_noise
+from perception.encoder import PerceptionOutput, check_input_shapes, prepare_inputs
+from perception.onnx_runtime import (
+    OnnxGraph,
+    export_graph,
+    export_mode,
+    fingerprint,
+    resolve_export,
+    to_numpy,
+)
+
+KIND = "planner"
+PARTS = ("perception", "decoder")
+PERCEPTION_INPUTS = ("camera", "lidar", "ego_status")
+PERCEPTION_OUTPUTS = ("bev", "ego_query", "agent_queries")
+DECODER_INPUTS = ("bev", "ego_query", "agent_queries", "noise", "mu", "b", "has_goal")
+DECODER_OUTPUTS = ("scores", "trajectories")
+
+
+class _Perception(nn.Module):
+    def __init__(self, net: PlannerNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, camera: torch.Tensor, lidar: torch.Tensor, ego_status: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        per = self.net.encode({"camera": camera, "lidar": lidar, "ego_status": ego_status}, with_aux=False)
+        return per.bev, per.ego_query, per.agent_queries
+
+
+class _Decoder(nn.Module):
+    """Injection + truncated diffusion, the arithmetic of `PlannerNet._sample_fast` with the noise as input."""
+
+    def __init__(self, net: PlannerNet) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(
+        self,
+        bev: torch.Tensor,
+        ego_query: torch.Tensor,
+        agent_queries: torch.Tensor,
+        noise: torch.Tensor,
+        mu: torch.Tensor,
+        b: torch.Tensor,
+        has_goal: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        per = PerceptionOutput(bev=bev, tokens=bev.new_zeros(0), ego_query=ego_query, agent_queries=agent_queries)
+        guidance = self.net.guidance_terms(per, mu, b, has_goal)
+        logits, traj = self.net._sample_fast(per, guidance, None, noise)
+        return torch.sigmoid(logits[0]), traj[0]
+
+
+def planner_fingerprint(net: PlannerNet) -> str:
+    return fingerprint(net, net.cfg.to_dict(), {"kind": KIND})
+
+
+def _example(net: PlannerNet) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """Example inputs of both graphs at the preset's shapes (batch 1), for tracing."""
+    pc = net.cfg.perception
+    h, w = pc.camera_hw
+    bh, bw = pc.bev_hw
+    dev = net.anchors.device
+    per_in = {
+        "camera": torch.zeros(1, 3, h, w, device=dev),
+        "lidar": torch.zeros(1, 1, bh, bw, device=dev),
+        "ego_status": torch.zeros(1, 8, device=dev),
+    }
+    with torch.no_grad():
+        bev, ego, agents = _Perception(net)(**per_in)
+    dec_in = {
+        "bev": bev,
+        "ego_query": ego,
+        "agent_queries": agents,
+        "noise": torch.zeros(1, net.cfg.n_anchors, net.cfg.horizon, 2, device=dev),
+        "mu": torch.tensor([[30.0, 0.0]], device=dev),
+        "b": torch.ones(1, 2, device=dev),
+        "has_goal": torch.ones(1, device=dev),
+    }
+    return per_in, dec_in
+
+
+def export_planner(net: PlannerNet, paths: dict[str, Path]) -> None:
+    """Write the two graphs of `net` to `paths` (`perception`, `decoder`)."""
+    net.eval()
+    fp = planner_fingerprint(net)
+    net._steps()  # memoise the timesteps: the exporter traces the list, not the linspace
+    with export_mode():
+        per_in, dec_in = _example(net)
+        export_graph(
+            _Perception(net), tuple(per_in.values()), PERCEPTION_INPUTS, PERCEPTION_OUTPUTS, paths["perception"], fp
+        )
+        export_graph(_Decoder(net), tuple(dec_in.values()), DECODER_INPUTS, DECODER_OUTPUTS, paths["decoder"], fp)
+
+
+class OnnxPlanner:
+    """A `PlannerModel` that runs a `PlannerNet`'s exported graphs; `infer` returns what the eager one does."""
+
+    runtime = "onnx"
+
+    def __init__(self, net: PlannerNet, onnx_dir: str | Path | None = None, threads: int = 1) -> None:
+        if not isinstance(net, PlannerNet):
+            raise ValueError(f"runtime 'onnx' needs a PlannerNet, got {type(net).__name__}")
+        self.net = net.eval()
+        self.cfg = net.cfg
+        self.vocab_id = net.vocab_id
+        self.vocabulary = getattr(net, "vocabulary", None)
+        fp = planner_fingerprint(net)
+        self.paths = resolve_export(KIND, fp, PARTS, onnx_dir, lambda paths: export_planner(net, paths))
+        self.perception = OnnxGraph(self.paths["perception"], fp, threads)
+        self.decoder = OnnxGraph(self.paths["decoder"], fp, threads)
+        self._noise: dict[int, np.ndarray] = {}
+
+    def noise(self, seed: int) -> np.ndarray:
+        """The diffusion noise eager draws for `seed` (same generator, same call), memoised per seed."""
+        if seed not in self._noise:
+            shape = (1, self.cfg.n_anchors, self.cfg.horizon, 2)
+            gen = torch.Generator().manual_seed(seed)
+            self._noise[seed] = to_numpy(diffusion_noise(shape, self.cfg.noise, gen))
+        return self._noise[seed]
+
+    def infer(
+        self, sample: dict[str, np.ndarray], mu: np.ndarray | None = None, b: np.ndarray | None = None, seed: int = 0
+    ) -> dict[str, Any]:
+        """As `PlannerNet.infer`: mu None plans goal-free; the same checks, outputs and timing keys."""
+        inputs = prepare_inputs(sample)
+        check_input_shapes(inputs, self.cfg.perception)
+        feed = {k: to_numpy(inputs[k]) for k in PERCEPTION_INPUTS}
+        has_goal = mu is not None
+        mu_a = np.zeros((1, 2), np.float32)
+        b_a = np.zeros((1, 2), np.float32)
+        if has_goal:
+            mu_a = np.asarray(mu, dtype=np.float32).reshape(1, 2)
+            if not np.isfinite(mu_a).all():
+                raise ValueError("mu must be finite")
+            if b is not None:
+                b_a = np.asarray(b, dtype=np.float32).reshape(1, 2)
+                if not (np.isfinite(b_a).all() and (b_a > 0).all()):
+                    raise ValueError("b must be finite and > 0")
+        t0 = time.perf_counter()
+        per = self.perception.run(feed)
+        t1 = time.perf_counter()
+        out = self.decoder.run(
+            {
+                **per,
+                "noise": self.noise(seed),
+                "mu": mu_a,
+                "b": b_a,
+                "has_goal": np.array([1.0 if has_goal else 0.0], np.float32),
+            }
+        )
+        t2 = time.perf_counter()
+        scores = out["scores"]
+        cands = out["trajectories"]
+        best = int(scores.argmax())
+        return {
+            "poses": cands[best].copy(),
+            "candidate_scores": scores,
+            "candidates": cands,
+            "best_index": best,
+            "timings": {"perception": (t1 - t0) * 1e3, "diffusion": (t2 - t1) * 1e3},
+        }
