@@ -21,12 +21,28 @@ def test_bench_quick_codec_goal_cache_writes_json(tmp_path: Path, capsys: pytest
     for key in ("linear_us_p50", "linear_us_p99", "dac_us_p50", "dac_us_p99"):
         assert data["goal_cache"][key] > 0
     assert data["goal_cache"]["linear_us_p50"] <= data["goal_cache"]["linear_us_p99"]
+    assert data["goal_cache"]["vocab_search_us_p50"] > 0 and data["goal_cache"]["legacy_vocab_search_us_p50"] > 0
+    machine, calib = data["machine"], data["calibration"]  # where it ran (issue 14)
+    assert machine["cpu_model"] and machine["cores"] >= 1 and machine["versions"]["numpy"]
+    assert machine["threads"]["torch"] >= 1 and "omp_num_threads" in machine["threads"]
+    assert calib["matmul_256_f32_1thread_gflops"] > 0
+    for op in ("vocab_minus_point", "sum_axis1", "square", "gemv_two_columns", "column_layout_dot"):
+        assert calib["numpy_8192x2_us"][op] > 0
     assert json.loads(capsys.readouterr().out) == data  # stdout carries the same JSON
 
 
 def test_bench_rejects_unknown_section(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--only", "codec,bogus"]) == 2
     assert "unknown bench sections" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("flag", "message"), [("--runtime=tflite", "unknown runtime 'tflite'"),
+                                               ("--runtimes=eager,tvm", "unknown --runtimes ['tvm']"),
+                                               ("--onnx-dir=/nonexistent/onnx", "is not a directory")])
+def test_bench_rejects_bad_runtime_options(flag: str, message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--only", "codec", flag]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
 
 
 def test_tiny_transport_run_between_two_processes() -> None:

@@ -6,7 +6,8 @@ import pytest
 
 from runtime.tools.bench_goal_cache import bench_goal_cache
 
-KEYS = ("linear_us_p50", "linear_us_p99", "dac_us_p50", "dac_us_p99")
+KEYS = ("linear_us_p50", "linear_us_p99", "dac_us_p50", "dac_us_p99", "legacy_dac_us_p50", "vocab_search_us_p50",
+        "vocab_search_us_p99", "legacy_vocab_search_us_p50")
 
 
 def test_bench_returns_ordered_percentiles() -> None:
@@ -17,6 +18,8 @@ def test_bench_returns_ordered_percentiles() -> None:
     assert result["dac_us_p50"] <= result["dac_us_p99"]
     assert 0.0 < result["dac_snapped_fraction"] < 1.0  # both the keep and the snap branch were timed
     assert result["vocab_size"] == 512 and result["n_queries"] == 200
+    assert result["vocab_search_us_p50"] <= result["vocab_search_us_p99"]
+    assert result["dac_speedup_p50"] == result["legacy_dac_us_p50"] / result["dac_us_p50"]
 
 
 def test_bench_rejects_bad_sizes() -> None:

@@ -1,11 +1,16 @@
 """`mimir bench`: one run that measures the runtime's costs side by side and prints/writes JSON.
 
-Sections: codec (encode/decode per message), goal_cache (extrapolation p50/p99 with an 8192-point vocabulary),
+Every JSON carries `machine` (CPU, cores, versions, threads) and `calibration` (1-thread matmul GFLOP/s, numpy's
+(8192, 2) operations) from runtime/tools/machine.py, so a number can be told apart by the machine it ran on.
+Sections: codec (encode/decode per message), goal_cache (extrapolation p50/p99 with an 8192-point vocabulary, the
+vocabulary search alone, and the legacy (K, 2) search beside both),
 networks (per-module latency and FPS of the guidance and planner networks, one thread each on CPU; keys
 `slow_guidance` and `fast_planner`), transport (one-way guidance/sensor-frame latency over zenoh between two
 processes, shared memory off and on), multirate (k=1 vs k=2 vs asynchronous guidance with the real services
 as processes, plus the recorder check at 10 Hz) and, on request, scaling (cost against vocabulary size and
-number of anchors; `--plot PNG`). Networks are the shipped checkpoints of the preset when present, else
+number of anchors; `--plot PNG`) and runtimes (eager vs ONNX Runtime vs torch.compile vs int8 dynamic
+quantisation, interleaved, plans compared; runtime/tools/bench_runtimes.py). Networks are the shipped checkpoints
+of the preset when present, else
 `--checkpoint-dir`, else untrained weights of the preset. Ratios are only compared within one run: this
 machine is noisy, so the network section also reports thread CPU time, which other processes do not inflate.
 """
@@ -24,13 +29,17 @@ from typing import Any
 import numpy as np
 
 from perception.checkpoint import SHIPPED_DIR
+from perception.runtime_options import ONNX_DIR_ENV, RUNTIME_ENV, RUNTIMES, check_runtime
 from runtime.tools import bench_multirate as mr
 from runtime.tools.bench_goal_cache import bench_goal_cache
 from runtime.tools.bench_inference import bench_inference
 from runtime.tools.bench_multirate import bench_multirate
 from runtime.tools.bench_recording import bench_crash_recovery, bench_write
+from runtime.tools.bench_runtimes import VARIANTS as RUNTIME_VARIANTS
+from runtime.tools.bench_runtimes import bench_runtimes
 from runtime.tools.bench_sensors import bench_sensors
 from runtime.tools.bench_transport import bench_transport
+from runtime.tools.machine import calibration_block, machine_block
 from runtime.tools.standins import random_sensors, synthetic_frame
 from schemas.codec import decode, encode
 from schemas.messages import Episode, Guidance, Message, ModuleStats, Plan, Truth
@@ -138,13 +147,22 @@ def _time_model(fn: Callable[[], dict[str, Any]], n: int, warmup: int) -> dict[s
     }
 
 
-def bench_networks(preset: str, device: str, checkpoint_dir: str | None, n: int) -> dict[str, Any]:
-    """Guidance and planner inference on frames of the preset, one torch thread, one model at a time."""
+def bench_networks(preset: str, device: str, checkpoint_dir: str | None, n: int, runtime: str = "eager",
+                   onnx_dir: str | None = None) -> dict[str, Any]:
+    """Guidance and planner inference on frames of the preset, one torch thread, one model at a time, on the
+    services' runtime `runtime` (eager PyTorch, or ONNX Runtime as `--runtime onnx` runs them)."""
     import torch
 
     torch.set_num_threads(1)
     guidance = mr.guidance_net(preset, checkpoint_dir=checkpoint_dir, device=device)
     planner = mr.planner_net(preset, checkpoint_dir=checkpoint_dir, device=device)
+    if check_runtime(runtime) == "onnx":
+        if device != "cpu":
+            raise ValueError("--runtime onnx runs on the CPU only; use --device cpu")
+        from fast_planner.onnx_model import OnnxPlanner
+        from slow_guidance.onnx_model import OnnxGuidance
+
+        guidance, planner = OnnxGuidance(guidance, onnx_dir=onnx_dir), OnnxPlanner(planner, onnx_dir=onnx_dir)
     frames = [mr.FrameSource(preset).frame(i).to_sample() for i in range(4)]
     goal = guidance.infer(frames[0])
     it = iter(range(10**9))
@@ -152,8 +170,8 @@ def bench_networks(preset: str, device: str, checkpoint_dir: str | None, n: int)
     g = _time_model(lambda: guidance.infer(frames[next(it) % 4]), n, warm)
     p = _time_model(lambda: planner.infer(frames[next(it) % 4], goal["mu"], goal["b"]), n, warm)
     source = f"checkpoint {checkpoint_dir}" if checkpoint_dir else f"untrained {preset} (seeded)"
-    return {"slow_guidance": {**g, "weights": source, "threads": 1},
-            "fast_planner": {**p, "weights": source, "threads": 1}}
+    return {"slow_guidance": {**g, "weights": source, "threads": 1, "runtime": runtime},
+            "fast_planner": {**p, "weights": source, "threads": 1, "runtime": runtime}}
 
 
 def bench_scaling(preset: str, n: int, vocab_sizes: tuple[int, ...] = (1024, 2048, 4096, 8192),
@@ -231,10 +249,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=None, help="multirate: measured frames per schedule")
     parser.add_argument("--recorder-seconds", type=float, default=None, help="recorder check duration (0: skip)")
     parser.add_argument("--plot", default=None, help="scaling: write the plot PNG here")
+    parser.add_argument("--runtime", default="eager", help=f"networks and multirate: the services' inference runtime "
+                        f"({' or '.join(RUNTIMES)}; eager is the reference)")
+    parser.add_argument("--runtimes", default=",".join(RUNTIME_VARIANTS),
+                        help="runtimes section: comma list of variants compared with eager")
+    parser.add_argument("--onnx-dir", default=None, help="ONNX export directory (default: the cache)")
 
 
 SECTIONS = ("codec", "goal_cache", "networks", "transport", "multirate")
-ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording")  # the last four only with --only
+ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording", "runtimes")  # the last five only with --only
 
 
 def _progress(text: str) -> None:
@@ -254,9 +277,19 @@ def run(args: argparse.Namespace) -> int:
     preset = args.preset or ("paper" if args.device == "cuda" else "tiny")
     quick = bool(args.quick)
     n = 300 if quick else 3000
-    result: dict[str, Any] = {"preset": preset, "device": args.device, "quick": quick,
+    runtime = check_runtime(args.runtime)
+    variants = tuple(v.strip() for v in args.runtimes.split(",") if v.strip())
+    bad = set(variants) - set(RUNTIME_VARIANTS)
+    if bad:
+        raise ValueError(f"unknown --runtimes {sorted(bad)}; choose from {','.join(RUNTIME_VARIANTS)}")
+    if args.onnx_dir is not None and not os.path.isdir(args.onnx_dir):
+        raise FileNotFoundError(f"--onnx-dir {args.onnx_dir} is not a directory")
+    result: dict[str, Any] = {"preset": preset, "device": args.device, "quick": quick, "runtime": runtime,
                               "load_avg_start": list(os.getloadavg())}
-    needs_models = {"networks", "multirate"} & set(sections)
+    _progress("machine and calibration")
+    result["machine"] = machine_block()
+    result["calibration"] = calibration_block(quick)
+    needs_models = {"networks", "multirate", "runtimes"} & set(sections)
     ckpt = resolve_checkpoint_dir(preset, args.checkpoint_dir) if needs_models else None
     if "codec" in sections:
         _progress("codec")
@@ -267,12 +300,18 @@ def run(args: argparse.Namespace) -> int:
         result["goal_cache"] = bench_goal_cache(vocab_size=8192, n_queries=n)
     if "networks" in sections:
         _progress(f"networks ({preset}, {args.device}, {'checkpoint' if ckpt else 'untrained'})")
-        result.update(bench_networks(preset, args.device, ckpt, 30 if quick else 300))
+        result.update(bench_networks(preset, args.device, ckpt, 30 if quick else 300, runtime, args.onnx_dir))
     if "transport" in sections:
         _progress("transport (two processes over zenoh)")
 
         result["transport"] = bench_transport(preset, n=50 if quick else 1000)
     if "multirate" in sections:
+        if runtime != "eager":  # the service processes read their default --runtime from the environment
+            os.environ[RUNTIME_ENV] = runtime
+            if args.onnx_dir:
+                os.environ[ONNX_DIR_ENV] = args.onnx_dir
+            if "networks" not in sections:  # export before the services start, not inside their start timeout
+                bench_networks(preset, args.device, ckpt, 1, runtime, args.onnx_dir)
 
         frames = args.frames or (30 if quick else 200)
         rec_s = args.recorder_seconds if args.recorder_seconds is not None else (3.0 if quick else 10.0)
@@ -289,6 +328,10 @@ def run(args: argparse.Namespace) -> int:
     if "inference" in sections:
         _progress("inference and training step of both networks (untrained, one thread)")
         result["inference"] = bench_inference(preset, iters=5 if quick else 30)
+    if "runtimes" in sections:
+        _progress(f"network runtimes ({','.join(variants)}; ONNX export and torch.compile take a minute)")
+        result["runtimes"] = bench_runtimes(preset, ckpt, variants, rounds=20 if quick else 150,
+                                            onnx_dir=args.onnx_dir)
     if "recording" in sections:
         _progress("recorder write cost and crash recovery")
         with tempfile.TemporaryDirectory(prefix="mimir-bench-recording-") as tmp:
