@@ -84,12 +84,15 @@ class ResidualBranch(nn.Module):
             raise ValueError("channels and blocks must have the same length")
         if stem_stride == 4:
             self.stem = nn.Sequential(
-                nn.Conv2d(in_ch, channels[0], 7, 2, 3, bias=False), nn.BatchNorm2d(channels[0]),
-                nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1),
+                nn.Conv2d(in_ch, channels[0], 7, 2, 3, bias=False),
+                nn.BatchNorm2d(channels[0]),
+                nn.ReLU(inplace=True),
+                nn.MaxPool2d(3, 2, 1),
             )
         elif stem_stride in (1, 2):
             self.stem = nn.Sequential(
-                nn.Conv2d(in_ch, channels[0], 3, stem_stride, 1, bias=False), nn.BatchNorm2d(channels[0]),
+                nn.Conv2d(in_ch, channels[0], 3, stem_stride, 1, bias=False),
+                nn.BatchNorm2d(channels[0]),
                 nn.ReLU(inplace=True),
             )
         else:
@@ -107,8 +110,15 @@ class ResidualBranch(nn.Module):
 class FusionTransformer(nn.Module):
     """TransFuser's per-stage 'GPT': pooled camera and LiDAR tokens attend to each other, results added back."""
 
-    def __init__(self, channels: int, cam_anchor_hw: tuple[int, int], lidar_anchor_hw: tuple[int, int],
-                 n_layers: int, n_heads: int, dropout: float = 0.1) -> None:
+    def __init__(
+        self,
+        channels: int,
+        cam_anchor_hw: tuple[int, int],
+        lidar_anchor_hw: tuple[int, int],
+        n_layers: int,
+        n_heads: int,
+        dropout: float = 0.1,
+    ) -> None:
         super().__init__()
         self.cam_hw = cam_anchor_hw
         self.lidar_hw = lidar_anchor_hw
@@ -116,8 +126,9 @@ class FusionTransformer(nn.Module):
         self.pos = nn.Parameter(torch.zeros(1, n_tokens, channels))
         nn.init.normal_(self.pos, std=0.02)
         heads = n_heads if channels % n_heads == 0 else 1
-        layer = nn.TransformerEncoderLayer(channels, heads, 4 * channels, dropout, activation="relu",
-                                           batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            channels, heads, 4 * channels, dropout, activation="relu", batch_first=True, norm_first=True
+        )
         self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(channels)
         self.drop = nn.Dropout(dropout)
@@ -137,6 +148,7 @@ class FusionTransformer(nn.Module):
 
 
 # --- inference-only fast paths (same weights, same outputs within float rounding) -----------------------------
+
 
 def inference_fast_path(module: nn.Module) -> bool:
     """True when a module may take its inference shortcuts: eval mode and no autograd (dropout off, nothing to
@@ -177,8 +189,8 @@ def single_key_attention(attn: nn.MultiheadAttention, kv: torch.Tensor) -> torch
     is out_proj(v_proj(kv)) for every query; returns (B, 1, E), which broadcasts over the queries."""
     _mha_check(attn)
     e = attn.embed_dim
-    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[2 * e:]
-    return attn.out_proj(F.linear(kv, attn.in_proj_weight[2 * e:], bias))
+    bias = None if attn.in_proj_bias is None else attn.in_proj_bias[2 * e :]
+    return attn.out_proj(F.linear(kv, attn.in_proj_weight[2 * e :], bias))
 
 
 def project_kv(attn: nn.MultiheadAttention, kv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

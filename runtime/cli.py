@@ -22,11 +22,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("training.train", "train guidance, planner or a baseline for a preset"),
     "eval": ("training.evaluate", "score a planner on a protocol and split"),
     "ablate": ("training.ablate", "the paper's ablation tables"),
-    "bench": ("runtime.tools.bench", "per-module FPS, extrapolation, codec, transport, sensor, inference and "
-              "recorder benchmarks; --json"),
+    "bench": (
+        "runtime.tools.bench",
+        "per-module FPS, extrapolation, codec, transport, sensor, inference and recorder benchmarks; --json",
+    ),
     "chaos": ("runtime.tools.longrun", "the real stack for minutes under seeded random faults; invariants counted"),
-    "soak": ("runtime.tools.longrun", "the real stack for minutes: RSS growth, FPS drift, restarts, a plan per frame "
-             "(--standins: stand-in models and a synthetic world)"),
+    "soak": (
+        "runtime.tools.longrun",
+        "the real stack for minutes: RSS growth, FPS drift, restarts, a plan per frame "
+        "(--standins: stand-in models and a synthetic world)",
+    ),
     "checkpoint train": ("training.make_checkpoint", "train the shipped checkpoint (guidance + planner side by side)"),
     "checkpoint convert": ("training.checkpoint_cli", "rewrite trusted legacy pickle checkpoints as safetensors"),
     "checkpoint check": ("training.checkpoint_cli", "verify checkpoint files (format, digest, vocabulary)"),

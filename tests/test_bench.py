@@ -36,9 +36,14 @@ def test_bench_rejects_unknown_section(capsys: pytest.CaptureFixture[str]) -> No
     assert "unknown bench sections" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("flag", "message"), [("--runtime=tflite", "unknown runtime 'tflite'"),
-                                               ("--runtimes=eager,tvm", "unknown --runtimes ['tvm']"),
-                                               ("--onnx-dir=/nonexistent/onnx", "is not a directory")])
+@pytest.mark.parametrize(
+    ("flag", "message"),
+    [
+        ("--runtime=tflite", "unknown runtime 'tflite'"),
+        ("--runtimes=eager,tvm", "unknown --runtimes ['tvm']"),
+        ("--onnx-dir=/nonexistent/onnx", "is not a directory"),
+    ],
+)
 def test_bench_rejects_bad_runtime_options(flag: str, message: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--only", "codec", flag]) == 2
     err = capsys.readouterr().err.strip().splitlines()

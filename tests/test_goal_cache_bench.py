@@ -6,8 +6,16 @@ import pytest
 
 from runtime.tools.bench_goal_cache import bench_goal_cache
 
-KEYS = ("linear_us_p50", "linear_us_p99", "dac_us_p50", "dac_us_p99", "legacy_dac_us_p50", "vocab_search_us_p50",
-        "vocab_search_us_p99", "legacy_vocab_search_us_p50")
+KEYS = (
+    "linear_us_p50",
+    "linear_us_p99",
+    "dac_us_p50",
+    "dac_us_p99",
+    "legacy_dac_us_p50",
+    "vocab_search_us_p50",
+    "vocab_search_us_p99",
+    "legacy_vocab_search_us_p50",
+)
 
 
 def test_bench_returns_ordered_percentiles() -> None:
