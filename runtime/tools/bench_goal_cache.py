@@ -5,7 +5,8 @@ frame k (new random goal, ego pose, DAC scores), `update_plan` with the plan of 
 `query` of frame k + 1. DAC scores are spatially structured like real ones (a drivable corridor of a few
 lanes around a curving road, plus noise), so some linear points land off-road and the masked search runs.
 Timings use time.perf_counter_ns; the query alone gives the `*_us_*` keys, update_guidance is reported
-separately (it runs once per guidance, not once per frame).
+separately (it runs once per guidance, not once per frame). `*_cpu_us_*` time the same queries in thread CPU
+time (which other processes' preemption does not inflate; the clock reads add about a microsecond).
 
 `LegacyGoalCache` is the pre-issue-14 search on the (K, 2) layout (a two-column gemv); `bench_goal_cache`
 times it on the same guidance and frames, interleaved with the current cache (`legacy_dac_us_*`), and the
@@ -98,6 +99,8 @@ def bench_goal_cache(vocab_size: int = 8192, n_queries: int = 2000, seed: int = 
         query_ns: list[int] = []
         update_ns: list[int] = []
         legacy_ns: list[int] = []
+        query_cpu_ns: list[int] = []  # thread CPU time: what preemption by other processes does not inflate
+        legacy_cpu_ns: list[int] = []
         search_ns: list[int] = []
         legacy_search_ns: list[int] = []
         snapped = 0
@@ -138,9 +141,12 @@ def bench_goal_cache(vocab_size: int = 8192, n_queries: int = 2000, seed: int = 
             for impl in order:
                 if impl is None:
                     continue
+                c0 = time.thread_time_ns()
                 t0 = time.perf_counter_ns()
                 answers[id(impl)] = impl.query(k + 1, (k + 1) * frame_dt_s, next_pose)
-                (query_ns if impl is cache else legacy_ns).append(time.perf_counter_ns() - t0)
+                t1 = time.perf_counter_ns()
+                (query_ns if impl is cache else legacy_ns).append(t1 - t0)
+                (query_cpu_ns if impl is cache else legacy_cpu_ns).append(time.thread_time_ns() - c0)
             answer = answers[id(cache)]
             if answer.mode != extension:
                 raise RuntimeError(f"bench query served {answer.mode!r}, expected {extension!r}")
@@ -154,12 +160,16 @@ def bench_goal_cache(vocab_size: int = 8192, n_queries: int = 2000, seed: int = 
         u50, u99 = _percentiles_us(update_ns)
         result[f"{extension}_us_p50"] = p50
         result[f"{extension}_us_p99"] = p99
+        c50, c99 = _percentiles_us(query_cpu_ns)
+        result[f"{extension}_cpu_us_p50"] = c50
+        result[f"{extension}_cpu_us_p99"] = c99
         result[f"{extension}_update_guidance_us_p50"] = u50
         result[f"{extension}_update_guidance_us_p99"] = u99
         if extension == "dac":
             result["dac_snapped_fraction"] = snapped / n_queries
             for key, samples in (
                 ("legacy_dac", legacy_ns),
+                ("legacy_dac_cpu", legacy_cpu_ns),
                 ("vocab_search", search_ns),
                 ("legacy_vocab_search", legacy_search_ns),
             ):
