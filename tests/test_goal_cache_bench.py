@@ -15,6 +15,8 @@ KEYS = (
     "vocab_search_us_p50",
     "vocab_search_us_p99",
     "legacy_vocab_search_us_p50",
+    "dac_cpu_us_p50",
+    "legacy_dac_cpu_us_p99",
 )
 
 
