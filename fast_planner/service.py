@@ -1,8 +1,10 @@
 """The fast planner process: a `Plan` for every sensor frame, goal from the goal cache (DESIGN sections 5-6).
 
 lockstep: on a frame that is due for guidance (n % k == 0) the planner waits, bounded, for that frame's guidance
-unless the guidance node is known dead (its liveliness token was deleted). realtime: it never waits longer than
-a small grace (a fraction of the frame period) and serves every frame from whatever the cache holds.
+unless the guidance node is known dead (its liveliness token was deleted). realtime: on a due frame it waits at
+most the deadline-aware budget of runtime/guidance_budget.py (from the frame period, the guidance's measured
+delay and its own measured latency, counted from the frame's `mono_ns`), then serves the frame from whatever the
+cache holds. The budget, the fresh fraction of scheduled frames and the waits are in the node's ModuleStats.
 """
 
 from __future__ import annotations
@@ -11,9 +13,11 @@ import argparse
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 from fast_planner.step import PlannerModel, guidance_sample, plan_frame
 from runtime.goal_cache import GoalCache
+from runtime.guidance_budget import DEFAULT_CAP_S, GuidanceBudget, parse_budget
 from runtime.node import Node
 from runtime.service_base import (
     add_common_arguments,
@@ -39,10 +43,16 @@ class PlannerService:
         every_k: int = 2,
         extension: str = "dac",
         lockstep_wait_s: float = 5.0,
-        realtime_grace_s: float = 0.02,
+        guidance_budget_s: float | None = None,
+        budget_cap_s: float = DEFAULT_CAP_S,
         max_age_frames: int = 3,
         max_age_s: float = 1.6,
+        clock: Callable[[], float] = time.monotonic,
+        wait: Callable[[threading.Condition, float], object] | None = None,
     ) -> None:
+        """`guidance_budget_s` None derives the realtime budget (auto), a number fixes it (0: never wait).
+        `clock` (CLOCK_MONOTONIC seconds, the clock of every message's `mono_ns`) and `wait` (how a bounded
+        condition wait is done) exist so tests drive the wait with a fake clock instead of real sleeps."""
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
         self.node = node
@@ -52,7 +62,15 @@ class PlannerService:
         self.cache = GoalCache(
             model.vocabulary, model.vocab_id, extension=extension, max_age_frames=max_age_frames, max_age_s=max_age_s
         )
-        self.wait_s = lockstep_wait_s if mode == "lockstep" else realtime_grace_s
+        self.lockstep_wait_s = lockstep_wait_s
+        self.budget = GuidanceBudget(guidance_budget_s, cap_s=budget_cap_s)
+        self._clock = clock
+        self._wait = wait or (lambda cond, timeout: cond.wait(timeout))
+        self._frame_mono: dict[int, float] = {}
+        self._scheduled = 0
+        self._scheduled_fresh = 0
+        self._wait_max_ms = 0.0
+        self._over_budget_max_ms = -float("inf")
         self._cond = threading.Condition()
         self._latest_guidance = -1
         self._guidance_alive = True
@@ -84,24 +102,46 @@ class PlannerService:
             return
         sample = guidance_sample(msg)
         with self._cond:
+            sent = self._frame_mono.get(msg.frame_id)
+            delay = None if sent is None else self._clock() - sent
+            self.budget.observe_guidance(delay)
             verdict = self.cache.update_guidance(sample)
             if verdict == "accepted":
                 self._latest_guidance = max(self._latest_guidance, msg.frame_id)
                 self._cond.notify_all()
+        if delay is not None:
+            self.node.stats.record("guidance_delay", delay * 1e3)
         if verdict != "accepted":
             self.node.reject(f"guidance_{verdict}", "guidance", f"frame {msg.frame_id}")
 
-    def _wait_for_guidance(self, frame_id: int) -> None:
-        if self.every_k == 0 or frame_id % self.every_k != 0:
-            return
-        deadline = time.monotonic() + self.wait_s
+    def scheduled(self, frame_id: int) -> bool:
+        """A frame whose own guidance is due (n % k == 0); k = 0 (free-running guidance) schedules none."""
+        return self.every_k != 0 and frame_id % self.every_k == 0
+
+    def _wait_for_guidance(self, frame: SensorFrame) -> float | None:
+        """Wait, bounded, for the guidance of a scheduled frame; -> the budget it had (s), None if not scheduled.
+
+        lockstep: up to --lockstep-wait from now. realtime: until the frame's mono + the budget, so time the frame
+        spent reaching the planner counts against it. Either way no wait once guidance is known dead."""
+        if not self.scheduled(frame.frame_id):
+            return None
         with self._cond:
-            while self._latest_guidance < frame_id and self._guidance_alive:
-                left = deadline - time.monotonic()
+            if self.mode == "lockstep":
+                budget = self.lockstep_wait_s
+                deadline = self._clock() + budget
+            else:
+                parts = self.budget.parts()
+                budget = parts.budget_s
+                deadline = frame.mono_ns / 1e9 + budget
+                if parts.stalled:
+                    self.node.stats.count("guidance_stalled_frames")
+            while self._latest_guidance < frame.frame_id and self._guidance_alive:
+                left = deadline - self._clock()
                 if left <= 0:
                     self.node.stats.count("guidance_wait_timeouts")
-                    return
-                self._cond.wait(left)
+                    break
+                self._wait(self._cond, left)
+        return budget
 
     # --- the frame loop ----------------------------------------------------------------------------------------
     def on_frame(self, frame: SensorFrame) -> None:
@@ -115,11 +155,18 @@ class PlannerService:
         if new_episode:  # guidance and plans of the previous episode must not leak into this one
             with self._cond:
                 self.cache.reset()
+                self.budget.reset()
+                self._frame_mono.clear()
                 self._latest_guidance = -1
         elif self._last_frame >= 0 and frame.frame_id > self._last_frame + 1:
             stats.frames_dropped += frame.frame_id - self._last_frame - 1
         self._last_frame = frame.frame_id
         self._last_episode = frame.episode
+        with self._cond:
+            self._frame_mono[frame.frame_id] = frame.mono_ns / 1e9
+            while len(self._frame_mono) > 64:
+                self._frame_mono.pop(min(self._frame_mono))
+            self.budget.observe_frame(frame.frame_id, frame.mono_ns / 1e9)
         self._busy_since = time.monotonic()
         try:
             self._plan(frame)
@@ -127,14 +174,41 @@ class PlannerService:
             self._busy_since = None
 
     def _plan(self, frame: SensorFrame) -> None:
-        t_wait = time.perf_counter()
-        self._wait_for_guidance(frame.frame_id)
-        self.node.stats.record("guidance_wait", (time.perf_counter() - t_wait) * 1e3)
+        stats = self.node.stats
+        t_wait = self._clock()
+        waited = self._wait_for_guidance(frame)
+        t_work = self._clock()
         with self._cond:  # the guidance thread updates the cache concurrently
-            plan = plan_frame(self.model, self.cache, frame, self.node.stats, lock=self._cond)
+            plan = plan_frame(self.model, self.cache, frame, stats, lock=self._cond)
         self.mode_counts[plan.guidance_mode] = self.mode_counts.get(plan.guidance_mode, 0) + 1
         self._pub.put(plan)
-        self.node.stats.frame_processed()
+        stats.record("e2e", plan.e2e_latency_ms)
+        stats.frame_processed()
+        with self._cond:
+            self.budget.observe_own(self._clock() - t_work)
+            if waited is not None:
+                self._account_scheduled(plan.guidance_mode == "fresh", waited, t_wait, t_work)
+
+    def _account_scheduled(self, fresh: bool, budget_s: float, t_wait: float, t_work: float) -> None:
+        """Stats of one scheduled frame (lock held): budget, wait, fresh fraction, the worst wait past it."""
+        stats = self.node.stats
+        wait_ms = (t_work - t_wait) * 1e3
+        self._scheduled += 1
+        self._scheduled_fresh += int(fresh)
+        self._wait_max_ms = max(self._wait_max_ms, wait_ms)
+        stats.record("guidance_wait", wait_ms)
+        stats.count("scheduled_frames")
+        if fresh:
+            stats.count("scheduled_fresh")
+        gauges = {"fresh_fraction": self._scheduled_fresh / self._scheduled, "guidance_wait_max_ms": self._wait_max_ms}
+        if self.mode == "realtime":
+            self.budget.observe_outcome(fresh)
+            # the deadline is frame mono + budget, so the wait is at most the budget plus a late wake-up
+            self._over_budget_max_ms = max(self._over_budget_max_ms, wait_ms - budget_s * 1e3)
+            stats.record("guidance_budget", budget_s * 1e3)
+            gauges["guidance_budget_ms"] = budget_s * 1e3
+            gauges["wait_over_budget_max_ms"] = self._over_budget_max_ms
+        stats.set_gauges(gauges)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -145,7 +219,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--extension", choices=("dac", "linear", "mlp"), default="dac", help="goal extension")
     parser.add_argument("--max-age-frames", type=int, default=3)
     parser.add_argument("--lockstep-wait", type=float, default=5.0, help="lockstep: max wait for guidance (s)")
-    parser.add_argument("--realtime-grace", type=float, default=0.02, help="realtime: max wait for guidance (s)")
+    parser.add_argument(
+        "--guidance-budget",
+        type=parse_budget,
+        default=None,
+        metavar="auto|SECONDS",
+        help="realtime: how long a scheduled frame waits for its guidance, counted from the frame's "
+        "creation: auto (default: from the frame period, the guidance's and the planner's "
+        "measured latency) or fixed seconds (0 = never wait)",
+    )
+    parser.add_argument(
+        "--guidance-budget-cap",
+        type=float,
+        default=DEFAULT_CAP_S,
+        help=f"realtime: upper bound of the auto budget in seconds (default {DEFAULT_CAP_S})",
+    )
+    parser.add_argument("--realtime-grace", type=float, default=None, help=argparse.SUPPRESS)  # old name, fixed
 
 
 def build_model(args: argparse.Namespace) -> PlannerModel:
@@ -169,7 +258,8 @@ def run(args: argparse.Namespace) -> int:
         every_k=args.every_k,
         extension=args.extension,
         lockstep_wait_s=args.lockstep_wait,
-        realtime_grace_s=args.realtime_grace,
+        guidance_budget_s=args.guidance_budget if args.realtime_grace is None else args.realtime_grace,
+        budget_cap_s=args.guidance_budget_cap,
         max_age_frames=args.max_age_frames,
     )
     serve(node, f"{args.mode}, extension {args.extension}, vocab {model.vocab_id}", service.healthy)

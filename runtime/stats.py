@@ -62,6 +62,7 @@ class NodeStats:
         self.frames_dropped = 0
         self.rejected: Counter[str] = Counter()
         self.counters: Counter[str] = Counter()
+        self.gauges: dict[str, float] = {}
 
     def record(self, module: str, ms: float) -> None:
         now = time.monotonic()
@@ -110,6 +111,11 @@ class NodeStats:
         with self._lock:
             self.counters[name] += n
 
+    def set_gauges(self, values: Mapping[str, float]) -> None:
+        """Latest values of derived quantities (the planner's guidance budget, fresh fraction, worst wait)."""
+        with self._lock:
+            self.gauges.update({k: float(v) for k, v in values.items()})
+
     def reject(self, reason: str) -> None:
         with self._lock:
             self.rejected[reason] += 1
@@ -141,6 +147,7 @@ class NodeStats:
                 frames_dropped=self.frames_dropped,
                 rejected=dict(self.rejected),
                 counters=dict(self.counters),
+                gauges=dict(self.gauges),
                 rss_mb=rss_mb(),
                 topic_hz=topic_hz,
                 slow_topics=slow,

@@ -130,6 +130,9 @@ class ModuleStats(Message):
     frames_dropped: int = 0
     rejected: dict[str, int] = Field(default_factory=dict)
     counters: dict[str, int] = Field(default_factory=dict)
+    # latest derived values, e.g. the planner's guidance_budget_ms, fresh_fraction (of scheduled frames),
+    # guidance_wait_max_ms and wait_over_budget_max_ms (issue 14)
+    gauges: dict[str, float] = Field(default_factory=dict)
     rss_mb: float = 0.0
     # the live frequency check: receive rate (Hz) of each subscribed topic with a declared rate, and the
     # topics received below schemas.service_table.MIN_RATE_RATIO of it over the last window

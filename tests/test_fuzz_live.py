@@ -101,7 +101,7 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bus]:
     tmp: Path = tmp_path_factory.mktemp("fuzz_live")
     port = free_base_port()
     planner = start(
-        mimir("service", "fast_planner", "--base-port", str(port), "--mode", "realtime", "--realtime-grace", "0",
+        mimir("service", "fast_planner", "--base-port", str(port), "--mode", "realtime", "--guidance-budget", "0",
               "--model-factory", "runtime.tools.standins:make_planner", "--log-level", "ERROR"),
         tmp / "planner.log",
     )

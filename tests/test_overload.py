@@ -47,7 +47,7 @@ def make_slow_planner() -> SlowPlanner:
 def test_planner_takes_the_newest_frame_and_counts_drops(tmp_path: Path) -> None:
     port = free_base_port()
     planner = start(
-        mimir("service", "fast_planner", "--base-port", str(port), "--mode", "realtime", "--realtime-grace", "0",
+        mimir("service", "fast_planner", "--base-port", str(port), "--mode", "realtime", "--guidance-budget", "0",
               "--model-factory", "tests.test_overload:make_slow_planner", "--log-level", "WARNING"),
         tmp_path / "planner.log",
         env={"MIMIR_STANDIN_SLEEP_MS": str(SLEEP_MS)},

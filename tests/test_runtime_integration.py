@@ -36,7 +36,7 @@ def run_stack(tmp_path: Path, mode: str, extension: str = "dac") -> tuple[list[d
                     extension,
                     "--model-factory",
                     "runtime.tools.standins:make_planner",
-                    "--realtime-grace",
+                    "--guidance-budget",
                     "0.05",
                 ),
                 tmp_path / "planner.log",

@@ -239,7 +239,7 @@ def run_schedule(name: str, preset: str, frames: int, warmup: int, *, standins: 
         k = str(sched["every_k"])
         stack.start("slow_guidance", "--mode", sched["guidance_mode"], "--every-k", k,
                     *_model_args("guidance", standins))
-        stack.start("fast_planner", "--mode", sched["planner_mode"], "--every-k", k, "--realtime-grace", "0",
+        stack.start("fast_planner", "--mode", sched["planner_mode"], "--every-k", k, "--guidance-budget", "0",
                     *_model_args("planner", standins))
         node = Node("world", network=LocalNetwork(base_port=base), stats_period_s=0)
         col = _Collector()

@@ -26,7 +26,7 @@ from runtime.node import Node
 from runtime.profiles import resolve_profile, units_for_profile
 from runtime.recording import iter_messages, summary
 from runtime.supervisor import Supervisor
-from runtime.tools.stats import format_stats_table
+from runtime.tools.stats import format_stats_table, guidance_line
 from runtime.tools.viz import render_recording
 from runtime.transport import BASE_PORT_ENV, LocalNetwork, free_base_port, unix_dir_in
 from schemas.codec import MessageError, decode
@@ -249,12 +249,34 @@ def write_report(out: Path, args: argparse.Namespace, latest: dict[str, ModuleSt
                                                          max_pictures=args.pictures)]
         except (ValueError, OSError) as exc:
             print(f"mimir demo: pictures failed: {exc}", file=sys.stderr)
+    planner = latest.get("fast_planner")
+    guidance_wait = guidance_report(planner) if planner is not None else None
     report = {"mode": args.mode, "preset": args.preset, "wall_s": wall_s, "episodes": results,
+              "guidance_wait": guidance_wait,
               "per_scenario": per_scenario, "overall": overall, "guidance_modes": modes, "modules": modules,
               "recording": recording, "pictures": len(pictures)}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(markdown_report(report, pictures))
     return report
+
+
+def guidance_report(s: ModuleStats) -> dict[str, Any] | None:
+    """The planner's guidance budget, fresh fraction of scheduled frames and waits (None before any scheduled frame)."""
+    if "fresh_fraction" not in s.gauges:
+        return None
+    lat = {m: {"p50": s.latency[m].p50_ms, "p99": s.latency[m].p99_ms} for m in
+           ("guidance_wait", "guidance_budget", "guidance_delay", "total") if m in s.latency}
+    e2e = s.latency.get("e2e")
+    return {"scheduled_frames": s.counters.get("scheduled_frames", 0),
+            "scheduled_fresh": s.counters.get("scheduled_fresh", 0),
+            "fresh_fraction": s.gauges["fresh_fraction"],
+            "budget_ms_last": s.gauges.get("guidance_budget_ms"),
+            "wait_max_ms": s.gauges.get("guidance_wait_max_ms"),
+            "wait_over_budget_max_ms": s.gauges.get("wait_over_budget_max_ms"),
+            "timeouts": s.counters.get("guidance_wait_timeouts", 0),
+            "stalled_frames": s.counters.get("guidance_stalled_frames", 0),
+            "latency_ms": lat, "e2e_ms": None if e2e is None else {"p50": e2e.p50_ms, "p99": e2e.p99_ms},
+            "line": guidance_line(s.node, s)}
 
 
 def capacity_fps(s: ModuleStats) -> float | None:
@@ -298,6 +320,14 @@ def markdown_report(report: dict[str, Any], pictures: list[str]) -> str:
     for node, m in report["modules"].items():
         lat = ", ".join(f"{k} {v['p50']:.1f}/{v['p99']:.1f}" for k, v in sorted(m["latency_ms"].items()))
         lines.append(f"| {node} | {f(m['fps'], '.1f')} | {lat} |")
+    gw = report.get("guidance_wait")
+    if gw:
+        lines += ["", "## Guidance wait (planner)", "",
+                  "Scheduled frames are those whose own guidance is due (n % k == 0); `fresh` = planned with it.", "",
+                  f"`{gw['line']}`", ""]
+        if gw.get("e2e_ms"):
+            lines.append(f"Planner end-to-end latency (frame creation to plan) p50 / p99: "
+                         f"{gw['e2e_ms']['p50']:.1f} / {gw['e2e_ms']['p99']:.1f} ms.")
     lines += ["", "## Episodes", "", "| # | scenario | seed | frames | EPDMS | route | crashed | modes |",
               "|---|---|---|---|---|---|---|---|"]
     for r in report["episodes"]:

@@ -25,16 +25,33 @@ def format_stats_table(latest: dict[str, ModuleStats], now_mono_ns: int | None =
     lines = [f"{'node':<14}{'fps':>7}{'in':>8}{'done':>8}{'drop':>6}{'rss MB':>8}  {'age s':>6}  modules p50/p99 ms"]
     for node in sorted(latest):
         s = latest[node]
-        mods = "  ".join(
-            f"{m}={v.p50_ms:.1f}/{v.p99_ms:.1f}" for m, v in sorted(s.latency.items()) if m in MODULES
-        )
+        mods = "  ".join(f"{m}={v.p50_ms:.1f}/{v.p99_ms:.1f}" for m, v in sorted(s.latency.items()) if m in MODULES)
         rej = sum(s.rejected.values())
         lines.append(
             f"{node:<14}{s.fps:>7.1f}{s.frames_in:>8}{s.frames_processed:>8}{s.frames_dropped:>6}{s.rss_mb:>8.0f}"
-            f"  {(now - s.mono_ns) / 1e9:>6.1f}  {mods}" + (f"  rejected={dict(s.rejected)}" if rej else "")
+            f"  {(now - s.mono_ns) / 1e9:>6.1f}  {mods}"
+            + (f"  rejected={dict(s.rejected)}" if rej else "")
             + (f"  SLOW {slow_topics(s)}" if s.slow_topics else "")
         )
+    lines += [guidance_line(node, latest[node]) for node in sorted(latest) if "fresh_fraction" in latest[node].gauges]
     return "\n".join(lines)
+
+
+def guidance_line(node: str, s: ModuleStats) -> str:
+    """The planner's guidance wait in one line: budget, fresh share of scheduled frames, waits, timeouts."""
+    g, c = s.gauges, s.counters
+    wait = s.latency.get("guidance_wait")
+    parts = [f"{node} guidance:"]
+    if "guidance_budget_ms" in g:
+        parts.append(f"budget {g['guidance_budget_ms']:.1f} ms,")
+    parts.append(f"fresh {100 * g['fresh_fraction']:.1f}% of {c.get('scheduled_frames', 0)} scheduled,")
+    if wait is not None:
+        parts.append(f"wait p50/p99 {wait.p50_ms:.1f}/{wait.p99_ms:.1f} ms,")
+    parts.append(f"max {g.get('guidance_wait_max_ms', 0.0):.1f} ms,")
+    if "wait_over_budget_max_ms" in g:
+        parts.append(f"over budget max {g['wait_over_budget_max_ms']:.1f} ms,")
+    parts.append(f"timeouts {c.get('guidance_wait_timeouts', 0)}, stalled {c.get('guidance_stalled_frames', 0)}")
+    return " ".join(parts)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
