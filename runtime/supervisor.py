@@ -603,6 +603,8 @@ class Supervisor:
         run.restart_at = math.inf
         run.result = "success"
         self._record(run, "start", shlex.join(service_argv))
+        if not unit.placement.empty():
+            self._record(run, "placement", unit.placement.describe())
         if unit.type == "notify":
             run.active, run.sub = "activating", "start"
             run.start_deadline = now + unit.timeout_start_s
@@ -763,6 +765,10 @@ class Supervisor:
     @staticmethod
     def _wrap(unit: Unit, words: list[str]) -> list[str]:
         """Exec wrappers for what Popen cannot set after fork; each execs in place (pid and group kept)."""
+        if not unit.placement.empty():
+            # CPUAffinity=/Nice=/CPUSchedulingPolicy=: set in the child while it has one thread, then exec (a
+            # preexec_fn is not safe here: the supervisor has threads)
+            words = [sys.executable, "-m", "runtime.placement", *unit.placement.argv(), "--"] + words
         if unit.watchdog_s > 0 or unit.limit_core is not None:
             # WATCHDOG_PID must be the service's own pid, known only after fork: a shell sets it, then
             # execs the service in place (same pid, same process group).

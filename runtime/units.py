@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from runtime.placement import Placement, make_placement, parse_cpu_list, parse_nice, parse_policy, parse_priority
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_UNITS_DIR = REPO_ROOT / "deploy" / "systemd"
 
@@ -190,6 +192,8 @@ class Unit:
     runtime_directory_mode: int = 0o755  # RuntimeDirectoryMode= (systemd's default 0755)
     logs_directory: tuple[str, ...] = ()
     wanted_by: tuple[str, ...] = ()
+    # CPUAffinity= / Nice= / CPUSchedulingPolicy= / CPUSchedulingPriority= (runtime/placement.py applies them)
+    placement: Placement = Placement()
     extra_args: tuple[str, ...] = ()  # appended by a launch profile; not a systemd key
 
     @property
@@ -344,8 +348,33 @@ def parse_unit(text: str, name: str, path: Path | None = None) -> Unit:
         runtime_directory=tuple(_list(svc, "RuntimeDirectory")),
         runtime_directory_mode=_mode(_last(svc, "RuntimeDirectoryMode") or "0755", origin),
         logs_directory=tuple(_list(svc, "LogsDirectory")),
+        placement=_placement(svc, origin),
     )
     return Unit(**fields)
+
+
+def _placement(svc: list[tuple[str, str]], origin: str) -> Placement:
+    """CPUAffinity= accumulates over repeats (an empty value resets, as in systemd); the others: the last wins."""
+    cpus: set[int] | None = None
+    for k, v in svc:
+        if k == "CPUAffinity":
+            if v == "":
+                cpus = None
+                continue
+            try:
+                cpus = (cpus or set()) | set(parse_cpu_list(v))
+            except ValueError as exc:
+                raise ValueError(f"{origin}: {exc}") from None
+    nice, policy, priority = (_last(svc, key) for key in ("Nice", "CPUSchedulingPolicy", "CPUSchedulingPriority"))
+    try:
+        return make_placement(
+            None if cpus is None else tuple(sorted(cpus)),
+            parse_nice(nice) if nice else None,
+            parse_policy(policy) if policy else None,
+            parse_priority(priority) if priority else None,
+        )
+    except ValueError as exc:
+        raise ValueError(f"{origin}: {exc}") from None
 
 
 def _mode(text: str, origin: str) -> int:
