@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable
 
 from fast_planner.step import PlannerModel, guidance_sample, plan_frame
-from runtime.goal_cache import GoalCache
+from runtime.goal_cache import GoalCache, GuidanceSample
 from runtime.guidance_budget import DEFAULT_CAP_S, GuidanceBudget, parse_budget
 from runtime.node import Node
 from runtime.service_base import (
@@ -30,6 +30,7 @@ from runtime.service_base import (
 from schemas.messages import Guidance, SensorFrame
 
 log = logging.getLogger("mimir.fast_planner")
+LOCKSTEP_GUIDANCE = ("own", "previous")
 STUCK_AFTER_S = 10.0
 
 
@@ -43,6 +44,7 @@ class PlannerService:
         every_k: int = 2,
         extension: str = "dac",
         lockstep_wait_s: float = 5.0,
+        lockstep_guidance: str = "own",
         guidance_budget_s: float | None = None,
         budget_cap_s: float = DEFAULT_CAP_S,
         max_age_frames: int = 3,
@@ -55,6 +57,9 @@ class PlannerService:
         condition wait is done) exist so tests drive the wait with a fake clock instead of real sleeps."""
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
+        if lockstep_guidance not in LOCKSTEP_GUIDANCE:
+            choices = ", ".join(LOCKSTEP_GUIDANCE)
+            raise ValueError(f"lockstep guidance must be one of {choices}, got {lockstep_guidance!r}")
         self.node = node
         self.model = model
         self.mode = mode
@@ -63,6 +68,10 @@ class PlannerService:
             model.vocabulary, model.vocab_id, extension=extension, max_age_frames=max_age_frames, max_age_s=max_age_s
         )
         self.lockstep_wait_s = lockstep_wait_s
+        # lockstep "previous": frame n is planned with the guidance of the last due frame before n, so the guidance
+        # of frame n computes (on its own core) while the planner plans n; still deterministic for replay
+        self.pipelined = mode == "lockstep" and lockstep_guidance == "previous"
+        self._pending: dict[int, GuidanceSample] = {}
         self.budget = GuidanceBudget(guidance_budget_s, cap_s=budget_cap_s)
         self._clock = clock
         self._wait = wait or (lambda cond, timeout: cond.wait(timeout))
@@ -105,7 +114,15 @@ class PlannerService:
             sent = self._frame_mono.get(msg.frame_id)
             delay = None if sent is None else self._clock() - sent
             self.budget.observe_guidance(delay)
-            verdict = self.cache.update_guidance(sample)
+            if self.pipelined:  # into the cache only once the frame that uses it is planned (_take_pending)
+                self._pending[msg.frame_id] = sample
+                while len(self._pending) > 8:
+                    self._pending.pop(min(self._pending))
+                self._latest_guidance = max(self._latest_guidance, msg.frame_id)
+                self._cond.notify_all()
+                verdict = "accepted"
+            else:
+                verdict = self.cache.update_guidance(sample)
             if verdict == "accepted":
                 self._latest_guidance = max(self._latest_guidance, msg.frame_id)
                 self._cond.notify_all()
@@ -118,11 +135,43 @@ class PlannerService:
         """A frame whose own guidance is due (n % k == 0); k = 0 (free-running guidance) schedules none."""
         return self.every_k != 0 and frame_id % self.every_k == 0
 
+    def previous_due(self, frame_id: int) -> int | None:
+        """The last frame before `frame_id` whose guidance is due (what a pipelined lockstep planner uses)."""
+        if self.every_k == 0 or frame_id < 1:
+            return None
+        return ((frame_id - 1) // self.every_k) * self.every_k
+
+    def _take_pending(self, upto: int | None) -> None:
+        """Pipelined lockstep (lock held): the guidance of frames <= `upto` goes into the cache, newer waits."""
+        for fid in sorted(self._pending):
+            if upto is None or fid > upto:
+                break
+            verdict = self.cache.update_guidance(self._pending.pop(fid))
+            if verdict != "accepted":
+                self.node.reject(f"guidance_{verdict}", "guidance", f"frame {fid}")
+
+    def _wait_for_previous(self, frame: SensorFrame) -> None:
+        """Pipelined lockstep: wait (bounded, not once guidance is dead) for the last due frame's guidance."""
+        target = self.previous_due(frame.frame_id)
+        if target is None:
+            return
+        deadline = self._clock() + self.lockstep_wait_s
+        with self._cond:
+            while self._latest_guidance < target and self._guidance_alive:
+                left = deadline - self._clock()
+                if left <= 0:
+                    self.node.stats.count("guidance_wait_timeouts")
+                    break
+                self._wait(self._cond, left)
+
     def _wait_for_guidance(self, frame: SensorFrame) -> float | None:
         """Wait, bounded, for the guidance of a scheduled frame; -> the budget it had (s), None if not scheduled.
 
         lockstep: up to --lockstep-wait from now. realtime: until the frame's mono + the budget, so time the frame
         spent reaching the planner counts against it. Either way no wait once guidance is known dead."""
+        if self.pipelined:
+            self._wait_for_previous(frame)
+            return None
         if not self.scheduled(frame.frame_id):
             return None
         with self._cond:
@@ -157,6 +206,7 @@ class PlannerService:
                 self.cache.reset()
                 self.budget.reset()
                 self._frame_mono.clear()
+                self._pending.clear()
                 self._latest_guidance = -1
         elif self._last_frame >= 0 and frame.frame_id > self._last_frame + 1:
             stats.frames_dropped += frame.frame_id - self._last_frame - 1
@@ -178,7 +228,11 @@ class PlannerService:
         t_wait = self._clock()
         waited = self._wait_for_guidance(frame)
         t_work = self._clock()
+        if self.pipelined:
+            stats.record("guidance_wait", (t_work - t_wait) * 1e3)
         with self._cond:  # the guidance thread updates the cache concurrently
+            if self.pipelined:
+                self._take_pending(self.previous_due(frame.frame_id))
             plan = plan_frame(self.model, self.cache, frame, stats, lock=self._cond)
         self.mode_counts[plan.guidance_mode] = self.mode_counts.get(plan.guidance_mode, 0) + 1
         self._pub.put(plan)
@@ -220,6 +274,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-age-frames", type=int, default=3)
     parser.add_argument("--lockstep-wait", type=float, default=5.0, help="lockstep: max wait for guidance (s)")
     parser.add_argument(
+        "--lockstep-guidance",
+        choices=LOCKSTEP_GUIDANCE,
+        default="own",
+        help="lockstep: plan frame n with its own guidance when due (own: the paper's schedule), or with the "
+        "guidance of the last due frame before n (previous: the guidance computes on its own core while the "
+        "planner plans; no plan is fresh, every goal is extended by the cache)",
+    )
+    parser.add_argument(
         "--guidance-budget",
         type=parse_budget,
         default=None,
@@ -258,6 +320,7 @@ def run(args: argparse.Namespace) -> int:
         every_k=args.every_k,
         extension=args.extension,
         lockstep_wait_s=args.lockstep_wait,
+        lockstep_guidance=args.lockstep_guidance,
         guidance_budget_s=args.guidance_budget if args.realtime_grace is None else args.realtime_grace,
         budget_cap_s=args.guidance_budget_cap,
         max_age_frames=args.max_age_frames,

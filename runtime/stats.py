@@ -45,8 +45,9 @@ class NodeStats:
     that pauses between episodes still reports its cost); FPS is the processing rate over the last `window_s`.
     """
 
-    def __init__(self, node: str, window_s: float = 5.0, max_samples: int = 4096,
-                 expected_hz: Mapping[str, float] | None = None) -> None:
+    def __init__(
+        self, node: str, window_s: float = 5.0, max_samples: int = 4096, expected_hz: Mapping[str, float] | None = None
+    ) -> None:
         self.node = node
         # declared rates of the topics this node subscribes to (default: its row of the process table)
         self.expected_hz = dict(expected_rates(node) if expected_hz is None else expected_hz)
@@ -102,8 +103,10 @@ class NodeStats:
         hz, slow = {}, []
         for topic, times in self._received.items():
             hz[topic] = sum(1 for t in times if t >= lo) / self.window_s
-            if now - self._first_received[topic] >= self.window_s and \
-                    hz[topic] < MIN_RATE_RATIO * self.expected_hz[topic]:
+            if (
+                now - self._first_received[topic] >= self.window_s
+                and hz[topic] < MIN_RATE_RATIO * self.expected_hz[topic]
+            ):
                 slow.append(topic)
         return hz, sorted(slow)
 

@@ -31,9 +31,7 @@ def mono_now_ns() -> int:
 class Message(BaseModel):
     """Envelope shared by every message; subclasses set SCHEMA = "mimir.<Name>/<version>"."""
 
-    model_config = ConfigDict(
-        arbitrary_types_allowed=True, extra="forbid", populate_by_name=True, frozen=False
-    )
+    model_config = ConfigDict(arbitrary_types_allowed=True, extra="forbid", populate_by_name=True, frozen=False)
     SCHEMA: ClassVar[str] = "mimir.Message/1"
 
     schema_id: str = Field(default="", alias="schema")

@@ -263,3 +263,50 @@ def test_auto_budget_under_a_guidance_fault_never_exceeds_the_budget_and_stops_w
     assert np.isclose(node.stats.gauges["fresh_fraction"], fresh / 20)
     table = format_stats_table({"fast_planner": node.stats.snapshot()})
     assert "fast_planner guidance: budget 0.0 ms, fresh 45.0% of 20 scheduled" in table
+
+
+def test_pipelined_lockstep_plans_with_the_previous_due_guidance_and_ignores_newer() -> None:
+    """--lockstep-guidance previous: frame n waits (bounded) only for the guidance of the last due frame before
+    n; the guidance of n itself, even when it is already there, waits in `pending` (deterministic replay)."""
+    node, clock = FakeNode(), FakeClock()
+    svc = PlannerService(
+        node, make_planner(), mode="lockstep", every_k=2, lockstep_guidance="previous", clock=clock.now, wait=clock.wait
+    )
+    frames = [frame_at(n, clock.t + 0.1 * n) for n in range(5)]
+    svc.on_frame(frames[0])  # nothing due before frame 0: no wait, goal-free
+    assert clock.waits == [] and node.pub.sent[-1].guidance_mode == "none"
+    clock.deliver = lambda: svc.on_guidance(guidance_for(frames[0]))
+    svc.on_frame(frames[1])  # waits for guidance 0, computed while frame 0 was planned
+    assert len(clock.waits) == 1
+    p = node.pub.sent[-1]
+    assert p.guidance_mode == "dac" and p.guidance_frame == 0 and p.guidance_age_frames == 1
+    svc.on_guidance(guidance_for(frames[2]))  # guidance of frame 2 is early ...
+    svc.on_frame(frames[2])  # ... but frame 2 uses guidance 0: no wait, not fresh
+    p = node.pub.sent[-1]
+    assert len(clock.waits) == 1 and p.guidance_frame == 0 and p.guidance_age_frames == 2
+    svc.on_frame(frames[3])
+    p = node.pub.sent[-1]
+    assert p.guidance_frame == 2 and p.guidance_age_frames == 1
+    svc.on_frame(frames[4])  # guidance 2 is the last due before 4 and there: no wait; guidance 4 never came
+    assert len(clock.waits) == 1 and node.pub.sent[-1].guidance_frame == 2
+    assert "fresh" not in {p.guidance_mode for p in node.pub.sent}
+    with pytest.raises(ValueError, match="lockstep guidance must be one of own, previous"):
+        PlannerService(FakeNode(), make_planner(), lockstep_guidance="next")
+
+
+def test_pipelined_lockstep_wait_is_bounded() -> None:
+    node, clock = FakeNode(), FakeClock()
+    svc = PlannerService(
+        node,
+        make_planner(),
+        mode="lockstep",
+        every_k=1,
+        lockstep_guidance="previous",
+        lockstep_wait_s=2.0,
+        clock=clock.now,
+        wait=clock.wait,
+    )
+    svc.on_frame(frame_at(0, clock.t))
+    svc.on_frame(frame_at(1, clock.t))  # guidance 0 never comes: one bounded wait, then the cache (empty: none)
+    assert clock.waits == [pytest.approx(2.0)] and node.pub.sent[-1].guidance_mode == "none"
+    assert node.stats.counters["guidance_wait_timeouts"] == 1

@@ -28,6 +28,7 @@ from runtime.tools import bench_multirate as mr
 from runtime.tools.bench_goal_cache import bench_goal_cache
 from runtime.tools.bench_inference import bench_inference
 from runtime.tools.bench_multirate import bench_multirate
+from runtime.tools.bench_placement import bench_placement
 from runtime.tools.bench_recording import bench_crash_recovery, bench_write
 from runtime.tools.bench_sensors import bench_sensors
 from runtime.tools.bench_transport import bench_transport
@@ -231,10 +232,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=None, help="multirate: measured frames per schedule")
     parser.add_argument("--recorder-seconds", type=float, default=None, help="recorder check duration (0: skip)")
     parser.add_argument("--plot", default=None, help="scaling: write the plot PNG here")
+    parser.add_argument("--placement-variants", default="none,units",
+                        help="placement: comma list of none, units, affinity, nice-10, affinity_nice-10, affinity_rr")
+    parser.add_argument("--multirate-placement", default="units", choices=("units", "none"),
+                        help="multirate: start guidance and planner with the units' CPU placement (default) or none")
+    parser.add_argument("--schedules", default=None,
+                        help="multirate: comma list of k1,k2,k2_overlap,k1_overlap,async (default: all)")
+    parser.add_argument("--rounds", type=int, default=2, help="placement: interleaved rounds of all variants")
 
 
 SECTIONS = ("codec", "goal_cache", "networks", "transport", "multirate")
-ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording")  # the last four only with --only
+ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording", "placement")  # the last five: --only
 
 
 def _progress(text: str) -> None:
@@ -277,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
         frames = args.frames or (30 if quick else 200)
         rec_s = args.recorder_seconds if args.recorder_seconds is not None else (3.0 if quick else 10.0)
         result["multirate"] = bench_multirate(preset, frames, standins=args.standins, device=args.device,
+                                              placement=args.multirate_placement,
                                               checkpoint_dir=ckpt, recorder_s=rec_s, progress=_progress)
     if "scaling" in sections:
         _progress("scaling (vocabulary size, anchors)")
@@ -289,6 +298,14 @@ def run(args: argparse.Namespace) -> int:
     if "inference" in sections:
         _progress("inference and training step of both networks (untrained, one thread)")
         result["inference"] = bench_inference(preset, iters=5 if quick else 30)
+    if "placement" in sections:
+        variants = tuple(v.strip() for v in args.placement_variants.split(",") if v.strip())
+        if args.rounds < 1:
+            raise ValueError(f"--rounds must be >= 1, got {args.rounds}")
+        result["placement"] = bench_placement(
+            variants, rounds=args.rounds, n_transport=100 if quick else 500, e2e_seconds=4.0 if quick else 10.0,
+            standins=args.standins, checkpoint_dir=resolve_checkpoint_dir(preset, args.checkpoint_dir),
+            progress=_progress)
     if "recording" in sections:
         _progress("recorder write cost and crash recovery")
         with tempfile.TemporaryDirectory(prefix="mimir-bench-recording-") as tmp:

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -49,6 +50,7 @@ from runtime.node import Node
 from runtime.recording import resolve_files
 from runtime.supervisor import start_process, stop_process_groups
 from runtime.tools.bench_transport import free_base_port
+from runtime.tools.placement_variants import variant_placements, wrapper
 from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork
 from schemas.messages import Guidance, ModuleStats, Plan, SensorFrame
@@ -67,6 +69,12 @@ SCHEDULES: dict[str, dict[str, Any]] = {
     "k1": {"every_k": 1, "guidance_mode": "lockstep", "planner_mode": "lockstep"},
     "k2": {"every_k": 2, "guidance_mode": "lockstep", "planner_mode": "lockstep"},
     "async": {"every_k": 0, "guidance_mode": "realtime", "planner_mode": "realtime"},
+    # pipelined lockstep (issue 14.5): frame n is planned with the guidance of the last due frame before n, so
+    # the guidance of n computes on its own core while the planner plans n; k1_overlap is the same overlap at k=1
+    "k2_overlap": {"every_k": 2, "guidance_mode": "lockstep", "planner_mode": "lockstep",
+                   "planner_args": ["--lockstep-guidance", "previous"]},
+    "k1_overlap": {"every_k": 1, "guidance_mode": "lockstep", "planner_mode": "lockstep",
+                   "planner_args": ["--lockstep-guidance", "previous"]},
 }
 
 
@@ -168,9 +176,13 @@ class Stack:
         self.env = env
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, service: str, *args: str) -> None:
+    def start(self, service: str, *args: str, wrapper: list[str] | None = None) -> None:
+        """Start `mimir service SERVICE`; `wrapper` (python -m arguments ending in `--`, e.g. the placement
+        wrapper) runs it through that program, which execs it in place."""
         cmd = ["-m", "runtime.cli", "service", service, "--base-port", str(self.base_port), "--log-level", "WARNING",
                *args]
+        if wrapper:
+            cmd = [*wrapper, sys.executable, *cmd]
         self.procs.append(start_process(cmd, self.log_dir / f"{service}.log", self.env, mode="a"))
 
     def check(self) -> None:
@@ -230,17 +242,20 @@ class _Collector:
 
 
 def run_schedule(name: str, preset: str, frames: int, warmup: int, *, standins: bool, env: dict[str, str],
-                 log_dir: Path, start_timeout_s: float = 120.0) -> dict[str, Any]:
-    """One schedule of SCHEDULES: start guidance + planner, drive `warmup + frames` frames back to back."""
+                 log_dir: Path, start_timeout_s: float = 120.0,
+                 wrappers: dict[str, list[str]] | None = None) -> dict[str, Any]:
+    """One schedule of SCHEDULES: start guidance + planner, drive `warmup + frames` frames back to back;
+    `wrappers` (per role `guidance`/`planner`) start them through the placement wrapper."""
+    wrappers = wrappers or {}
     sched = SCHEDULES[name]
     base = free_base_port()
     source = FrameSource(preset)
     with Stack(base, log_dir, env) as stack:
         k = str(sched["every_k"])
         stack.start("slow_guidance", "--mode", sched["guidance_mode"], "--every-k", k,
-                    *_model_args("guidance", standins))
+                    *_model_args("guidance", standins), wrapper=wrappers.get("guidance"))
         stack.start("fast_planner", "--mode", sched["planner_mode"], "--every-k", k, "--guidance-budget", "0",
-                    *_model_args("planner", standins))
+                    *sched.get("planner_args", ()), *_model_args("planner", standins), wrapper=wrappers.get("planner"))
         node = Node("world", network=LocalNetwork(base_port=base), stats_period_s=0)
         col = _Collector()
         try:
@@ -355,20 +370,28 @@ def _mcap_counts(files: list[Path]) -> dict[str, int]:
 
 def bench_multirate(preset: str = "tiny", frames: int = 200, warmup: int = 10, *, standins: bool = False,
                     device: str = "cpu", checkpoint_dir: str | None = None, recorder_s: float = 10.0,
-                    schedules: tuple[str, ...] = ("k1", "k2", "async"), progress: Any = None) -> dict[str, Any]:
-    """All schedules back to back in one run, then the recorder check; see the module docstring for keys."""
+                    schedules: tuple[str, ...] = ("k1", "k2", "k2_overlap", "k1_overlap", "async"),
+                    placement: str = "units", progress: Any = None) -> dict[str, Any]:
+    """All schedules back to back in one run, then the recorder check; see the module docstring for keys.
+
+    `placement` `units` starts guidance and planner with the CPU placement deploy/systemd declares (separate
+    cores), `none` without, as before issue 14."""
+    places = variant_placements(placement)
+    wrappers = {role: wrapper(p) for role, p in places.items()}
     env = {PRESET_ENV: preset, DEVICE_ENV: device}
     if checkpoint_dir:
         env[CKPT_ENV] = str(checkpoint_dir)
     result: dict[str, Any] = {"frames": frames, "models": "standins" if standins else (
-        f"checkpoint {checkpoint_dir}" if checkpoint_dir else f"untrained {preset}")}
+        f"checkpoint {checkpoint_dir}" if checkpoint_dir else f"untrained {preset}"),
+        "placement": {role: p.describe() for role, p in places.items()}}
     with tempfile.TemporaryDirectory(prefix="mimir-bench-multirate-") as tmp:
         for name in schedules:
             if progress:
                 progress(f"multirate {name}")
             log_dir = Path(tmp) / name
             log_dir.mkdir()
-            result[name] = run_schedule(name, preset, frames, warmup, standins=standins, env=env, log_dir=log_dir)
+            result[name] = run_schedule(name, preset, frames, warmup, standins=standins, env=env, log_dir=log_dir,
+                                        wrappers=wrappers)
         if recorder_s > 0:
             if progress:
                 progress("recorder at 10 Hz")
@@ -382,4 +405,9 @@ def bench_multirate(preset: str = "tiny", frames: int = 200, warmup: int = 10, *
             result["high_level_speedup_k2"] = k2["high_level_fps"] / k1["high_level_fps"]
         result["guidance_compute_share_k1"] = k1["guidance_compute_share"]
         result["guidance_compute_share_k2"] = k2["guidance_compute_share"]
+    if "k1" in result and "k2_overlap" in result:
+        result["speedup_k2_overlap"] = result["k2_overlap"]["plan_fps"] / result["k1"]["plan_fps"]
+    if "k1_overlap" in result and "k2_overlap" in result:
+        result["speedup_k2_overlap_vs_k1_overlap"] = (result["k2_overlap"]["plan_fps"]
+                                                      / result["k1_overlap"]["plan_fps"])
     return result

@@ -144,7 +144,10 @@ def _encoded(msg: Message) -> bytes:
 
 
 def _one_config(msgs: dict[str, Message], kinds: list[str], shm: bool, n: int, warmup: int, gap_s: float,
-                timeout_s: float, link: str = "tcp") -> dict[str, dict[str, float]]:
+                timeout_s: float, link: str = "tcp",
+                sub_wrapper: list[str] | None = None) -> dict[str, dict[str, float]]:
+    """One link + SHM setting; `sub_wrapper` (python -m arguments ending in `--`, e.g. the placement wrapper)
+    runs the subscriber through it."""
     base = free_base_port()
     with tempfile.TemporaryDirectory(prefix="mimir-bt-") as tmp:  # mkdtemp: mode 0700, short for sun_path
         unix_dir = os.path.join(tmp, "s") if link == "unix" else None
@@ -153,6 +156,8 @@ def _one_config(msgs: dict[str, Message], kinds: list[str], shm: bool, n: int, w
         cmd = ["-m", "runtime.tools.bench_transport", "--role", "sub", "--base-port", str(base),
                "--shm", str(int(shm)), "--kinds", ",".join(kinds), "--n", str(n), "--warmup", str(warmup),
                "--out", str(out), "--timeout", str(timeout_s)] + (["--unix-dir", unix_dir] if unix_dir else [])
+        if sub_wrapper:
+            cmd = [*sub_wrapper, sys.executable, *cmd]
         child = start_process(cmd, Path(tmp) / "sub.log")
         node = Node("slow_guidance", network=network, stats_period_s=0)
         try:

@@ -1,0 +1,217 @@
+"""CPU placement under a bounded background load (`mimir bench --only placement`, issue 14 part 3).
+
+For each variant, interleaved over `rounds` so a change of the machine's other load hits all of them alike:
+
+1. start `load_procs` busy-loop processes at nice 0, unpinned (the "other jobs" on the two cores), for the
+   duration of the variant only, stopped by PID afterwards;
+2. guidance transport: the bench process publishes Guidance (16.8 kB, 8192 DAC scores) over unix sockets with
+   shared memory (how the stack runs) to a subscriber child; the publisher takes the guidance unit's placement,
+   the subscriber the planner unit's (through `python -m runtime.placement`, as the supervisor starts units);
+3. end to end: the guidance and planner services (realtime, k = 2, `--guidance-budget auto`) with the same
+   placements, the bench plays the world at `rate_hz`, and each Plan's `e2e_latency_ms` (frame creation to
+   plan) is collected, with the fresh fraction of the scheduled frames.
+
+Variants: `none` (no placement: what the stack did before), `units` (what deploy/systemd declares), and any of
+PLACEMENT_VARIANTS given by name (to compare a stronger or weaker placement in the same run).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.node import Node
+from runtime.placement import Placement, apply_to_process, current
+from runtime.supervisor import start_process, stop_process_groups
+from runtime.tools import bench_multirate as mr
+from runtime.tools.bench_transport import _one_config, transport_messages
+from runtime.tools.placement_variants import variant_placements, wrapper
+from runtime.transport import LocalNetwork, free_base_port
+from schemas.messages import Plan
+
+BUSY_LOOP = "while True:\n    pass\n"
+
+
+@contextlib.contextmanager
+def background_load(n: int, log_dir: Path) -> Any:
+    """`n` busy-loop processes at nice 0, unpinned, for the duration of the block; stopped by PID."""
+    procs = [start_process(["-c", BUSY_LOOP], log_dir / f"load{i}.log") for i in range(n)]
+    try:
+        time.sleep(0.3)  # the loops are spinning before anything is measured
+        yield [p.pid for p in procs]
+    finally:
+        stop_process_groups(procs, timeout_s=2.0)
+
+
+@contextlib.contextmanager
+def placed_self(p: Placement) -> Any:
+    """Run the block with every thread of this process placed as `p`, then put back what it had."""
+    before = current(0)
+    warnings = apply_to_process(p, os.getpid()) if not p.empty() else []
+    try:
+        yield warnings
+    finally:
+        if not p.empty():
+            restore = Placement(cpus=before.cpus, nice=before.nice, policy=before.policy, priority=before.priority)
+            apply_to_process(restore, os.getpid())
+
+
+def _pct(values: list[float]) -> dict[str, float | int]:
+    a = np.asarray(values, dtype=np.float64)
+    if a.size == 0:
+        return {"n": 0}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+def transport_under(places: dict[str, Placement], n: int, gap_s: float = 0.002) -> dict[str, Any]:
+    """Guidance transport (unix sockets, shared memory) with the publisher and subscriber placed."""
+    msgs = transport_messages("tiny")
+    with placed_self(places["guidance"]) as warnings:
+        stats = _one_config(msgs, ["guidance"], True, n, 20, gap_s, 120.0, "unix", wrapper(places["planner"]))
+    return {**stats["guidance"], "warnings": warnings}
+
+
+def e2e_under(
+    places: dict[str, Placement],
+    seconds: float,
+    rate_hz: float,
+    *,
+    standins: bool,
+    checkpoint_dir: str | None,
+    log_dir: Path,
+    start_timeout_s: float = 120.0,
+) -> dict[str, Any]:
+    """Realtime guidance + planner (k = 2, auto budget) placed; the bench publishes frames at `rate_hz`."""
+    base = free_base_port()
+    env = {mr.PRESET_ENV: "tiny", mr.DEVICE_ENV: "cpu"}
+    if checkpoint_dir:
+        env[mr.CKPT_ENV] = checkpoint_dir
+    source = mr.FrameSource("tiny")
+    plans: dict[int, tuple[float, str]] = {}
+    lock = threading.Lock()
+
+    def on_plan(msg: Plan) -> None:
+        with lock:
+            plans[msg.frame_id] = (float(msg.e2e_latency_ms), msg.guidance_mode)
+
+    with mr.Stack(base, log_dir, env) as stack:
+        stack.start(
+            "slow_guidance",
+            "--mode",
+            "realtime",
+            "--every-k",
+            "2",
+            *mr._model_args("guidance", standins),
+            wrapper=wrapper(places["guidance"]),
+        )
+        stack.start(
+            "fast_planner",
+            "--mode",
+            "realtime",
+            "--every-k",
+            "2",
+            "--guidance-budget",
+            "auto",
+            *mr._model_args("planner", standins),
+            wrapper=wrapper(places["planner"]),
+        )
+        node = Node("world", network=LocalNetwork(base_port=base), stats_period_s=0)
+        try:
+            node.subscribe("plan", on_plan, depth=256)
+            mr._wait_peers(node, {"slow_guidance", "fast_planner"}, stack, start_timeout_s)
+            pub = node.publisher("sensors/frame")
+            warmup = int(rate_hz * 2)
+            total = warmup + int(seconds * rate_hz)
+            t0 = time.monotonic()
+            for n in range(total):
+                pub.put(source.frame(n))
+                time.sleep(max(0.0, t0 + (n + 1) / rate_hz - time.monotonic()))
+            time.sleep(0.5)
+            stack.check()
+        finally:
+            node.close()
+    with lock:
+        measured = {f: v for f, v in plans.items() if f >= warmup}
+    scheduled = [v for f, v in measured.items() if f % 2 == 0]
+    fresh = sum(1 for _, mode in scheduled if mode == "fresh")
+    return {
+        "rate_hz": rate_hz,
+        "frames": total - warmup,
+        "plans": len(measured),
+        "e2e_ms": _pct([e for e, _ in measured.values()]),
+        "fresh_fraction_scheduled": fresh / len(scheduled) if scheduled else None,
+        "period_ms": 1e3 / rate_hz,
+    }
+
+
+def bench_placement(
+    variants: tuple[str, ...] = ("none", "units"),
+    rounds: int = 2,
+    load_procs: int = 2,
+    n_transport: int = 500,
+    e2e_seconds: float = 10.0,
+    rate_hz: float = 10.0,
+    *,
+    standins: bool = False,
+    checkpoint_dir: str | None = None,
+    progress: Any = None,
+) -> dict[str, Any]:
+    """Every variant under the same background load, interleaved over `rounds`; see the module docstring."""
+    placements = {v: variant_placements(v) for v in variants}
+    result: dict[str, Any] = {
+        "load": f"{load_procs} busy-loop processes at nice 0, unpinned, during each measurement",
+        "rounds": rounds,
+        "cpus": sorted(os.sched_getaffinity(0)),
+        "load_avg_start": list(os.getloadavg()),
+        "models": "standins" if standins else (f"checkpoint {checkpoint_dir}" if checkpoint_dir else "untrained tiny"),
+        "placements": {v: {role: p.describe() for role, p in placements[v].items()} for v in variants},
+        "runs": [],
+    }
+    with tempfile.TemporaryDirectory(prefix="mimir-bench-placement-") as tmp:
+        for r in range(rounds):
+            for v in variants:
+                if progress:
+                    progress(f"placement round {r + 1}/{rounds}: {v}")
+                log_dir = Path(tmp) / f"{v}-{r}"
+                log_dir.mkdir()
+                with background_load(load_procs, log_dir):
+                    t = transport_under(placements[v], n_transport)
+                    e = e2e_under(
+                        placements[v],
+                        e2e_seconds,
+                        rate_hz,
+                        standins=standins,
+                        checkpoint_dir=checkpoint_dir,
+                        log_dir=log_dir,
+                    )
+                result["runs"].append(
+                    {
+                        "variant": v,
+                        "round": r,
+                        "transport_guidance_us": t,
+                        "stack": e,
+                        "load_avg": list(os.getloadavg()),
+                    }
+                )
+    for v in variants:
+        runs = [x for x in result["runs"] if x["variant"] == v]
+        result[v] = {
+            "transport_guidance_us_p99": [x["transport_guidance_us"].get("us_p99") for x in runs],
+            "transport_guidance_us_p50": [x["transport_guidance_us"].get("us_p50") for x in runs],
+            "e2e_ms_p99": [x["stack"]["e2e_ms"].get("p99") for x in runs],
+            "fresh_fraction_scheduled": [x["stack"]["fresh_fraction_scheduled"] for x in runs],
+        }
+    result["load_avg_end"] = list(os.getloadavg())
+    return result

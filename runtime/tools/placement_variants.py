@@ -1,0 +1,47 @@
+"""Named CPU placements of the guidance and the planner for the benches: `none`, `units` (what deploy/systemd
+declares) and stronger or weaker alternatives to compare in the same run (issue 14, parts 3 and 5)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from runtime.placement import Placement
+from runtime.units import DEFAULT_UNITS_DIR, load_unit
+
+GUIDANCE_UNIT = "mimir-slow-guidance.service"
+PLANNER_UNIT = "mimir-fast-planner.service"
+
+
+def unit_placements(units_dir: Path = DEFAULT_UNITS_DIR) -> dict[str, Placement]:
+    """The placement the shipped units declare for the guidance and the planner."""
+    return {
+        "guidance": load_unit(units_dir, GUIDANCE_UNIT).placement,
+        "planner": load_unit(units_dir, PLANNER_UNIT).placement,
+    }
+
+
+def variant_placements(name: str) -> dict[str, Placement]:
+    """Per role placement of a variant: `none`, `units`, or one of PLACEMENT_VARIANTS."""
+    if name == "none":
+        return {"guidance": Placement(), "planner": Placement()}
+    if name == "units":
+        return unit_placements()
+    if name not in PLACEMENT_VARIANTS:
+        raise ValueError(f"unknown placement variant {name!r} (none, units, {', '.join(PLACEMENT_VARIANTS)})")
+    return PLACEMENT_VARIANTS[name]
+
+
+PLACEMENT_VARIANTS: dict[str, dict[str, Placement]] = {
+    "affinity": {"guidance": Placement(cpus=(0,)), "planner": Placement(cpus=(1,))},
+    "nice-10": {"guidance": Placement(nice=-10), "planner": Placement(nice=-10)},
+    "affinity_nice-10": {"guidance": Placement(cpus=(0,), nice=-10), "planner": Placement(cpus=(1,), nice=-10)},
+    "affinity_rr": {
+        "guidance": Placement(cpus=(0,), policy="rr", priority=10),
+        "planner": Placement(cpus=(1,), policy="rr", priority=10),
+    },
+}
+
+
+def wrapper(p: Placement) -> list[str]:
+    """`python -m` arguments that start a program with placement `p` (nothing for an empty placement)."""
+    return [] if p.empty() else ["-m", "runtime.placement", *p.argv(), "--"]
