@@ -73,7 +73,8 @@ def test_shipped_units_place_planner_and_guidance_apart_and_the_recorder_low() -
     planner = load_unit(DEFAULT_UNITS_DIR, "mimir-fast-planner.service").placement
     recorder = load_unit(DEFAULT_UNITS_DIR, "mimir-recorder.service").placement
     assert guidance.cpus and planner.cpus and not set(guidance.cpus) & set(planner.cpus)
-    assert recorder.nice == 10
+    assert guidance.policy == planner.policy == "rr" and guidance.priority and planner.priority
+    assert recorder.nice == 10 and recorder.cpus is None
 
 
 def test_not_permitted_is_a_warning_and_the_rest_applies(

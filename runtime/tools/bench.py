@@ -24,7 +24,9 @@ from typing import Any
 import numpy as np
 
 from perception.checkpoint import SHIPPED_DIR
+from runtime.guidance_budget import parse_budget
 from runtime.tools import bench_multirate as mr
+from runtime.tools.bench_budget import bench_guidance_budget
 from runtime.tools.bench_goal_cache import bench_goal_cache
 from runtime.tools.bench_inference import bench_inference
 from runtime.tools.bench_multirate import bench_multirate
@@ -238,11 +240,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="multirate: start guidance and planner with the units' CPU placement (default) or none")
     parser.add_argument("--schedules", default=None,
                         help="multirate: comma list of k1,k2,k2_overlap,k1_overlap,async (default: all)")
+    parser.add_argument("--budget-rates", default="2,10", help="guidance_budget: world rates (Hz), comma list")
+    parser.add_argument("--budget-compare", default="0.02",
+                        help="guidance_budget: fixed budgets (s) to run beside auto, comma list ('' for none)")
+    parser.add_argument("--budget-seconds", type=float, default=None,
+                        help="guidance_budget: measured seconds per rate (default 60, --quick 15)")
     parser.add_argument("--rounds", type=int, default=2, help="placement: interleaved rounds of all variants")
 
 
 SECTIONS = ("codec", "goal_cache", "networks", "transport", "multirate")
-ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording", "placement")  # the last five: --only
+ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording", "placement",
+                "guidance_budget")  # all but SECTIONS: only with --only
 
 
 def _progress(text: str) -> None:
@@ -306,6 +314,21 @@ def run(args: argparse.Namespace) -> int:
             variants, rounds=args.rounds, n_transport=100 if quick else 500, e2e_seconds=4.0 if quick else 10.0,
             standins=args.standins, checkpoint_dir=resolve_checkpoint_dir(preset, args.checkpoint_dir),
             progress=_progress)
+    if "guidance_budget" in sections:
+        try:
+            rates = tuple(float(r) for r in args.budget_rates.split(",") if r.strip())
+        except ValueError:
+            raise ValueError(f"--budget-rates must be a comma list of Hz, got {args.budget_rates!r}") from None
+        if not rates or min(rates) <= 0:
+            raise ValueError(f"--budget-rates must be positive rates in Hz, got {args.budget_rates!r}")
+        seconds = args.budget_seconds if args.budget_seconds is not None else (15.0 if quick else 60.0)
+        if seconds <= 0:
+            raise ValueError(f"--budget-seconds must be > 0, got {seconds}")
+        compare = tuple(b.strip() for b in args.budget_compare.split(",") if b.strip())
+        for b in compare:
+            parse_budget(b)  # one line on a bad value, before any process starts
+        result["guidance_budget"] = bench_guidance_budget(rates, seconds, budgets=("auto", *compare),
+                                                          progress=_progress)
     if "recording" in sections:
         _progress("recorder write cost and crash recovery")
         with tempfile.TemporaryDirectory(prefix="mimir-bench-recording-") as tmp:
