@@ -31,6 +31,7 @@ from schemas.messages import Guidance, SensorFrame
 
 log = logging.getLogger("mimir.fast_planner")
 LOCKSTEP_GUIDANCE = ("own", "previous")
+WAKE_EARLY_S = 0.001  # realtime: the budget's deadline is aimed this much early (the wake-up latency)
 STUCK_AFTER_S = 10.0
 
 
@@ -181,7 +182,9 @@ class PlannerService:
             else:
                 parts = self.budget.parts()
                 budget = parts.budget_s
-                deadline = frame.mono_ns / 1e9 + budget
+                # a timed wait wakes up late by up to about half a millisecond (measured under load): aim that much
+                # early, so the wait itself stays within the budget
+                deadline = frame.mono_ns / 1e9 + max(0.0, budget - WAKE_EARLY_S)
                 if parts.stalled:
                     self.node.stats.count("guidance_stalled_frames")
             while self._latest_guidance < frame.frame_id and self._guidance_alive:

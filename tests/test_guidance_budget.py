@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fast_planner.service import PlannerService
+from fast_planner.service import WAKE_EARLY_S, PlannerService
 from runtime.guidance_budget import INITIAL_S, GuidanceBudget, parse_budget
 from runtime.stats import NodeStats
 from runtime.tools.standins import make_guidance, make_planner, synthetic_frame
@@ -188,15 +188,15 @@ def guidance_for(frame: SensorFrame) -> Guidance:
 def test_missing_guidance_waits_exactly_the_budget_then_falls_back() -> None:
     svc, node, clock = make_service(0.05)
     svc.on_frame(frame_at(0, clock.t))
-    assert clock.waits == [pytest.approx(0.05)]
+    assert clock.waits == [pytest.approx(0.05 - WAKE_EARLY_S)]  # aimed early by the wake-up latency
     plan = node.pub.sent[-1]
     assert plan.guidance_mode == "none"  # nothing in the cache: goal-free
     c, g = node.stats.counters, node.stats.gauges
     assert c["scheduled_frames"] == 1 and c["guidance_wait_timeouts"] == 1 and c.get("scheduled_fresh", 0) == 0
     assert g["fresh_fraction"] == 0.0
     assert g["guidance_budget_ms"] == pytest.approx(50.0)
-    assert g["guidance_wait_max_ms"] == pytest.approx(50.0)
-    assert g["wait_over_budget_max_ms"] == pytest.approx(0.0, abs=1e-6)
+    assert g["guidance_wait_max_ms"] == pytest.approx(50.0 - WAKE_EARLY_S * 1e3)
+    assert g["wait_over_budget_max_ms"] == pytest.approx(-WAKE_EARLY_S * 1e3)
 
 
 def test_guidance_in_time_makes_the_plan_fresh_and_unscheduled_frames_do_not_wait() -> None:
@@ -206,7 +206,7 @@ def test_guidance_in_time_makes_the_plan_fresh_and_unscheduled_frames_do_not_wai
     svc.on_frame(f0)
     assert len(clock.waits) == 1 and node.pub.sent[-1].guidance_mode == "fresh"
     assert node.stats.counters["scheduled_fresh"] == 1 and node.stats.gauges["fresh_fraction"] == 1.0
-    assert node.stats.gauges["guidance_wait_max_ms"] == pytest.approx(25.0)
+    assert node.stats.gauges["guidance_wait_max_ms"] == pytest.approx((0.05 - WAKE_EARLY_S) / 2 * 1e3)
     clock.t += 0.1
     svc.on_frame(frame_at(1, clock.t))  # odd frame: not scheduled, served from the cache at once
     assert len(clock.waits) == 1 and node.pub.sent[-1].guidance_mode == "dac"
@@ -216,7 +216,7 @@ def test_guidance_in_time_makes_the_plan_fresh_and_unscheduled_frames_do_not_wai
 def test_the_deadline_counts_from_the_frame_creation() -> None:
     svc, node, clock = make_service(0.05)
     svc.on_frame(frame_at(0, clock.t - 0.03))  # the frame reached the planner 30 ms after it was made
-    assert clock.waits == [pytest.approx(0.02)]
+    assert clock.waits == [pytest.approx(0.02 - WAKE_EARLY_S)]
     svc2, node2, clock2 = make_service(0.05)
     svc2.on_frame(frame_at(0, clock2.t - 0.2))  # already past its deadline: no wait at all
     assert clock2.waits == [] and node2.stats.counters["guidance_wait_timeouts"] == 1
@@ -257,7 +257,7 @@ def test_auto_budget_under_a_guidance_fault_never_exceeds_the_budget_and_stops_w
     assert node.stats.counters["guidance_wait_timeouts"] >= 3
     assert node.stats.counters["guidance_stalled_frames"] == 10 - 3  # after 3 misses: stalled, budget 0
     assert budgets[-1] == 0.0
-    assert node.stats.gauges["wait_over_budget_max_ms"] <= 1e-6
+    assert node.stats.gauges["wait_over_budget_max_ms"] <= 1e-6  # no wait ever past its budget
     fresh = node.stats.counters["scheduled_fresh"]
     assert fresh == 9  # all but the first (its 20 ms initial budget is shorter than the 40 ms delivery)
     assert np.isclose(node.stats.gauges["fresh_fraction"], fresh / 20)
@@ -310,3 +310,30 @@ def test_pipelined_lockstep_wait_is_bounded() -> None:
     svc.on_frame(frame_at(1, clock.t))  # guidance 0 never comes: one bounded wait, then the cache (empty: none)
     assert clock.waits == [pytest.approx(2.0)] and node.pub.sent[-1].guidance_mode == "none"
     assert node.stats.counters["guidance_wait_timeouts"] == 1
+
+
+def test_the_demo_report_shows_the_guidance_wait() -> None:
+    from runtime.tools.demo import guidance_report, markdown_report
+
+    svc, node, clock = make_service(0.05)
+    for n in range(4):
+        svc.on_frame(frame_at(n, clock.t))
+        clock.t += 0.1
+    gw = guidance_report(node.stats.snapshot())
+    assert gw is not None and gw["scheduled_frames"] == 2 and gw["fresh_fraction"] == 0.0
+    assert gw["budget_ms_last"] == pytest.approx(50.0) and gw["timeouts"] == 2
+    report = {
+        "mode": "realtime",
+        "preset": "tiny",
+        "wall_s": 1.0,
+        "episodes": [],
+        "per_scenario": {},
+        "overall": {"episodes": 0, "collisions": 0, "off_road": 0},
+        "guidance_modes": {},
+        "modules": {},
+        "recording": {},
+        "guidance_wait": gw,
+    }
+    text = markdown_report(report, [])
+    assert "## Guidance wait (planner)" in text and "budget 50.0 ms, fresh 0.0% of 2 scheduled" in text
+    assert guidance_report(NodeStats("fast_planner").snapshot()) is None

@@ -10,13 +10,15 @@ measured window after a warm-up:
 - the plans' `e2e_latency_ms` (frame creation in the world to the plan) p50 / p99 / max against the period;
 - the planner's budget (`guidance_budget_ms`) and waits (`guidance_wait`).
 
-Then the fault: the guidance process is SIGSTOPped for `fault_s` (shorter than its WatchdogSec, so it is a hang,
-not a restart) and SIGCONTed. The planner's largest wait, and the largest wait minus its budget, are read from
+Then the fault: the guidance process is SIGSTOPped for `fault_s` and SIGCONTed (a stop longer than about half its
+WatchdogSec=5 ends with the watchdog killing and restarting it; both are faults the planner must ride
+through). The planner's largest wait, and the largest wait minus its budget, are read from
 its gauges before and after, with the plans' modes and latencies during the fault.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import signal
@@ -187,9 +189,10 @@ def run_rate(
         try:
             time.sleep(fault_s)
         finally:
-            os.kill(pid, signal.SIGCONT)
+            with contextlib.suppress(ProcessLookupError):  # the watchdog may have killed the hung guidance
+                os.kill(pid, signal.SIGCONT)
         t_cont = time.monotonic()
-        time.sleep(3.0)  # the planner's stats of the fault period arrive
+        time.sleep(5.0)  # the planner's stats of the fault period arrive (and a killed guidance restarts)
         t_end = time.monotonic()
         after = mon.last_stats()
         restarts = sup.restart_count(GUIDANCE)
@@ -221,8 +224,13 @@ def run_rate(
     }
 
 
-def bench_guidance_budget(rates: tuple[float, ...] = (2.0, 10.0), seconds: float = 60.0, fault_s: float = 3.5,
-                          budgets: tuple[str, ...] = ("auto", "0.02"), progress: Any = None) -> dict[str, Any]:
+def bench_guidance_budget(
+    rates: tuple[float, ...] = (2.0, 10.0),
+    seconds: float = 60.0,
+    fault_s: float = 6.0,
+    budgets: tuple[str, ...] = ("auto", "0.02"),
+    progress: Any = None,
+) -> dict[str, Any]:
     """run_rate for every rate and budget (the default, auto, then e.g. the old fixed 20 ms grace) in one run;
     keys `rate_<R>hz` for auto and `rate_<R>hz_budget_<B>` for the others."""
     result: dict[str, Any] = {"load_avg_start": list(os.getloadavg()), "every_k": 2, "budgets": list(budgets)}

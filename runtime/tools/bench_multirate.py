@@ -47,10 +47,11 @@ from fast_planner.config import PlannerConfig
 from fast_planner.model import PlannerNet, load_planner
 from perception.checkpoint import array_id
 from runtime.node import Node
+from runtime.placement import Placement
 from runtime.recording import resolve_files
 from runtime.supervisor import start_process, stop_process_groups
 from runtime.tools.bench_transport import free_base_port
-from runtime.tools.placement_variants import variant_placements, wrapper
+from runtime.tools.placement_variants import placed_self, variant_placements, wrapper
 from runtime.tools.standins import random_sensors, synthetic_frame
 from runtime.transport import LocalNetwork
 from schemas.messages import Guidance, ModuleStats, Plan, SensorFrame
@@ -243,9 +244,10 @@ class _Collector:
 
 def run_schedule(name: str, preset: str, frames: int, warmup: int, *, standins: bool, env: dict[str, str],
                  log_dir: Path, start_timeout_s: float = 120.0,
-                 wrappers: dict[str, list[str]] | None = None) -> dict[str, Any]:
+                 wrappers: dict[str, list[str]] | None = None, world: Placement | None = None) -> dict[str, Any]:
     """One schedule of SCHEDULES: start guidance + planner, drive `warmup + frames` frames back to back;
-    `wrappers` (per role `guidance`/`planner`) start them through the placement wrapper."""
+    `wrappers` (per role `guidance`/`planner`) start them through the placement wrapper, and the bench plays
+    the world with placement `world`."""
     wrappers = wrappers or {}
     sched = SCHEDULES[name]
     base = free_base_port()
@@ -265,15 +267,16 @@ def run_schedule(name: str, preset: str, frames: int, warmup: int, *, standins: 
             pub = node.publisher("sensors/frame")
             missed = 0
             t_start = None
-            for n in range(warmup + frames):
-                if n == warmup:
-                    t_start = time.monotonic()
-                pub.put(source.frame(n))
-                with col.cond:
-                    if not col.cond.wait_for(lambda n=n: n in col.plans, timeout=30.0):
-                        missed += 1
-                        stack.check()
-            t_end = time.monotonic()
+            with placed_self(world or Placement()):
+                for n in range(warmup + frames):
+                    if n == warmup:
+                        t_start = time.monotonic()
+                    pub.put(source.frame(n))
+                    with col.cond:
+                        if not col.cond.wait_for(lambda n=n: n in col.plans, timeout=30.0):
+                            missed += 1
+                            stack.check()
+                t_end = time.monotonic()
             time.sleep(0.2)  # guidance of the last frame (async) may still be on its way
         finally:
             node.close()
@@ -377,13 +380,13 @@ def bench_multirate(preset: str = "tiny", frames: int = 200, warmup: int = 10, *
     `placement` `units` starts guidance and planner with the CPU placement deploy/systemd declares (separate
     cores), `none` without, as before issue 14."""
     places = variant_placements(placement)
-    wrappers = {role: wrapper(p) for role, p in places.items()}
+    wrappers = {role: wrapper(p) for role, p in places.items() if role != "world"}
     env = {PRESET_ENV: preset, DEVICE_ENV: device}
     if checkpoint_dir:
         env[CKPT_ENV] = str(checkpoint_dir)
     result: dict[str, Any] = {"frames": frames, "models": "standins" if standins else (
         f"checkpoint {checkpoint_dir}" if checkpoint_dir else f"untrained {preset}"),
-        "placement": {role: p.describe() for role, p in places.items()}}
+        "placement": {role: p.describe() for role, p in places.items()}}  # world: the bench process itself
     with tempfile.TemporaryDirectory(prefix="mimir-bench-multirate-") as tmp:
         for name in schedules:
             if progress:
@@ -391,7 +394,7 @@ def bench_multirate(preset: str = "tiny", frames: int = 200, warmup: int = 10, *
             log_dir = Path(tmp) / name
             log_dir.mkdir()
             result[name] = run_schedule(name, preset, frames, warmup, standins=standins, env=env, log_dir=log_dir,
-                                        wrappers=wrappers)
+                                        wrappers=wrappers, world=places["world"])
         if recorder_s > 0:
             if progress:
                 progress("recorder at 10 Hz")

@@ -28,11 +28,11 @@ from typing import Any
 import numpy as np
 
 from runtime.node import Node
-from runtime.placement import Placement, apply_to_process, current
+from runtime.placement import Placement
 from runtime.supervisor import start_process, stop_process_groups
 from runtime.tools import bench_multirate as mr
 from runtime.tools.bench_transport import _one_config, transport_messages
-from runtime.tools.placement_variants import variant_placements, wrapper
+from runtime.tools.placement_variants import placed_self, variant_placements, wrapper
 from runtime.transport import LocalNetwork, free_base_port
 from schemas.messages import Plan
 
@@ -48,19 +48,6 @@ def background_load(n: int, log_dir: Path) -> Any:
         yield [p.pid for p in procs]
     finally:
         stop_process_groups(procs, timeout_s=2.0)
-
-
-@contextlib.contextmanager
-def placed_self(p: Placement) -> Any:
-    """Run the block with every thread of this process placed as `p`, then put back what it had."""
-    before = current(0)
-    warnings = apply_to_process(p, os.getpid()) if not p.empty() else []
-    try:
-        yield warnings
-    finally:
-        if not p.empty():
-            restore = Placement(cpus=before.cpus, nice=before.nice, policy=before.policy, priority=before.priority)
-            apply_to_process(restore, os.getpid())
 
 
 def _pct(values: list[float]) -> dict[str, float | int]:
@@ -134,10 +121,11 @@ def e2e_under(
             pub = node.publisher("sensors/frame")
             warmup = int(rate_hz * 2)
             total = warmup + int(seconds * rate_hz)
-            t0 = time.monotonic()
-            for n in range(total):
-                pub.put(source.frame(n))
-                time.sleep(max(0.0, t0 + (n + 1) / rate_hz - time.monotonic()))
+            with placed_self(places.get("world", Placement())):  # the bench plays the world unit
+                t0 = time.monotonic()
+                for n in range(total):
+                    pub.put(source.frame(n))
+                    time.sleep(max(0.0, t0 + (n + 1) / rate_hz - time.monotonic()))
             time.sleep(0.5)
             stack.check()
         finally:
