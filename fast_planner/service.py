@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +32,7 @@ from schemas.messages import Guidance, SensorFrame
 
 log = logging.getLogger("mimir.fast_planner")
 LOCKSTEP_GUIDANCE = ("own", "previous")
+SWITCH_INTERVAL_S = 0.0005
 WAKE_EARLY_S = 0.001  # realtime: the budget's deadline is aimed this much early (the wake-up latency)
 STUCK_AFTER_S = 10.0
 
@@ -313,6 +315,9 @@ def build_model(args: argparse.Namespace) -> PlannerModel:
 
 def run(args: argparse.Namespace) -> int:
     setup_process(args, "fast_planner")
+    # a woken waiter (the frame thread at its budget's deadline) takes the GIL back from a busy thread after at
+    # most this long instead of CPython's 5 ms: the wait for guidance then ends on time, not up to 5 ms late
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     set_torch_threads(args.threads)
     model = build_model(args)
     node = Node("fast_planner", args.namespace, network_from_args(args))
