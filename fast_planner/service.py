@@ -14,6 +14,7 @@ import logging
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 from fast_planner.step import PlannerModel, guidance_sample, plan_frame
@@ -75,6 +76,9 @@ class PlannerService:
         # of frame n computes (on its own core) while the planner plans n; still deterministic for replay
         self.pipelined = mode == "lockstep" and lockstep_guidance == "previous"
         self._pending: dict[int, GuidanceSample] = {}
+        # guidance the cache refused as stale that may belong to a new episode whose first frame this planner has
+        # not seen yet (a fast guidance on its own core gets there first); see _readopt_early
+        self._early: deque[tuple[Guidance, GuidanceSample]] = deque(maxlen=4)
         self.budget = GuidanceBudget(guidance_budget_s, cap_s=budget_cap_s)
         self._clock = clock
         self._wait = wait or (lambda cond, timeout: cond.wait(timeout))
@@ -105,6 +109,8 @@ class PlannerService:
             return
         with self._cond:
             self._guidance_alive = alive
+            if alive:  # a (re)started guidance can deliver again: no longer treated as stalled
+                self.budget.resume()
             self._cond.notify_all()
         log.warning("guidance %s", "is alive" if alive else "died (liveliness token deleted)")
 
@@ -126,6 +132,8 @@ class PlannerService:
                 verdict = "accepted"
             else:
                 verdict = self.cache.update_guidance(sample)
+                if verdict == "stale_or_duplicate":
+                    self._early.append((msg, sample))
             if verdict == "accepted":
                 self._latest_guidance = max(self._latest_guidance, msg.frame_id)
                 self._cond.notify_all()
@@ -133,6 +141,16 @@ class PlannerService:
             self.node.stats.record("guidance_delay", delay * 1e3)
         if verdict != "accepted":
             self.node.reject(f"guidance_{verdict}", "guidance", f"frame {msg.frame_id}")
+
+    def _readopt_early(self, frame: SensorFrame) -> None:
+        """After an episode reset (lock held): guidance computed from this very frame (same frame id and stamp,
+        created after it) that arrived before it and was refused against the old episode goes into the cache."""
+        for msg, sample in self._early:
+            same = msg.frame_id == frame.frame_id and msg.stamp_ns == frame.stamp_ns
+            if same and msg.mono_ns >= frame.mono_ns and self.cache.update_guidance(sample) == "accepted":
+                self._latest_guidance = max(self._latest_guidance, msg.frame_id)
+                self.node.stats.count("guidance_readopted")
+        self._early.clear()
 
     def scheduled(self, frame_id: int) -> bool:
         """A frame whose own guidance is due (n % k == 0); k = 0 (free-running guidance) schedules none."""
@@ -167,8 +185,9 @@ class PlannerService:
                     break
                 self._wait(self._cond, left)
 
-    def _wait_for_guidance(self, frame: SensorFrame) -> float | None:
-        """Wait, bounded, for the guidance of a scheduled frame; -> the budget it had (s), None if not scheduled.
+    def _wait_for_guidance(self, frame: SensorFrame) -> tuple[float, float] | None:
+        """Wait, bounded, for the guidance of a scheduled frame; -> (the budget it had in s, when the wait began:
+        after the budget was computed, so the bookkeeping is not counted as waiting), None if not scheduled.
 
         lockstep: up to --lockstep-wait from now. realtime: until the frame's mono + the budget, so time the frame
         spent reaching the planner counts against it. Either way no wait once guidance is known dead."""
@@ -189,13 +208,14 @@ class PlannerService:
                 deadline = frame.mono_ns / 1e9 + max(0.0, budget - WAKE_EARLY_S)
                 if parts.stalled:
                     self.node.stats.count("guidance_stalled_frames")
+            t_begin = self._clock()
             while self._latest_guidance < frame.frame_id and self._guidance_alive:
                 left = deadline - self._clock()
                 if left <= 0:
                     self.node.stats.count("guidance_wait_timeouts")
                     break
                 self._wait(self._cond, left)
-        return budget
+        return budget, t_begin
 
     # --- the frame loop ----------------------------------------------------------------------------------------
     def on_frame(self, frame: SensorFrame) -> None:
@@ -213,6 +233,7 @@ class PlannerService:
                 self._frame_mono.clear()
                 self._pending.clear()
                 self._latest_guidance = -1
+                self._readopt_early(frame)
         elif self._last_frame >= 0 and frame.frame_id > self._last_frame + 1:
             stats.frames_dropped += frame.frame_id - self._last_frame - 1
         self._last_frame = frame.frame_id
@@ -246,7 +267,7 @@ class PlannerService:
         with self._cond:
             self.budget.observe_own(self._clock() - t_work)
             if waited is not None:
-                self._account_scheduled(plan.guidance_mode == "fresh", waited, t_wait, t_work)
+                self._account_scheduled(plan.guidance_mode == "fresh", waited[0], waited[1], t_work)
 
     def _account_scheduled(self, fresh: bool, budget_s: float, t_wait: float, t_work: float) -> None:
         """Stats of one scheduled frame (lock held): budget, wait, fresh fraction, the worst wait past it."""

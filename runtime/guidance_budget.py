@@ -111,6 +111,10 @@ class GuidanceBudget:
         if not fresh:
             self._misses_since_guidance += 1
 
+    def resume(self) -> None:
+        """The guidance announced itself (its liveliness token appeared): stop treating it as stalled."""
+        self._misses_since_guidance = 0
+
     @property
     def stalled(self) -> bool:
         return self.fixed_s is None and self._misses_since_guidance >= self.stall_after

@@ -337,3 +337,38 @@ def test_the_demo_report_shows_the_guidance_wait() -> None:
     text = markdown_report(report, [])
     assert "## Guidance wait (planner)" in text and "budget 50.0 ms, fresh 0.0% of 2 scheduled" in text
     assert guidance_report(NodeStats("fast_planner").snapshot()) is None
+
+
+def test_a_restarted_guidance_is_no_longer_stalled() -> None:
+    b = GuidanceBudget(stall_after=2)
+    feed(b, 0.5, 0.03, 0.04)
+    b.observe_outcome(fresh=False)
+    b.observe_outcome(fresh=False)
+    assert b.stalled
+    b.resume()  # the service calls this when the guidance's liveliness token appears
+    assert not b.stalled and b.budget_s() > 0
+
+
+def test_guidance_of_a_new_episode_that_arrives_before_its_frame_is_not_lost() -> None:
+    """A fast guidance can answer frame 0 of a new episode before the planner has seen that frame; the cache then
+    refuses it as stale (frame 0 after frame 4), and the planner must not wait for it again after the reset."""
+    node, clock = FakeNode(), FakeClock()
+    svc = PlannerService(
+        node, make_planner(), mode="lockstep", every_k=2, lockstep_wait_s=30.0, clock=clock.now, wait=clock.wait
+    )
+    for n in range(5):
+        f = frame_at(n, clock.t)
+        if n % 2 == 0:
+            svc.on_guidance(guidance_for(f))
+        svc.on_frame(f)
+        clock.t += 0.1
+    assert clock.waits == []
+    first = synthetic_frame(0, 0.1, episode=1)
+    first.mono_ns = int(round(clock.t * 1e9))
+    g = guidance_for(first)  # computed from the new frame 0, here before the planner's frame thread gets it
+    g.mono_ns = first.mono_ns + 1000
+    svc.on_guidance(g)
+    assert "guidance_stale_or_duplicate" in node.rejects
+    svc.on_frame(first)
+    assert clock.waits == [] and node.pub.sent[-1].guidance_mode == "fresh"
+    assert node.stats.counters["guidance_readopted"] == 1
