@@ -45,8 +45,9 @@ class NodeStats:
     that pauses between episodes still reports its cost); FPS is the processing rate over the last `window_s`.
     """
 
-    def __init__(self, node: str, window_s: float = 5.0, max_samples: int = 4096,
-                 expected_hz: Mapping[str, float] | None = None) -> None:
+    def __init__(
+        self, node: str, window_s: float = 5.0, max_samples: int = 4096, expected_hz: Mapping[str, float] | None = None
+    ) -> None:
         self.node = node
         # declared rates of the topics this node subscribes to (default: its row of the process table)
         self.expected_hz = dict(expected_rates(node) if expected_hz is None else expected_hz)
@@ -62,6 +63,7 @@ class NodeStats:
         self.frames_dropped = 0
         self.rejected: Counter[str] = Counter()
         self.counters: Counter[str] = Counter()
+        self.gauges: dict[str, float] = {}
 
     def record(self, module: str, ms: float) -> None:
         now = time.monotonic()
@@ -101,14 +103,21 @@ class NodeStats:
         hz, slow = {}, []
         for topic, times in self._received.items():
             hz[topic] = sum(1 for t in times if t >= lo) / self.window_s
-            if now - self._first_received[topic] >= self.window_s and \
-                    hz[topic] < MIN_RATE_RATIO * self.expected_hz[topic]:
+            if (
+                now - self._first_received[topic] >= self.window_s
+                and hz[topic] < MIN_RATE_RATIO * self.expected_hz[topic]
+            ):
                 slow.append(topic)
         return hz, sorted(slow)
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
             self.counters[name] += n
+
+    def set_gauges(self, values: Mapping[str, float]) -> None:
+        """Latest values of derived quantities (the planner's guidance budget, fresh fraction, worst wait)."""
+        with self._lock:
+            self.gauges.update({k: float(v) for k, v in values.items()})
 
     def reject(self, reason: str) -> None:
         with self._lock:
@@ -141,6 +150,7 @@ class NodeStats:
                 frames_dropped=self.frames_dropped,
                 rejected=dict(self.rejected),
                 counters=dict(self.counters),
+                gauges=dict(self.gauges),
                 rss_mb=rss_mb(),
                 topic_hz=topic_hz,
                 slow_topics=slow,

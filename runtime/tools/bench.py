@@ -30,10 +30,13 @@ import numpy as np
 
 from perception.checkpoint import SHIPPED_DIR
 from perception.runtime_options import ONNX_DIR_ENV, RUNTIME_ENV, RUNTIMES, check_runtime
+from runtime.guidance_budget import parse_budget
 from runtime.tools import bench_multirate as mr
+from runtime.tools.bench_budget import bench_guidance_budget
 from runtime.tools.bench_goal_cache import bench_goal_cache
 from runtime.tools.bench_inference import bench_inference
 from runtime.tools.bench_multirate import bench_multirate
+from runtime.tools.bench_placement import bench_placement
 from runtime.tools.bench_recording import bench_crash_recovery, bench_write
 from runtime.tools.bench_runtimes import VARIANTS as RUNTIME_VARIANTS
 from runtime.tools.bench_runtimes import bench_runtimes
@@ -254,10 +257,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runtimes", default=",".join(RUNTIME_VARIANTS),
                         help="runtimes section: comma list of variants compared with eager")
     parser.add_argument("--onnx-dir", default=None, help="ONNX export directory (default: the cache)")
+    parser.add_argument("--placement-variants", default="none,units",
+                        help="placement: comma list of none, units, affinity, nice-10, affinity_nice-10, affinity_rr")
+    parser.add_argument("--multirate-placement", default="units", choices=("units", "none"),
+                        help="multirate: start guidance and planner with the units' CPU placement (default) or none")
+    parser.add_argument("--schedules", default=None,
+                        help="multirate: comma list of k1,k2,k2_overlap,k1_overlap,async (default: all)")
+    parser.add_argument("--budget-rates", default="2,10", help="guidance_budget: world rates (Hz), comma list")
+    parser.add_argument("--budget-compare", default="0.02",
+                        help="guidance_budget: fixed budgets (s) to run beside auto, comma list ('' for none)")
+    parser.add_argument("--budget-seconds", type=float, default=None,
+                        help="guidance_budget: measured seconds per rate (default 60, --quick 15)")
+    parser.add_argument("--rounds", type=int, default=2, help="placement: interleaved rounds of all variants")
+
 
 
 SECTIONS = ("codec", "goal_cache", "networks", "transport", "multirate")
-ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording", "runtimes")  # the last five only with --only
+ALL_SECTIONS = (*SECTIONS, "scaling", "sensors", "inference", "recording", "runtimes", "placement",
+                "guidance_budget")  # all but SECTIONS: only with --only
 
 
 def _progress(text: str) -> None:
@@ -316,6 +333,7 @@ def run(args: argparse.Namespace) -> int:
         frames = args.frames or (30 if quick else 200)
         rec_s = args.recorder_seconds if args.recorder_seconds is not None else (3.0 if quick else 10.0)
         result["multirate"] = bench_multirate(preset, frames, standins=args.standins, device=args.device,
+                                              placement=args.multirate_placement,
                                               checkpoint_dir=ckpt, recorder_s=rec_s, progress=_progress)
     if "scaling" in sections:
         _progress("scaling (vocabulary size, anchors)")
@@ -332,6 +350,29 @@ def run(args: argparse.Namespace) -> int:
         _progress(f"network runtimes ({','.join(variants)}; ONNX export and torch.compile take a minute)")
         result["runtimes"] = bench_runtimes(preset, ckpt, variants, rounds=20 if quick else 150,
                                             onnx_dir=args.onnx_dir)
+    if "placement" in sections:
+        placements = tuple(v.strip() for v in args.placement_variants.split(",") if v.strip())
+        if args.rounds < 1:
+            raise ValueError(f"--rounds must be >= 1, got {args.rounds}")
+        result["placement"] = bench_placement(
+            placements, rounds=args.rounds, n_transport=100 if quick else 500, e2e_seconds=4.0 if quick else 10.0,
+            standins=args.standins, checkpoint_dir=resolve_checkpoint_dir(preset, args.checkpoint_dir),
+            progress=_progress)
+    if "guidance_budget" in sections:
+        try:
+            rates = tuple(float(r) for r in args.budget_rates.split(",") if r.strip())
+        except ValueError:
+            raise ValueError(f"--budget-rates must be a comma list of Hz, got {args.budget_rates!r}") from None
+        if not rates or min(rates) <= 0:
+            raise ValueError(f"--budget-rates must be positive rates in Hz, got {args.budget_rates!r}")
+        seconds = args.budget_seconds if args.budget_seconds is not None else (15.0 if quick else 60.0)
+        if seconds <= 0:
+            raise ValueError(f"--budget-seconds must be > 0, got {seconds}")
+        compare = tuple(b.strip() for b in args.budget_compare.split(",") if b.strip())
+        for b in compare:
+            parse_budget(b)  # one line on a bad value, before any process starts
+        result["guidance_budget"] = bench_guidance_budget(rates, seconds, budgets=("auto", *compare),
+                                                          progress=_progress)
     if "recording" in sections:
         _progress("recorder write cost and crash recovery")
         with tempfile.TemporaryDirectory(prefix="mimir-bench-recording-") as tmp:
