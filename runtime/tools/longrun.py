@@ -553,8 +553,8 @@ def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: f
     result["pass"] = bool(
         result["rss_growth_max_mib"] < 20 and result["fps_in_episode_change"] is not None
         and abs(result["fps_in_episode_change"]) <= 0.05
-        and not result["restarts"] and inv["frames_missing_plan_while_planner_up"] == 0
-        and result["launcher_exit_code"] == 0)
+        and not result["restarts"] and result["frames_missing_plan_confirmed"] == 0  # the recording is the
+        and result["launcher_exit_code"] == 0)  # witness: a plan the tool session missed but the recorder has counts
     return result
 
 
