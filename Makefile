@@ -30,7 +30,8 @@ clean:
 	rm -rf $(VENV) runs .pytest_cache
 
 # Reproduce the shipped tiny checkpoint (seed 0): dataset of ~25k train samples from 860 expert episodes, then
-# guidance (3 epochs) and planner (2 epochs) trained side by side (1 thread each), then copied to checkpoints/tiny/.
+# guidance (3 epochs), then the planner (2 epochs) on that guidance's own goals, one DDIM step (1 thread each), then
+# copied to checkpoints/tiny/.
 # See docs/results.md for timings.
 TRAIN_SCENARIOS := highway,merge,exit,roundabout,intersection,racetrack,two-way
 checkpoint: $(STAMP)
@@ -54,8 +55,8 @@ BASELINE_FILES := baseline_diffusiondrive.pt baseline_goalflow.pt baseline_mimir
 baselines: $(STAMP)
 	mkdir -p runs/train-tiny
 	for f in guidance.pt planner.pt vocabulary.npz; do cp -n checkpoints/tiny/$$f runs/train-tiny/; done
-	$(BIN)/mimir train baseline diffusiondrive $(BASE_ARGS) --epochs 2
-	$(BIN)/mimir train baseline goalflow $(BASE_ARGS) --epochs 2
+	$(BIN)/mimir train baseline diffusiondrive $(BASE_ARGS) --epochs 2 --set infer_steps=1
+	$(BIN)/mimir train baseline goalflow $(BASE_ARGS) --epochs 2 --set infer_steps=1
 	$(BIN)/mimir train baseline mimir-gaussian $(BASE_ARGS) --epochs 2
 	$(BIN)/mimir train baseline mlp $(BASE_ARGS) --epochs 3
 	$(BIN)/mimir train baseline transfuser $(BASE_ARGS) --epochs 2

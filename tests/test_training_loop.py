@@ -146,6 +146,17 @@ def test_config_set_overrides(tmp_path, dataset, capsys) -> None:
     assert "noise must be one of" in capsys.readouterr().err
 
 
+def test_checkpoint_train_runs_the_shipped_recipe(tmp_path, dataset) -> None:
+    """`mimir checkpoint train` (what `make checkpoint` runs): guidance first, then the planner on that
+    guidance's own goals, saved to plan with one DDIM step."""
+    out = tmp_path / "ck"
+    assert cli_main(["checkpoint", "train", "--data", str(dataset), "--out", str(out), "--guidance-epochs", "1",
+                     "--planner-epochs", "1", "--vocab-size", "32", "--max-steps", "1", "--no-install"]) == 0
+    cfg = read_checkpoint(out / "planner.pt", "planner")["config"]
+    assert cfg["guidance_goal_share"] == 1.0 and cfg["infer_steps"] == 1
+    assert (out / "planner_goals.npz").is_file() and (out / "timing.json").is_file()
+
+
 def _run_ddp(dataset: Path, out: Path, timeout_s: float) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
