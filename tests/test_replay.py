@@ -51,3 +51,25 @@ def test_replay_detects_a_different_model(tmp_path: Path) -> None:
             p.add_(0.05 * torch.randn_like(p))
     report = replay_planner(RECORDING, net)
     assert report.mismatches, "a perturbed planner must not replay cleanly"
+
+
+def test_causal_order_puts_each_input_before_its_output() -> None:
+    """The recorder's arrival order is not causal (a plan can arrive before its frame); the replay's order is."""
+    from runtime.recording import iter_messages
+    from runtime.tools.replay import causal_order
+    from schemas.codec import decode
+    from schemas.messages import Plan, SensorFrame
+
+    def first_plan_before_frame(messages) -> bool:
+        seen: set[int] = set()
+        for topic, payload in messages:
+            if topic.endswith("sensors/frame"):
+                seen.add(decode(payload, SensorFrame).frame_id)
+            elif topic.endswith("/plan") and decode(payload, Plan).frame_id not in seen:
+                return True
+        return False
+
+    arrival = [(t, p) for t, _log, _pub, p in iter_messages(RECORDING)]
+    ordered = list(causal_order(RECORDING))
+    assert sorted(ordered) == sorted(arrival)  # nothing lost or added
+    assert not first_plan_before_frame(ordered)

@@ -1,17 +1,20 @@
 """`mimir replay FILE --node fast_planner|slow_guidance`: process replay, the regression test of models and cache.
 
-The recorded inputs of one node are fed, in recording order, through the same per-frame functions the node
-runs (`fast_planner.step.plan_frame`, `slow_guidance.step.compute_guidance`), and every output is compared
-with the recorded one within tolerances; timing fields (mono_ns, latencies) are ignored. For the planner the
-recorded guidance is replayed too, and each frame is planned at the point where its recorded plan appears, so
-the cache holds exactly the guidance the live planner had.
+The recorded inputs of one node are fed, in the order they were made (`causal_order`), through the same
+per-frame functions the node runs (`fast_planner.step.plan_frame`, `slow_guidance.step.compute_guidance`),
+and every output is compared with the recorded one within tolerances; timing fields (mono_ns, latencies)
+are ignored. For the planner the recorded guidance is replayed too, and each frame is planned at the point
+where its recorded plan queried the cache, so the cache holds exactly the guidance the live planner had.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import heapq
 import json
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -91,6 +94,35 @@ def _compare(report: ReplayReport, cfg: ReplayConfig, frame: int, recorded: Any,
         _diff(report, frame, name, getattr(recorded, name), getattr(got, name), tol)
 
 
+REORDER_WINDOW_NS = 2_000_000_000  # how far a message may arrive behind one published after it
+
+
+def causal_order(path: str | Path) -> Iterator[tuple[str, bytes]]:
+    """(topic, payload) of a recording in the order the messages were made, not received.
+
+    The recorder writes in arrival order, which is not causal when it runs on a busier core than the planner
+    (the shipped units give it Nice=10): a planner's plan of frame n can arrive before frame n, or before the
+    guidance it used. Messages are ordered by their senders' monotonic publish time instead (one machine, one
+    clock); a plan by the moment the planner queried its cache (publish time minus its model time), since
+    guidance arriving while the network ran was not used. A bounded buffer (REORDER_WINDOW_NS of publish
+    time) keeps long recordings streaming."""
+    heap: list[tuple[int, int, str, bytes]] = []
+    newest = 0
+    for seq, (topic, _log_ns, pub_ns, payload) in enumerate(iter_messages(path)):
+        newest = max(newest, pub_ns)
+        key = pub_ns
+        if topic.endswith("/plan"):
+            with contextlib.suppress(MessageError):
+                key = pub_ns - int(decode(payload, Plan).latency_ms * 1e6)
+        heapq.heappush(heap, (key, seq, topic, payload))
+        while heap and heap[0][0] < newest - REORDER_WINDOW_NS:
+            _k, _s, t, p = heapq.heappop(heap)
+            yield t, p
+    while heap:
+        _k, _s, t, p = heapq.heappop(heap)
+        yield t, p
+
+
 def replay_planner(path: str | Path, model: Any, every_k: int = 2, extension: str = "dac",
                    cfg: ReplayConfig = REPLAY_CONFIGS["fast_planner"]) -> ReplayReport:
     report = ReplayReport("fast_planner")
@@ -98,7 +130,7 @@ def replay_planner(path: str | Path, model: Any, every_k: int = 2, extension: st
     stats = NodeStats("replay")
     frames: dict[int, SensorFrame] = {}
     episode = None
-    for topic, _log, _pub, payload in iter_messages(path):
+    for topic, payload in causal_order(path):
         suffix = topic.split("/", 2)[-1]
         try:
             if suffix == "episode":
@@ -135,7 +167,7 @@ def replay_guidance(path: str | Path, model: Any,
     report = ReplayReport("slow_guidance")
     stats = NodeStats("replay")
     frames: dict[tuple[int, int], SensorFrame] = {}
-    for topic, _log, _pub, payload in iter_messages(path):
+    for topic, payload in causal_order(path):
         suffix = topic.split("/", 2)[-1]
         try:
             if suffix == "sensors/frame":
