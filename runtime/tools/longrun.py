@@ -121,7 +121,7 @@ class Launch:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "runtime.cli", "launch", "--profile", str(profile), "--run-dir",
              str(run_dir / "launch"), "--status-every", "60"],
-            cwd=Path(__file__).resolve().parents[1], env=env, stdout=self.log, stderr=subprocess.STDOUT,
+            cwd=Path(__file__).resolve().parents[2], env=env, stdout=self.log, stderr=subprocess.STDOUT,
             start_new_session=True)
         self._offset = 0
         self.events: list[dict[str, Any]] = []
@@ -397,7 +397,7 @@ def rss_of(pids: dict[str, int | None]) -> dict[str, int | None]:
 
 # -- the two runs ------------------------------------------------------------------------------------------
 def _start(run_dir: Path | None, rate: float, minutes: float) -> tuple[Path, Launch, Watcher]:
-    # absolute: the launcher child runs in the package directory, where a relative --run-dir means nothing
+    # absolute: the launcher child runs in the repository root, not where this was started
     run_dir = Path(run_dir or tempfile.mkdtemp(prefix="mimir-longrun-")).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     launch = Launch(run_dir, write_profile(run_dir, rate, episodes_for(minutes, 15.0), 15.0))
