@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "chaos": ("runtime.tools.longrun", "the real stack for minutes under seeded random faults; invariants counted"),
     "soak": ("runtime.tools.longrun", "the real stack for minutes: RSS growth, FPS drift, restarts, a plan per frame "
              "(--standins: stand-in models and a synthetic world)"),
-    "checkpoint train": ("training.make_checkpoint", "train the shipped checkpoint (guidance + planner side by side)"),
+    "checkpoint train": ("training.make_checkpoint", "train the shipped checkpoint (guidance, then the planner on its goals)"),
     "checkpoint convert": ("training.checkpoint_cli", "rewrite trusted legacy pickle checkpoints as safetensors"),
     "checkpoint check": ("training.checkpoint_cli", "verify checkpoint files (format, digest, vocabulary)"),
     "record": ("runtime.recorder", "record a live stack to MCAP"),
