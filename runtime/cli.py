@@ -32,7 +32,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "the real stack for minutes: RSS growth, FPS drift, restarts, a plan per frame "
         "(--standins: stand-in models and a synthetic world)",
     ),
-    "checkpoint train": ("training.make_checkpoint", "train the shipped checkpoint (guidance + planner side by side)"),
+    "checkpoint train": (
+        "training.make_checkpoint",
+        "train the shipped checkpoint (guidance, then the planner on its goals)",
+    ),
     "checkpoint convert": ("training.checkpoint_cli", "rewrite trusted legacy pickle checkpoints as safetensors"),
     "checkpoint check": ("training.checkpoint_cli", "verify checkpoint files (format, digest, vocabulary)"),
     "onnx export": ("runtime.tools.onnx_export", "export the networks' ONNX graphs for `--runtime onnx` ahead of time"),
