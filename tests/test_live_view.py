@@ -146,6 +146,12 @@ def test_a_foxglove_client_watches_the_live_view(tmp_path: Path) -> None:
         time.sleep(0.5)
         feeder.start()
         got = asyncio.run(_watch(live.url))
+        feeder.stop.set()
+        feeder.join(timeout=10)
+        deadline = time.monotonic() + 10  # let the last plans in flight reach the recorder before it closes
+        while time.monotonic() < deadline and recorder.mcap.counters()["messages_per_topic"].get(
+                "mimir/default/viz/plan_stats", 0) < feeder.sent:
+            time.sleep(0.05)
     finally:
         feeder.stop.set()
         feeder.join(timeout=10)
