@@ -1,7 +1,8 @@
 """The node base: one zenoh session per process, typed publishers/subscribers, liveliness, stats, shutdown.
 
-Model work never runs inside zenoh callbacks: each subscription is a zenoh RingChannel (latest-only by default)
-drained by a worker thread that decodes, validates, counts rejects by reason and then calls the handler.
+Model work never runs inside zenoh callbacks: zenoh's callback only decodes and validates a sample (counting
+rejects by reason) and puts the message into the subscription's LatestRing (latest-only by default); a worker
+thread per subscription drains the ring and calls the handler.
 """
 
 from __future__ import annotations
@@ -131,7 +132,12 @@ class Node:
         ring = LatestRing(depth)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            msg = self._decode(sample, msg_type, topic)
+            try:
+                msg = self._decode(sample, msg_type, topic)
+            except Exception:  # never raise into zenoh's thread; a decoder bug is counted, not fatal
+                self.stats.reject("decode_error")
+                log.exception("%s: decoding a sample on %s failed", self.name, topic)
+                return
             if msg is not None and ring.put(msg):
                 self.stats.count(f"superseded:{topic}")
 
