@@ -81,7 +81,8 @@ class _Monitor:
         self.node.close()
 
 
-def _pct(values: list[float]) -> dict[str, float | int]:
+def latency_summary(values: list[float]) -> dict[str, float | int]:
+    """p50, p99, max and n of a list of latencies (n only when it is empty): the benches' common row."""
     a = np.asarray(values, dtype=np.float64)
     if a.size == 0:
         return {"n": 0}
@@ -106,7 +107,7 @@ def _window(plans: list[tuple[float, int, str, float]], every_k: int, period_ms:
         "scheduled_fresh": fresh,
         "fresh_fraction": fresh / len(scheduled) if scheduled else None,
         "modes": modes,
-        "e2e_ms": _pct(e2e),
+        "e2e_ms": latency_summary(e2e),
         "e2e_over_period": sum(1 for e in e2e if e > period_ms),
     }
 

@@ -25,12 +25,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from runtime.node import Node
 from runtime.placement import Placement
 from runtime.supervisor import start_process, stop_process_groups
 from runtime.tools import bench_multirate as mr
+from runtime.tools.bench_budget import latency_summary
 from runtime.tools.bench_transport import _one_config, transport_messages
 from runtime.tools.placement_variants import placed_self, variant_placements, wrapper
 from runtime.transport import LocalNetwork, free_base_port
@@ -48,18 +47,6 @@ def background_load(n: int, log_dir: Path) -> Any:
         yield [p.pid for p in procs]
     finally:
         stop_process_groups(procs, timeout_s=2.0)
-
-
-def _pct(values: list[float]) -> dict[str, float | int]:
-    a = np.asarray(values, dtype=np.float64)
-    if a.size == 0:
-        return {"n": 0}
-    return {
-        "p50": float(np.percentile(a, 50)),
-        "p99": float(np.percentile(a, 99)),
-        "max": float(a.max()),
-        "n": int(a.size),
-    }
 
 
 def transport_under(places: dict[str, Placement], n: int, gap_s: float = 0.002) -> dict[str, Any]:
@@ -138,7 +125,7 @@ def e2e_under(
         "rate_hz": rate_hz,
         "frames": total - warmup,
         "plans": len(measured),
-        "e2e_ms": _pct([e for e, _ in measured.values()]),
+        "e2e_ms": latency_summary([e for e, _ in measured.values()]),
         "fresh_fraction_scheduled": fresh / len(scheduled) if scheduled else None,
         "period_ms": 1e3 / rate_hz,
     }
