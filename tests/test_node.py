@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +74,10 @@ def test_typed_pubsub_rejects_and_liveliness(network: LocalNetwork) -> None:
         planner.close()
 
 
-def test_ring_channel_keeps_only_the_newest(network: LocalNetwork) -> None:
+@contextlib.contextmanager
+def busy_frame_subscriber(network: LocalNetwork) -> Iterator[tuple[Node, Node, list[int], threading.Event]]:
+    """A world node and a planner node whose frame handler (ring of 1) blocks on each frame until released:
+    -> (world, planner, frame ids handled, release)."""
     world = Node("world", network=network, stats_period_s=0)
     planner = Node("fast_planner", network=network, stats_period_s=0)
     got: list[int] = []
@@ -85,6 +90,15 @@ def test_ring_channel_keeps_only_the_newest(network: LocalNetwork) -> None:
     try:
         planner.subscribe("sensors/frame", slow, depth=1)
         time.sleep(0.8)
+        yield world, planner, got, release
+    finally:
+        release.set()
+        world.close()
+        planner.close()
+
+
+def test_ring_channel_keeps_only_the_newest(network: LocalNetwork) -> None:
+    with busy_frame_subscriber(network) as (world, planner, got, release):
         pub = world.publisher("sensors/frame")
         pub.put(synthetic_frame(0, 0.5))
         assert wait_until(lambda: got == [0])
@@ -97,27 +111,12 @@ def test_ring_channel_keeps_only_the_newest(network: LocalNetwork) -> None:
         assert got == [0, 29]
         # counted, not silently lost (28 if every frame arrived; the transport may itself drop some in a burst)
         assert 1 <= planner.stats.counters["superseded:sensors/frame"] <= 28
-    finally:
-        release.set()
-        world.close()
-        planner.close()
 
 
 def test_garbage_flood_does_not_displace_a_valid_message(network: LocalNetwork) -> None:
     """Malformed payloads are dropped on arrival, before the ring: the valid frame waiting behind a busy handler
     is still delivered (the chaos run lost a real frame to a burst of garbage on sensors/frame)."""
-    world = Node("world", network=network, stats_period_s=0)
-    planner = Node("fast_planner", network=network, stats_period_s=0)
-    got: list[int] = []
-    release = threading.Event()
-
-    def slow(msg) -> None:
-        got.append(msg.frame_id)
-        release.wait(5.0)
-
-    try:
-        planner.subscribe("sensors/frame", slow, depth=1)
-        time.sleep(0.8)
+    with busy_frame_subscriber(network) as (world, planner, got, release):
         pub = world.publisher("sensors/frame")
         raw = world.session.declare_publisher(key("default", "sensors/frame"))
         pub.put(synthetic_frame(0, 0.5))
@@ -128,10 +127,6 @@ def test_garbage_flood_does_not_displace_a_valid_message(network: LocalNetwork) 
         assert wait_until(lambda: sum(planner.stats.rejected.values()) == 60)
         release.set()
         assert wait_until(lambda: got == [0, 1])
-    finally:
-        release.set()
-        world.close()
-        planner.close()
 
 
 def test_stats_published_at_one_hertz(network: LocalNetwork) -> None:
