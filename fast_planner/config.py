@@ -55,6 +55,9 @@ class PlannerConfig(PerceptionBackedConfig):
     # Share of training samples planned with the trained guidance network's own (mu, b) on that sample (Mimir's
     # recipe; `mimir train planner --goals guidance.pt`), the rest with the synthetic goals above.
     guidance_goal_share: float = 0.0
+    # Inference: a goal term in mode selection. W > 0 picks the candidate maximising log score + W * log
+    # Laplace(end | mu, b) instead of the top score (GoalFlow picks the candidate nearest its goal); 0 = top score.
+    goal_select_weight: float = 0.0
     # loss weights (DiffusionDrive: cls 10, reg 8 per layer, trajectory x 12)
     w_cls: float = 10.0
     w_reg: float = 8.0
@@ -73,6 +76,8 @@ class PlannerConfig(PerceptionBackedConfig):
         self.goal_noise_b_range = tuple(self.goal_noise_b_range)  # type: ignore[assignment]
         if self.goal_b_median is not None:
             self.goal_b_median = tuple(self.goal_b_median)  # type: ignore[assignment]
+        if not self.goal_select_weight >= 0:
+            raise ValueError(f"goal_select_weight must be >= 0, got {self.goal_select_weight!r}")
         if self.noise not in NOISE_KINDS or self.output_ref not in OUTPUT_REFS:
             raise ValueError(f"noise must be one of {NOISE_KINDS} and output_ref one of {OUTPUT_REFS}")
 

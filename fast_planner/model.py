@@ -103,6 +103,18 @@ def b_features(b: torch.Tensor, w: int) -> torch.Tensor:
     return torch.cat((sine_embed(b, w // 2, scale_m=B_EMBED_SCALE_M), torch.log(b.clamp(min=1e-3))), dim=-1)
 
 
+def select_mode(scores: np.ndarray, candidates: np.ndarray, mu: np.ndarray | None, b: np.ndarray | None,
+                weight: float) -> int:
+    """The index of the plan to drive: the top-scoring candidate, or with weight W > 0 and a goal the one
+    maximising log score + W * log Laplace(end | mu, b) (b None: 1 m; b floored at 0.1 m). A confident goal then
+    picks the mode that ends near it; an uncertain one (large b) leaves the classifier's choice."""
+    if weight <= 0 or mu is None:
+        return int(np.argmax(scores))
+    scale = np.maximum(np.ones(2) if b is None else np.asarray(b, np.float64).reshape(2), 0.1)
+    ll = -(np.abs(candidates[:, -1, :2] - np.asarray(mu, np.float64).reshape(2)) / scale).sum(axis=1)
+    return int(np.argmax(np.log(np.maximum(scores, 1e-6)) + weight * ll))
+
+
 class DecoderLayer(nn.Module):
     """One cascade layer; returns refined query, class logits (B,A) and trajectories (B,A,T,3).
 
@@ -377,10 +389,10 @@ class PlannerNet(nn.Module):
         t3 = time.perf_counter()
         if was_training:
             self.train()
-        scores = torch.sigmoid(logits[0])
-        best = int(scores.argmax())
+        scores = torch.sigmoid(logits[0]).cpu().numpy()
         cands = traj[0].float().cpu().numpy()
-        return {"poses": cands[best].copy(), "candidate_scores": scores.cpu().numpy(), "candidates": cands,
+        best = select_mode(scores, cands, mu, b, self.cfg.goal_select_weight)
+        return {"poses": cands[best].copy(), "candidate_scores": scores, "candidates": cands,
                 "best_index": best, "timings": {"perception": (t1 - t0) * 1e3, "injection": (t2 - t1) * 1e3,
                                                 "diffusion": (t3 - t2) * 1e3}}
 

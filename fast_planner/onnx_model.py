@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fast_planner.model import PlannerNet, diffusion_noise
+from fast_planner.model import PlannerNet, diffusion_noise, select_mode
 from perception.encoder import PerceptionOutput, check_input_shapes, prepare_inputs
 from perception.onnx_runtime import (
     OnnxGraph,
@@ -170,7 +170,7 @@ class OnnxPlanner:
         t2 = time.perf_counter()
         scores = out["scores"]
         cands = out["trajectories"]
-        best = int(scores.argmax())
+        best = select_mode(scores, cands, mu, b, self.cfg.goal_select_weight)
         return {
             "poses": cands[best].copy(),
             "candidate_scores": scores,

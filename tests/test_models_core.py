@@ -8,7 +8,7 @@ import torch
 
 from fast_planner.config import LEGACY_DEFAULTS, PlannerConfig
 from fast_planner.loss import planner_loss
-from fast_planner.model import PlannerNet, diffusion_noise, load_planner
+from fast_planner.model import PlannerNet, diffusion_noise, load_planner, select_mode
 from perception.encoder import prepare_inputs
 from perception.sampling import ego_xy_to_grid, sample_bev
 from schemas.presets import get_preset
@@ -203,6 +203,33 @@ def test_goal_gate_pulls_the_plan_end_onto_mu(data, vocab) -> None:
         np.testing.assert_allclose(cands[:, -1, :2], np.broadcast_to(mu, (20, 2)), atol=1e-3)
     free = net.infer(sample, mu=None)["candidates"]
     assert not np.allclose(free[:, -1, :2], 30.0)
+
+
+def test_goal_term_in_mode_selection_follows_a_confident_goal_only() -> None:
+    cands = np.zeros((3, 8, 3))
+    cands[:, -1, :2] = [[40.0, 0.0], [40.0, 4.0], [40.0, -4.0]]
+    scores = np.array([0.6, 0.3, 0.1])
+    mu = np.array([40.0, 3.5])
+    assert select_mode(scores, cands, mu, np.array([0.5, 0.5]), 0.0) == 0  # weight 0: the top score
+    assert select_mode(scores, cands, None, None, 1.0) == 0  # no goal: the top score
+    assert select_mode(scores, cands, mu, np.array([0.5, 0.5]), 1.0) == 1  # confident goal: the mode ending there
+    assert select_mode(scores, cands, mu, np.array([50.0, 50.0]), 1.0) == 0  # uncertain goal: the classifier's
+
+
+def test_goal_select_weight_reaches_the_plan(data, vocab) -> None:
+    torch.manual_seed(0)
+    net = PlannerNet(PlannerConfig.from_preset(PRESET), vocab.anchors, vocab.vocab_id).eval()
+    sample = {k: v[0] for k, v in data.items()}
+    mu, b = np.array([30.0, 6.0]), np.array([0.3, 0.3])
+    top = net.infer(sample, mu=mu, b=b)
+    net.cfg.goal_select_weight = 5.0
+    out = net.infer(sample, mu=mu, b=b)
+    ends = out["candidates"][:, -1, :2]
+    assert out["best_index"] == select_mode(out["candidate_scores"], out["candidates"], mu, b, 5.0)
+    assert np.abs(ends[out["best_index"]] - mu).sum() <= np.abs(ends[top["best_index"]] - mu).sum()
+    np.testing.assert_array_equal(out["poses"], out["candidates"][out["best_index"]])
+    with pytest.raises(ValueError, match="goal_select_weight"):
+        PlannerConfig.from_preset(PRESET, goal_select_weight=-1.0)
 
 
 def test_legacy_planner_config_keeps_its_behaviour() -> None:

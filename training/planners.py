@@ -217,7 +217,6 @@ class DiffusionPlanner(EvalPlanner):
         self.guided = self.guidance is not None
         self.seed: int | None = seed  # None: a new noise seed every call (ablation only; the runtime uses 0)
         self._calls = 0
-        self.goal_weight = 0.0
         self.preset = _preset_of(planner.cfg.perception)
         if self.guidance is not None:
             gp = _preset_of(self.guidance.cfg.perception)
@@ -247,13 +246,7 @@ class DiffusionPlanner(EvalPlanner):
             b = None if self.goal_source == "raw" else np.asarray(goal[1], np.float32).reshape(2)
         self._calls += 1
         seed = self.seed if self.seed is not None else 1_000_003 * self._calls
-        out = self.planner.infer(sample, mu, b, seed=seed)
-        if self.goal_weight > 0 and mu is not None:
-            scale = np.maximum(b if b is not None else np.ones(2), 0.1)
-            ll = -(np.abs(out["candidates"][:, -1, :2] - mu) / scale).sum(axis=1)
-            pick = np.log(np.maximum(out["candidate_scores"], 1e-6)) + self.goal_weight * ll
-            return check_poses(out["candidates"][int(np.argmax(pick))])
-        return check_poses(out["poses"])
+        return check_poses(self.planner.infer(sample, mu, b, seed=seed)["poses"])
 
     def apply_options(self, opts: dict[str, str]) -> None:
         """Inference options of a planner variant (see VARIANT_KEYS); the weights stay as trained."""
@@ -266,15 +259,16 @@ class DiffusionPlanner(EvalPlanner):
             if "seed" in opts:
                 self.seed = None if opts["seed"] == "frame" else int(opts["seed"])
             if "goal_weight" in opts:
-                self.goal_weight = float(opts["goal_weight"])
+                cfg.goal_select_weight = float(opts["goal_weight"])
         except ValueError as e:
             raise ValueError(f"planner {self.name!r}: {e}") from None
         if "noise" in opts:
             if opts["noise"] not in NOISE_KINDS:
                 raise ValueError(f"planner {self.name!r}: noise must be one of {', '.join(NOISE_KINDS)}")
             cfg.noise = opts["noise"]
-        if not 0 <= cfg.trunc_t < cfg.num_train_timesteps or cfg.infer_steps < 1:
-            raise ValueError(f"planner {self.name!r}: need 0 <= trunc_t < {cfg.num_train_timesteps} and steps >= 1")
+        if not 0 <= cfg.trunc_t < cfg.num_train_timesteps or cfg.infer_steps < 1 or not cfg.goal_select_weight >= 0:
+            raise ValueError(f"planner {self.name!r}: need 0 <= trunc_t < {cfg.num_train_timesteps}, steps >= 1 "
+                             "and goal_weight >= 0")
 
 
 def _scene_planner(name: str) -> ScenePlanner:
