@@ -56,6 +56,9 @@ def test_planners_share_samples(tmp_path: Path, ck: Path) -> None:
     assert all(row["n"] == 1 and 0 <= row["epdms"] <= 1 for row in r["rows"].values())
     assert r["rows"]["expert"]["pdms"] >= r["rows"]["cv"]["pdms"] - 0.5
     assert "| cv | 1 |" in md
+    sw = r["rows"]["mimir"]["mode_switch"]  # the diffusion rows report whether their driven mode changed
+    assert sw["n"] == 1 and sw["rate"] in (0.0, 1.0) and r["rows"]["cv"]["mode_switch"] is None
+    assert "mode switches" in md
     written = ablate.plot_report(r, tmp_path / "plots")
     assert len(written) == 1 and Path(written[0]).stat().st_size > 1000
 

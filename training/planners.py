@@ -216,6 +216,7 @@ class DiffusionPlanner(EvalPlanner):
         self.goal_source = goal_source
         self.guided = self.guidance is not None
         self.seed: int | None = seed  # None: a new noise seed every call (ablation only; the runtime uses 0)
+        self.last_mode: int | None = None
         self._calls = 0
         self.preset = _preset_of(planner.cfg.perception)
         if self.guidance is not None:
@@ -246,7 +247,10 @@ class DiffusionPlanner(EvalPlanner):
             b = None if self.goal_source == "raw" else np.asarray(goal[1], np.float32).reshape(2)
         self._calls += 1
         seed = self.seed if self.seed is not None else 1_000_003 * self._calls
-        return check_poses(self.planner.infer(sample, mu, b, seed=seed)["poses"])
+        self.last_mode = None  # which anchor's candidate was driven (the open-loop table's mode switches)
+        out = self.planner.infer(sample, mu, b, seed=seed)
+        self.last_mode = int(out["best_index"])
+        return check_poses(out["poses"])
 
     def apply_options(self, opts: dict[str, str]) -> None:
         """Inference options of a planner variant (see VARIANT_KEYS); the weights stay as trained."""

@@ -66,13 +66,35 @@ def planners_job(job: dict[str, Any]) -> dict[str, Any]:
                 return plan_single_rate(pl, frame, scene, out["counters"], hook)
 
             t0 = time.perf_counter()
-            prev, poses = plan(step - STRIDE), plan(step)
+            prev = plan(step - STRIDE)
+            mode_prev = getattr(pl, "last_mode", None)
+            poses = plan(step)
+            mode_now = getattr(pl, "last_mode", None)
             out["plan_s"][name] = out["plan_s"].get(name, 0.0) + time.perf_counter() - t0
             t0 = time.perf_counter()
             res = score_trajectory(frames.scene(step), poses, previous_poses=prev)
             out["score_s"] += time.perf_counter() - t0
-            out["by"][name].append({"step": step, **res.as_dict()})
+            # did the driven mode (anchor) change from the plan 0.5 s earlier? (diffusion planners; EC's main cause)
+            switch = None if mode_prev is None or mode_now is None else float(mode_prev != mode_now)
+            out["by"][name].append({"step": step, **res.as_dict(), "mode_switch": switch})
     return out
+
+
+def mode_switch_summary(recs: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """How often the driven mode changed from the plan 0.5 s earlier, and EC with and without a change (None for
+    planners without modes)."""
+    pairs = [(x["mode_switch"], x.get("ec")) for x in recs if x.get("mode_switch") is not None]
+    if not pairs:
+        return None
+    sw = np.array([s for s, _ in pairs])
+    ec = np.array([np.nan if e is None else e for _, e in pairs], dtype=np.float64)
+
+    def ec_where(mask: np.ndarray) -> float | None:
+        v = ec[mask & np.isfinite(ec)]
+        return float(v.mean()) if v.size else None
+
+    return {"n": int(sw.size), "rate": float(sw.mean()), "ec_kept": ec_where(sw == 0),
+            "ec_switched": ec_where(sw == 1)}
 
 
 def table(args: argparse.Namespace, planners: tuple[str, ...] | None = None) -> dict[str, Any]:
@@ -92,6 +114,7 @@ def table(args: argparse.Namespace, planners: tuple[str, ...] | None = None) -> 
         rows[p]["sample_epdms"] = [x.get("epdms") for x in recs]
         rows[p]["sample_hc"] = [x.get("hc") for x in recs]
         rows[p]["sample_ec"] = [x.get("ec") for x in recs]
+        rows[p]["mode_switch"] = mode_switch_summary(recs)
     merged = getattr(args, "merge_from", None) if planners is None else None
     if merged:  # rows of planners scored earlier on the same samples (same source, seeds and sample count)
         old = json.loads(Path(merged).read_text())
@@ -123,6 +146,12 @@ def markdown(report: dict[str, Any]) -> list[str]:
     for p, r in report["rows"].items():
         lines.append(f"| {p} | {r['n']} | {fmt(r['pdms'])} | {fmt(r['epdms'])} ± {fmt(r['epdms_ci95'])} | "
                      + " | ".join(metric_cols(r["metrics"])) + " |")
+    switches = [(p, r["mode_switch"]) for p, r in report["rows"].items() if r.get("mode_switch")]
+    if switches:
+        lines.append("\n| planner | mode switches (vs 0.5 s earlier) | EC, mode kept | EC, mode switched |")
+        lines.append("|---|---|---|---|")
+        for p, m in switches:
+            lines.append(f"| {p} | {m['rate']:.2f} (n = {m['n']}) | {fmt(m['ec_kept'])} | {fmt(m['ec_switched'])} |")
     for k, d in report.get("paired", {}).items():
         if d and d.get("pdms"):
             a, e = d["pdms"], d["epdms"]
