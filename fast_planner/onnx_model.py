@@ -20,30 +20,22 @@ from torch import nn
 from fast_planner.model import PlannerNet, diffusion_noise, select_mode
 from perception.encoder import PerceptionOutput, check_input_shapes, prepare_inputs
 from perception.onnx_runtime import (
+    PERCEPTION_INPUTS,
     OnnxGraph,
+    PerceptionGraph,
     export_graph,
     export_mode,
     fingerprint,
+    perception_example,
     resolve_export,
     to_numpy,
 )
 
 KIND = "planner"
 PARTS = ("perception", "decoder")
-PERCEPTION_INPUTS = ("camera", "lidar", "ego_status")
 PERCEPTION_OUTPUTS = ("bev", "ego_query", "agent_queries")
 DECODER_INPUTS = ("bev", "ego_query", "agent_queries", "noise", "mu", "b", "has_goal")
 DECODER_OUTPUTS = ("scores", "trajectories")
-
-
-class _Perception(nn.Module):
-    def __init__(self, net: PlannerNet) -> None:
-        super().__init__()
-        self.net = net
-
-    def forward(self, camera: torch.Tensor, lidar: torch.Tensor, ego_status: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        per = self.net.encode({"camera": camera, "lidar": lidar, "ego_status": ego_status}, with_aux=False)
-        return per.bev, per.ego_query, per.agent_queries
 
 
 class _Decoder(nn.Module):
@@ -75,17 +67,10 @@ def planner_fingerprint(net: PlannerNet) -> str:
 
 def _example(net: PlannerNet) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """Example inputs of both graphs at the preset's shapes (batch 1), for tracing."""
-    pc = net.cfg.perception
-    h, w = pc.camera_hw
-    bh, bw = pc.bev_hw
     dev = net.anchors.device
-    per_in = {
-        "camera": torch.zeros(1, 3, h, w, device=dev),
-        "lidar": torch.zeros(1, 1, bh, bw, device=dev),
-        "ego_status": torch.zeros(1, 8, device=dev),
-    }
+    per_in = perception_example(net.cfg.perception, dev)
     with torch.no_grad():
-        bev, ego, agents = _Perception(net)(**per_in)
+        bev, ego, agents = PerceptionGraph(net, PERCEPTION_OUTPUTS)(**per_in)
     dec_in = {
         "bev": bev,
         "ego_query": ego,
@@ -106,7 +91,12 @@ def export_planner(net: PlannerNet, paths: dict[str, Path]) -> None:
     with export_mode():
         per_in, dec_in = _example(net)
         export_graph(
-            _Perception(net), tuple(per_in.values()), PERCEPTION_INPUTS, PERCEPTION_OUTPUTS, paths["perception"], fp
+            PerceptionGraph(net, PERCEPTION_OUTPUTS),
+            tuple(per_in.values()),
+            PERCEPTION_INPUTS,
+            PERCEPTION_OUTPUTS,
+            paths["perception"],
+            fp,
         )
         export_graph(_Decoder(net), tuple(dec_in.values()), DECODER_INPUTS, DECODER_OUTPUTS, paths["decoder"], fp)
 

@@ -178,6 +178,31 @@ def to_numpy(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float32)
 
 
+PERCEPTION_INPUTS = ("camera", "lidar", "ego_status")
+
+
+class PerceptionGraph(nn.Module):
+    """A network's perception encoder as one exportable graph, shared by the planner and the guidance:
+    (camera, lidar, ego_status) -> the `PerceptionOutput` fields named in `outputs`, in that order."""
+
+    def __init__(self, net: nn.Module, outputs: Sequence[str]) -> None:
+        super().__init__()
+        self.net = net
+        self.outputs = tuple(outputs)
+
+    def forward(self, camera: torch.Tensor, lidar: torch.Tensor, ego_status: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        per = self.net.encode({"camera": camera, "lidar": lidar, "ego_status": ego_status}, with_aux=False)
+        return tuple(getattr(per, name) for name in self.outputs)
+
+
+def perception_example(pc: Any, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """Zero inputs of a perception graph at the preset's shapes (batch 1), for tracing; `pc` a PerceptionConfig."""
+    h, w = pc.camera_hw
+    bh, bw = pc.bev_hw
+    return {"camera": torch.zeros(1, 3, h, w, device=device), "lidar": torch.zeros(1, 1, bh, bw, device=device),
+            "ego_status": torch.zeros(1, 8, device=device)}
+
+
 @contextlib.contextmanager
 def export_mode() -> Any:
     """What export needs from PyTorch: the native multi-head-attention fast path off (the exporter cannot

@@ -17,10 +17,13 @@ from torch.nn import functional as F
 
 from perception.encoder import PerceptionOutput, check_input_shapes, prepare_inputs
 from perception.onnx_runtime import (
+    PERCEPTION_INPUTS,
     OnnxGraph,
+    PerceptionGraph,
     export_graph,
     export_mode,
     fingerprint,
+    perception_example,
     resolve_export,
     to_numpy,
 )
@@ -28,7 +31,6 @@ from slow_guidance.model import GuidanceNet
 
 KIND = "guidance"
 PARTS = ("perception", "scorer", "uncertainty")
-PERCEPTION_INPUTS = ("camera", "lidar", "ego_status")
 PERCEPTION_OUTPUTS = ("bev", "tokens", "ego_query", "agent_queries")
 SCORER_INPUTS = ("bev", "tokens", "ego_query", "agent_queries", "ego_status")
 SCORER_OUTPUTS = ("dac_scores", "goal_scores", "raw_goal")
@@ -40,16 +42,6 @@ def _per(
     bev: torch.Tensor, tokens: torch.Tensor, ego_query: torch.Tensor, agent_queries: torch.Tensor
 ) -> PerceptionOutput:
     return PerceptionOutput(bev=bev, tokens=tokens, ego_query=ego_query, agent_queries=agent_queries)
-
-
-class _Perception(nn.Module):
-    def __init__(self, net: GuidanceNet) -> None:
-        super().__init__()
-        self.net = net
-
-    def forward(self, camera: torch.Tensor, lidar: torch.Tensor, ego_status: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        per = self.net.encode({"camera": camera, "lidar": lidar, "ego_status": ego_status}, with_aux=False)
-        return per.bev, per.tokens, per.ego_query, per.agent_queries
 
 
 class _Scorer(nn.Module):
@@ -95,14 +87,13 @@ def export_guidance(net: GuidanceNet, paths: dict[str, Path]) -> None:
     """Write the three graphs of `net` to `paths` (`perception`, `scorer`, `uncertainty`)."""
     net.eval()
     fp = guidance_fingerprint(net)
-    pc = net.cfg.perception
-    h, w = pc.camera_hw
-    bh, bw = pc.bev_hw
     dev = net.vocab_xy.device
-    cam, lid, ego = torch.zeros(1, 3, h, w, device=dev), torch.zeros(1, 1, bh, bw, device=dev), torch.zeros(1, 8)
+    example = perception_example(net.cfg.perception, dev)
+    ego = example["ego_status"]
+    graph = PerceptionGraph(net, PERCEPTION_OUTPUTS)
     with export_mode():
-        export_graph(_Perception(net), (cam, lid, ego), PERCEPTION_INPUTS, PERCEPTION_OUTPUTS, paths["perception"], fp)
-        per = _Perception(net)(cam, lid, ego)
+        export_graph(graph, tuple(example.values()), PERCEPTION_INPUTS, PERCEPTION_OUTPUTS, paths["perception"], fp)
+        per = graph(**example)
         export_graph(_Scorer(net), (*per, ego), SCORER_INPUTS, SCORER_OUTPUTS, paths["scorer"], fp)
         raw_goal = torch.tensor([[30.0, 0.0]], device=dev)
         export_graph(
