@@ -53,6 +53,7 @@ def test_planners_share_samples(tmp_path: Path, ck: Path) -> None:
                     "1", "--pairs", "mimir@noise=none~mimir", progress=True)
     assert list(r["rows"]) == ["cv", "mimir", "expert", "mimir@noise=none"]
     assert r["paired"]["mimir@noise=none-mimir"]["ec"]["n"] == 1 and "HC" in md
+    assert r["paired"]["mimir@noise=none-mimir"]["episode_pdms"]["n"] == 1 and "over episode means" in md
     assert all(row["n"] == 1 and 0 <= row["epdms"] <= 1 for row in r["rows"].values())
     assert r["rows"]["expert"]["pdms"] >= r["rows"]["cv"]["pdms"] - 0.5
     assert "| cv | 1 |" in md

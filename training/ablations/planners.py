@@ -110,6 +110,7 @@ def table(args: argparse.Namespace, planners: tuple[str, ...] | None = None) -> 
         rows[p]["plan_s"] = sum(r["plan_s"].get(p, 0.0) for r in results if not r.get("dropped"))
         rows[p]["episode_epdms"] = [mean_records(r["by"][p]).get("epdms") for r in results
                                     if not r.get("dropped")]
+        rows[p]["episode_pdms"] = [mean_records(r["by"][p]).get("pdms") for r in results if not r.get("dropped")]
         rows[p]["sample_pdms"] = [x.get("pdms") for x in recs]
         rows[p]["sample_epdms"] = [x.get("epdms") for x in recs]
         rows[p]["sample_hc"] = [x.get("hc") for x in recs]
@@ -134,6 +135,9 @@ def table(args: argparse.Namespace, planners: tuple[str, ...] | None = None) -> 
             raise ValueError(f"--pairs {pair!r}: give A~B with both planners among the rows")
         pairs[f"{a}-{b}"] = {k: paired(rows[a].get(f"sample_{k}", []), rows[b].get(f"sample_{k}", []))
                              for k in ("pdms", "epdms", "hc", "ec")}
+        # samples of one episode are correlated: the same difference over episode means is the honest interval
+        pairs[f"{a}-{b}"].update({f"episode_{k}": paired(rows[a].get(f"episode_{k}", []),
+                                                          rows[b].get(f"episode_{k}", [])) for k in ("pdms", "epdms")})
     return {"table": "planners", "protocol": "open", "rows": rows, "merged_from": merged, "paired": pairs,
             **meta(args, results)}
 
@@ -157,8 +161,13 @@ def markdown(report: dict[str, Any]) -> list[str]:
             a, e = d["pdms"], d["epdms"]
             extra = "".join(f", {m.upper()} {d[m]['mean']:+.3f} ± {fmt(d[m]['ci95'], 3)}" for m in ("hc", "ec")
                             if d.get(m))
+            ep = ""
+            if d.get("episode_pdms") and d.get("episode_epdms"):
+                ea, ee = d["episode_pdms"], d["episode_epdms"]
+                ep = (f"; over episode means: PDMS {ea['mean']:+.4f} ± {fmt(ea['ci95'], 4)}, EPDMS {ee['mean']:+.4f} "
+                      f"± {fmt(ee['ci95'], 4)} (n={ea['n']} episodes)")
             lines.append(f"\npaired {k}: PDMS {a['mean']:+.4f} ± {fmt(a['ci95'], 4)}, EPDMS {e['mean']:+.4f} ± "
-                         f"{fmt(e['ci95'], 4)}{extra} (n={a['n']}; PDMS wins {a['wins']}, losses {a['losses']})")
+                         f"{fmt(e['ci95'], 4)}{extra} (n={a['n']}; PDMS wins {a['wins']}, losses {a['losses']}){ep}")
     return lines
 
 
