@@ -156,6 +156,9 @@ def test_goal_response_on_a_tiny_dataset(tmp_path: Path, ck: Path, capsys: pytes
     rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--planners", "cv",
                    "--json", str(tmp_path / "cv.json")])
     assert rc == 2 and "privileged scene" in capsys.readouterr().err
+    rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--lat-shift", "-1",
+                   "--json", str(tmp_path / "bad.json")])
+    assert rc == 2 and "--lat-shift" in capsys.readouterr().err
 
 
 def test_markdown_handles_missing_values() -> None:

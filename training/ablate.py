@@ -79,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="horizon: the latest plan the cache extrapolates from: the planner's plan of frame "
                         "t-1 (default) or the logged ego motion after t-1 (privileged diagnostic)")
     parser.add_argument("--max-samples", type=int, default=None, help="goals: at most N samples, spread")
+    parser.add_argument("--lat-shift", type=float, default=None, help="goal-response: lateral goal shift in metres "
+                        "(default 5)")
+    parser.add_argument("--lon-shift", type=float, default=None, help="goal-response: longitudinal goal shift in "
+                        "metres (default 10)")
     parser.add_argument("--plot-dir", default=None, help="goals/planners/horizon: write PNG plots here")
     parser.add_argument("--bev-examples", type=int, default=4)
     parser.add_argument("--checkpoint-dir", default=None)

@@ -37,7 +37,8 @@ def _errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return float(d.mean()), float(d[-1])
 
 
-def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray) -> dict[str, Any]:
+def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray, lat_shift_m: float = LAT_SHIFT_M,
+                    lon_shift_m: float = LON_SHIFT_M) -> dict[str, Any]:
     """ADE goal-free / oracle / guidance and the per-metre end shifts of one sample (see the module docstring)."""
     def plan(goal: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
         return check_poses(pl.plan(sample, None, goal))
@@ -53,7 +54,7 @@ def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray) -
     for b in RESPONSE_B:
         bb = np.full(2, b)
         base = plan((end, bb))[-1, :2]
-        for axis, name, shift in ((1, "lat", LAT_SHIFT_M), (0, "lon", LON_SHIFT_M)):
+        for axis, name, shift in ((1, "lat", lat_shift_m), (0, "lon", lon_shift_m)):
             moved = []
             for sign in (1.0, -1.0):
                 goal = end.copy()
@@ -78,6 +79,10 @@ def _mean_ci(v: np.ndarray) -> tuple[float, float]:
 def table(args: argparse.Namespace) -> dict[str, Any]:
     if not args.data:
         raise ValueError("the goal-response table needs --data DIR (a dataset with the logged 4 s trajectory)")
+    lat = float(getattr(args, "lat_shift", None) or LAT_SHIFT_M)
+    lon = float(getattr(args, "lon_shift", None) or LON_SHIFT_M)
+    if not (np.isfinite(lat) and np.isfinite(lon) and lat > 0 and lon > 0):
+        raise ValueError(f"--lat-shift and --lon-shift must be > 0 metres, got {lat:g} and {lon:g}")
     reader = SampleReader(args.data)
     idx = spread(list(range(len(reader))), args.max_samples or 250)
 
@@ -85,8 +90,8 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
     if names == list(ALL_PLANNERS):  # the --planners default is every row; here only the learned diffusion ones
         names = ["diffusiondrive", "goalflow", "mimir"]
     report: dict[str, Any] = {"table": "goal-response", "data": args.data, "checkpoint_dir": args.checkpoint_dir,
-                              "oracle_b": ORACLE_B, "response_b": list(RESPONSE_B), "lat_shift_m": LAT_SHIFT_M,
-                              "lon_shift_m": LON_SHIFT_M, "rows": {}}
+                              "oracle_b": ORACLE_B, "response_b": list(RESPONSE_B), "lat_shift_m": lat,
+                              "lon_shift_m": lon, "rows": {}}
     for name in names:
         pl = get_planner(name, args.checkpoint_dir, getattr(args, "device", "cpu"))
         if not pl.uses_sample:
@@ -95,7 +100,7 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
         for i in tqdm(idx, desc=f"goal-response {name}", disable=args.no_progress, dynamic_ncols=True):
             s = reader[i]
             sample = {k: s[k] for k in ("camera", "lidar_bev", "ego_status")}
-            recs.append(sample_response(pl, sample, np.asarray(s["trajectory"], np.float64)))
+            recs.append(sample_response(pl, sample, np.asarray(s["trajectory"], np.float64), lat, lon))
         row: dict[str, Any] = {"n": len(recs), "per_sample": recs}
         for err in ("ade", "fde"):
             none = np.array([r[f"{err}_none"] for r in recs])
