@@ -156,7 +156,7 @@ def test_goal_response_on_a_tiny_dataset(tmp_path: Path, ck: Path, capsys: pytes
     rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--planners", "cv",
                    "--json", str(tmp_path / "cv.json")])
     assert rc == 2 and "privileged scene" in capsys.readouterr().err
-    rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--lat-shift", "-1",
+    rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--lat-shift", "0",
                    "--json", str(tmp_path / "bad.json")])
     assert rc == 2 and "--lat-shift" in capsys.readouterr().err
 

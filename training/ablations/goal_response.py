@@ -79,8 +79,8 @@ def _mean_ci(v: np.ndarray) -> tuple[float, float]:
 def table(args: argparse.Namespace) -> dict[str, Any]:
     if not args.data:
         raise ValueError("the goal-response table needs --data DIR (a dataset with the logged 4 s trajectory)")
-    lat = float(getattr(args, "lat_shift", None) or LAT_SHIFT_M)
-    lon = float(getattr(args, "lon_shift", None) or LON_SHIFT_M)
+    lat, lon = (float(v if v is not None else default) for v, default in
+                ((getattr(args, "lat_shift", None), LAT_SHIFT_M), (getattr(args, "lon_shift", None), LON_SHIFT_M)))
     if not (np.isfinite(lat) and np.isfinite(lon) and lat > 0 and lon > 0):
         raise ValueError(f"--lat-shift and --lon-shift must be > 0 metres, got {lat:g} and {lon:g}")
     reader = SampleReader(args.data)
