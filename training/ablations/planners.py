@@ -74,7 +74,7 @@ def planners_job(job: dict[str, Any]) -> dict[str, Any]:
             t0 = time.perf_counter()
             res = score_trajectory(frames.scene(step), poses, previous_poses=prev)
             out["score_s"] += time.perf_counter() - t0
-            # did the driven mode (anchor) change from the plan 0.5 s earlier? (diffusion planners; EC's main cause)
+            # did the driven mode (anchor) change from the plan 0.5 s earlier? (diffusion rows: does it explain EC?)
             switch = None if mode_prev is None or mode_now is None else float(mode_prev != mode_now)
             out["by"][name].append({"step": step, **res.as_dict(), "mode_switch": switch})
     return out
