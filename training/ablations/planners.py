@@ -108,9 +108,9 @@ def table(args: argparse.Namespace, planners: tuple[str, ...] | None = None) -> 
         recs = [x for r in results if not r.get("dropped") for x in r["by"][p]]
         rows[p] = row(recs)
         rows[p]["plan_s"] = sum(r["plan_s"].get(p, 0.0) for r in results if not r.get("dropped"))
-        rows[p]["episode_epdms"] = [mean_records(r["by"][p]).get("epdms") for r in results
-                                    if not r.get("dropped")]
-        rows[p]["episode_pdms"] = [mean_records(r["by"][p]).get("pdms") for r in results if not r.get("dropped")]
+        episode_means = [mean_records(r["by"][p]) for r in results if not r.get("dropped")]
+        rows[p]["episode_epdms"] = [m.get("epdms") for m in episode_means]
+        rows[p]["episode_pdms"] = [m.get("pdms") for m in episode_means]
         rows[p]["sample_pdms"] = [x.get("pdms") for x in recs]
         rows[p]["sample_epdms"] = [x.get("epdms") for x in recs]
         rows[p]["sample_hc"] = [x.get("hc") for x in recs]
