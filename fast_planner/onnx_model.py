@@ -61,8 +61,13 @@ class _Decoder(nn.Module):
         return torch.sigmoid(logits[0]), traj[0]
 
 
+# config fields applied after the graphs (numpy, in `infer`): changing them needs no new export
+POST_GRAPH_FIELDS = ("goal_select_weight",)
+
+
 def planner_fingerprint(net: PlannerNet) -> str:
-    return fingerprint(net, net.cfg.to_dict(), {"kind": KIND})
+    config = {k: v for k, v in net.cfg.to_dict().items() if k not in POST_GRAPH_FIELDS}
+    return fingerprint(net, config, {"kind": KIND})
 
 
 def _example(net: PlannerNet) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:

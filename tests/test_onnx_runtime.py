@@ -91,6 +91,15 @@ def test_fingerprint_follows_the_weights() -> None:
     assert paths["decoder"] == Path(f"/x/planner-{before}.decoder.onnx")
 
 
+def test_fingerprint_ignores_the_mode_selection_weight_only() -> None:
+    net = mr.planner_net("tiny")
+    before = planner_fingerprint(net)
+    net.cfg.goal_select_weight = 1.0  # applied after the graphs: the same export serves it
+    assert planner_fingerprint(net) == before
+    net.cfg.infer_steps += 1  # traced into the decoder graph: a new export
+    assert planner_fingerprint(net) != before
+
+
 def test_default_dir_comes_from_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setenv(ONNX_DIR_ENV, str(tmp_path))
     assert default_onnx_dir() == tmp_path
