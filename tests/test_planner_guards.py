@@ -136,3 +136,28 @@ def test_attached_head_is_its_own_file(net: PlannerNet, tmp_path: Path, fake_che
     shutil.copy(fake_checkpoints / "baseline_goalflow.safetensors", other)
     with pytest.raises(ValueError, match="trained on another planner"):
         load_score_head(score_head_path(planner), other)
+
+
+def test_head_weight_variants(tmp_path: Path, fake_checkpoints: Path) -> None:
+    """`@w_dac=` / `@w_nc=` / `@w_ep=` set the head's selection weights on that row only; bad values are one line."""
+    from fast_planner.score_head import SCORE_HEAD_KIND, file_digest
+    from modelio.checkpoint import checkpoint_payload, write_checkpoint_file
+    from training.planners import load_planner_by_name
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(fake_checkpoints, ckpt)
+    planner = ckpt / "planner.safetensors"
+    head = _head(load_planner(planner))
+    write_checkpoint_file(score_head_path(planner), checkpoint_payload(
+        SCORE_HEAD_KIND, "tiny", head.cfg.to_dict(), head, vocab_id="", vocabulary=None, anchors=None,
+        manifest_hash=None, planner_digest=file_digest(planner)))
+    tuned = load_planner_by_name("mimir@w_nc=3@w_dac=0.5", ckpt)
+    cfg = tuned.planner.score_head.cfg  # type: ignore[attr-defined]
+    assert (cfg.w_dac, cfg.w_nc, cfg.w_ep) == (0.5, 3.0, 1.0)
+    plain = load_planner_by_name("mimir", ckpt).planner.score_head.cfg  # type: ignore[attr-defined]
+    assert (plain.w_dac, plain.w_nc, plain.w_ep) == (1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="w_nc must be >= 0") as e:
+        load_planner_by_name("mimir@w_nc=-1", ckpt)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="needs a score head"):
+        load_planner_by_name("mimir@head=0@w_ep=2", ckpt)

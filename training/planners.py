@@ -78,9 +78,11 @@ def default_checkpoint_dir(preset: str = DEFAULT_PRESET) -> Path:
 # mimir@noise=none@trunc_t=0 or diffusiondrive@dir=runs/old. Keys: dir (checkpoint dir of this row), trunc_t,
 # steps (DDIM steps), noise (iid, smooth, none), seed (an integer, or "frame": a new seed every call),
 # goal_weight (W > 0: pick the candidate maximising log score + W * log Laplace(end | mu, b), a goal term in mode
-# selection; GoalFlow picks the candidate nearest its goal).
+# selection; GoalFlow picks the candidate nearest its goal), head (0: no score head), w_dac / w_nc / w_ep (the
+# score head's selection weights, fast_planner/score_head.py).
+HEAD_WEIGHT_KEYS = ("w_dac", "w_nc", "w_ep")
 VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed", "goal_weight", "goal_check", "map_select",
-                "map_threshold", "head")
+                "map_threshold", "head", *HEAD_WEIGHT_KEYS)
 
 
 def split_variant(name: str) -> tuple[str, dict[str, str]]:
@@ -283,6 +285,15 @@ class DiffusionPlanner(EvalPlanner):
                     self.planner.attach_score_head(None)
                 elif self.planner.score_head is None:
                     raise ValueError("head=1 but the planner has no score head file beside it")
+            for key in HEAD_WEIGHT_KEYS:
+                if key in opts:
+                    head = self.planner.score_head
+                    if head is None:
+                        raise ValueError(f"{key} needs a score head, and this planner has none (or head=0)")
+                    weight = float(opts[key])
+                    if not weight >= 0:
+                        raise ValueError(f"{key} must be >= 0, got {opts[key]!r}")
+                    setattr(head.cfg, key, weight)
             if "map_threshold" in opts:
                 cfg.map_threshold = float(opts["map_threshold"])
                 if not 0.0 < cfg.map_threshold < 1.0:
