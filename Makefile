@@ -90,5 +90,5 @@ PY39 ?= $(or $(shell ls $(HOME)/.pyenv/versions/3.9*/bin/python 2>/dev/null | he
 navsim-env:
 	@test -n "$(PY39)" || (echo "navsim-env: no python3.9 found; set PY39=/path/to/python3.9" >&2; exit 2)
 	@test -x .venv39/bin/python || $(PY39) -m venv .venv39
-	.venv39/bin/python -m pip install -q numpy==1.23.4 opencv-python-headless==4.9.0.80 pillow msgpack \
+	.venv39/bin/python -m pip install -q numpy==1.23.4 opencv-python-headless==4.9.0.80 pillow msgpack pyquaternion \
 		'eclipse-zenoh>=1.10,<1.11'

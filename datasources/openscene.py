@@ -169,11 +169,22 @@ def load_log(path: Path) -> list[dict[str, Any]]:
     return frames
 
 
+def quaternion_yaw(q: Any) -> float:
+    """Yaw of a w, x, y, z quaternion exactly as NAVSIM takes it: pyquaternion's `yaw_pitch_roll[0]`, which
+    normalises first and then gives atan2(2 (w z - x y), 1 - 2 (y^2 + z^2)). On real logs (a few degrees of roll and
+    pitch) the naive unnormalised atan2(2 (w z + x y), ...) is off by about a milliradian, 5 cm at 4 s."""
+    v = np.asarray(q, dtype=np.float64).reshape(-1)
+    norm = float(np.sqrt(v @ v)) if v.size == 4 else float("nan")
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise ValueError(f"a w, x, y, z quaternion of finite, non-zero norm, got {v.tolist()}")
+    w, x, y, z = v / norm
+    return float(np.arctan2(2.0 * (w * z - x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
 def global_pose(frame: dict[str, Any]) -> np.ndarray:
-    """(x, y, yaw) of the rear axle in the map frame: translation x, y and the yaw of the w, x, y, z quaternion."""
+    """(x, y, yaw) of the rear axle in the map frame: translation x, y and the quaternion's yaw (quaternion_yaw)."""
     t = np.asarray(frame["ego2global_translation"], dtype=np.float64)
-    w, x, y, z = (float(v) for v in frame["ego2global_rotation"])
-    return np.array([t[0], t[1], np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))])
+    return np.array([t[0], t[1], quaternion_yaw(frame["ego2global_rotation"])])
 
 
 def cut_scenes(frames: list[dict[str, Any]], flt: SceneFilter) -> tuple[list[int], Counter]:

@@ -1,11 +1,12 @@
 """Stand-ins for the NAVSIM classes the agent meets, and a loader that builds AgentInputs as NAVSIM's does.
 
-The `navsim` package cannot be installed here, so these mirror its interfaces as the NAVSIM reference
-(shared/reference/navsim_reference.md, sections 2-4) documents them: SensorConfig's nine fields (bool or frame
+The `navsim` package cannot be installed here, so these mirror its interfaces as docs/navsim.md and NAVSIM's
+own documentation describe them: SensorConfig's nine fields (bool or frame
 index list), AgentInput's per-history-frame lists of EgoStatus (poses local to the last history frame), Cameras
 (eight, images only where the sensor config asks) and Lidar ((6, N) float32), Trajectory's checks, and
 TrajectorySampling's "any two of num_poses / time_horizon / interval_length determine the third".
-Python 3.9 syntax and numpy / Pillow only: the harness runs this in NAVSIM's interpreter version.
+Python 3.9 syntax and numpy / Pillow / pyquaternion (NAVSIM pins all three) only: the harness runs this in
+NAVSIM's interpreter version. Poses take their yaw from pyquaternion as NAVSIM does, never from our reader's code.
 """
 
 from __future__ import annotations
@@ -105,8 +106,10 @@ class AgentInput:
 
 
 def _yaw(q: Any) -> float:
-    w, x, y, z = (float(v) for v in q)
-    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+    """NAVSIM's own call: pyquaternion's Quaternion(w, x, y, z).yaw_pitch_roll[0] (not our reader's formula)."""
+    from pyquaternion import Quaternion
+
+    return float(Quaternion(*(float(v) for v in q)).yaw_pitch_roll[0])
 
 
 def _local(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:

@@ -204,6 +204,57 @@ def test_agent_recognises_consecutive_scenes() -> None:
     assert not navsim_agent.follows(hist[0], hist[2])
 
 
+def _tilted(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """A w, x, y, z quaternion with roll and pitch (pyquaternion's own composition), as real ego poses have."""
+    from pyquaternion import Quaternion
+
+    q = (Quaternion(axis=[0, 0, 1], angle=yaw) * Quaternion(axis=[0, 1, 0], angle=pitch)
+         * Quaternion(axis=[1, 0, 0], angle=roll))
+    return np.array(q.q)
+
+
+def test_yaw_is_pyquaternions_on_non_level_unnormalised_quaternions() -> None:
+    from pyquaternion import Quaternion
+
+    rng = np.random.default_rng(7)
+    worst_naive = 0.0
+    for _ in range(500):
+        q = _tilted(rng.uniform(-np.pi, np.pi), rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2))
+        q *= rng.uniform(0.5, 2.0)  # not unit: NAVSIM's pyquaternion normalises first
+        want = Quaternion(*q).yaw_pitch_roll[0]
+        assert abs(openscene.quaternion_yaw(q) - want) < 1e-9
+        w, x, y, z = q
+        naive = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        worst_naive = max(worst_naive, abs(np.arctan2(np.sin(naive - want), np.cos(naive - want))))
+    assert worst_naive > 1e-3  # the formula this replaced is measurably off on such poses
+    for bad in ([np.nan, 0, 0, 1], [0, 0, 0, 0], [1, 0, 0]):
+        with pytest.raises(ValueError, match="quaternion"):
+            openscene.quaternion_yaw(bad)
+
+
+def test_tilted_poses_give_navsims_trajectory(tree: dict) -> None:
+    """Roll and pitch on every frame: the converted trajectory equals NAVSIM's (pyquaternion yaw, its SE(2) maths in
+    the stand-in), not the level one."""
+    from schemas.presets import get_preset
+    from tests import navsim_standins as ns
+    from world.dataset import dataset_fields
+
+    name = tree["names"][0]
+    frames = openscene.load_log(tree["root"] / "navsim_logs" / "mini" / f"{name}.pkl")
+    rng = np.random.default_rng(3)
+    for f in frames:
+        yaw = openscene.quaternion_yaw(f["ego2global_rotation"])
+        f["ego2global_rotation"] = _tilted(yaw, rng.uniform(-0.06, 0.06), rng.uniform(-0.04, 0.04))
+    flt, preset = openscene.SceneFilter(), get_preset("tiny")
+    window = frames[2 : 2 + flt.num_frames]
+    blobs = tree["root"] / "sensor_blobs" / "mini"
+    s = openscene.scene_sample(window, flt, blobs, preset, dataset_fields(preset))
+    poses = [np.array([*np.asarray(f["ego2global_translation"], float)[:2], ns._yaw(f["ego2global_rotation"])])
+             for f in window]
+    want = np.stack([ns._local(poses[3], p) for p in poses[4:12]])
+    np.testing.assert_allclose(s["trajectory"], want, atol=2e-5)
+
+
 # --------------------------------------------------------------------------------------- train and eval
 def test_one_training_step_on_converted_shards(tree: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]
                                                ) -> None:
