@@ -22,8 +22,11 @@ in the shard format of world/dataset.py (manifest.json + shards/NNNNN/<field>.np
   (BEV semantic and DAC) for such data and says so.
 
 Errors (a missing folder, a pickle that is not a list of frame dicts, a frame lacking a key NAVSIM uses) are one
-line naming the file; a scene with a missing sensor blob is dropped and counted (navtrain ships partial blobs),
-or is an error with --strict.
+line naming the file. A scene that cannot be converted -- a missing sensor blob (navtrain ships partial blobs), a
+truncated JPEG or PCD, a frame value NAVSIM would choke on (NaN or zero quaternion, NaN dynamics, `roadblock_ids`
+None, boxes not (N, 7)) -- is dropped, counted by reason and listed with a one-line message (file, frame token, key,
+what was expected) in the summary and `skipped.txt`; with --strict the first such message is the error. The
+dataset is staged beside --out and swapped in at the end, so a failed run leaves --out as it was.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import json
 import multiprocessing as mp
 import os
 import pickle
+import shutil
 import time
 import warnings
 from collections import Counter
@@ -68,6 +72,8 @@ FRAME_KEYS = ("token", "timestamp", "log_name", "scene_token", "map_location", "
 ANN_KEYS = ("gt_boxes", "gt_names", "gt_velocity_3d", "instance_tokens", "track_tokens")
 MAP_LOCATIONS = ("us-nv-las-vegas-strip", "us-ma-boston", "us-pa-pittsburgh-hazelwood", "sg-one-north", "las_vegas")
 MAP_VERSION = "nuplan-maps-v1.0"
+SKIPPED = "skipped.txt"  # one line per scene not converted: token, file, frame, key, what was expected
+OUTPUT_PARTS = ("shards", SKIPPED)  # what a conversion writes besides the manifest
 
 
 class LayoutError(ValueError):
@@ -128,8 +134,14 @@ def load_filter(path: str | Path | None) -> SceneFilter:
 
 
 # ------------------------------------------------------------------------------------------------- logs
+def frame_where(path: Path, index: int, frame: dict[str, Any]) -> str:
+    """How every message names a frame: the log file, the frame's index and its token."""
+    return f"{path} frame {index} (token {frame.get('token', '?')})"
+
+
 def load_log(path: Path) -> list[dict[str, Any]]:
-    """One log pickle -> its frames, checked for every key NAVSIM uses (one-line LayoutError otherwise)."""
+    """One log pickle -> its frames, checked for the structure NAVSIM relies on (a list of frame dicts with every key
+    it uses and all eight cameras); a one-line LayoutError otherwise. Bad values are frame_faults'."""
     try:
         with open(path, "rb") as fh, warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # numpy 1.x pickles (all real logs) name numpy.core
@@ -139,7 +151,7 @@ def load_log(path: Path) -> list[dict[str, Any]]:
     if not isinstance(frames, list) or not all(isinstance(fr, dict) for fr in frames):
         raise LayoutError(f"{path}: a log pickle holds a list of frame dicts, got {type(frames).__name__}")
     for i, fr in enumerate(frames):
-        where = f"{path.name} frame {i} (token {fr.get('token', '?')})"
+        where = frame_where(path, i, fr)
         missing = [k for k in FRAME_KEYS if k not in fr]
         if missing:
             raise LayoutError(f"{where} lacks key {missing[0]!r}" + (f" (+{len(missing) - 1} more)"
@@ -151,22 +163,77 @@ def load_log(path: Path) -> list[dict[str, Any]]:
         for c in CAMERA_KEYS:
             if not isinstance(cams[c], dict) or "data_path" not in cams[c]:
                 raise LayoutError(f"{where}: cams[{c!r}] lacks 'data_path'")
-        t, q = np.asarray(fr["ego2global_translation"]), np.asarray(fr["ego2global_rotation"])
-        if t.shape != (3,) or q.shape != (4,):
-            raise LayoutError(f"{where}: ego2global_translation must be (3,) and ego2global_rotation (4,) w,x,y,z")
-        if np.asarray(fr["ego_dynamic_state"]).shape != (4,) or np.asarray(fr["driving_command"]).shape != (4,):
-            raise LayoutError(f"{where}: ego_dynamic_state and driving_command must have 4 values")
         if fr["map_location"] not in MAP_LOCATIONS:
             raise LayoutError(f"{where}: unknown map_location {fr['map_location']!r}")
-        anns = fr.get("anns")
-        if anns is not None:
-            lacking = [k for k in ANN_KEYS if k not in anns]
-            if lacking:
-                raise LayoutError(f"{where}: anns lacks {lacking[0]!r}")
-            n = len(anns["gt_names"])
-            if np.asarray(anns["gt_boxes"]).reshape(-1, 7).shape[0] != n or len(anns["track_tokens"]) != n:
-                raise LayoutError(f"{where}: anns arrays differ in length")
     return frames
+
+
+def _finite(value: Any, n: int) -> bool:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    return a.shape == (n,) and bool(np.all(np.isfinite(a)))
+
+
+def _shape(value: Any) -> str:
+    return str(np.shape(value)) if value is not None else "None"
+
+
+def value_fault(frame: dict[str, Any]) -> str | None:
+    """What is wrong with a frame's values NAVSIM computes with ("key: expected ..., got ..."), or None. A NaN or
+    zero quaternion would give NaN trajectories, a None route a TypeError in scene cutting, a wrong box layout a
+    reshape error."""
+    q = frame["ego2global_rotation"]
+    if not _finite(q, 4) or float(np.linalg.norm(np.asarray(q, dtype=np.float64))) < 1e-12:
+        return f"ego2global_rotation: expected a finite w, x, y, z quaternion of non-zero norm, got {_short(q)}"
+    if not _finite(frame["ego2global_translation"], 3):
+        return f"ego2global_translation: expected 3 finite metres, got {_short(frame['ego2global_translation'])}"
+    if not _finite(frame["ego_dynamic_state"], 4):
+        return f"ego_dynamic_state: expected 4 finite values vx, vy, ax, ay, got {_short(frame['ego_dynamic_state'])}"
+    if not _finite(frame["driving_command"], 4):
+        return f"driving_command: expected a 4-value one-hot, got {_short(frame['driving_command'])}"
+    rb = frame["roadblock_ids"]
+    if isinstance(rb, (str, bytes)) or not isinstance(rb, (list, tuple, np.ndarray)):
+        return f"roadblock_ids: expected a list of roadblock id strings (empty without a route), got {_short(rb)}"
+    if frame["lidar_path"] is not None and not isinstance(frame["lidar_path"], str):
+        return f"lidar_path: expected a relative path string or None, got {type(frame['lidar_path']).__name__}"
+    anns = frame.get("anns")
+    if anns is not None:
+        if not isinstance(anns, dict) or any(k not in anns for k in ANN_KEYS):
+            lacking = [k for k in ANN_KEYS if not isinstance(anns, dict) or k not in anns]
+            return f"anns: expected the keys {', '.join(ANN_KEYS)}, lacks {lacking[0]!r}"
+        boxes = np.asarray(anns["gt_boxes"])
+        n = len(anns["gt_names"])
+        if not (boxes.ndim == 2 and boxes.shape[1] == 7) and not (boxes.size == 0 and n == 0):
+            return (f"anns['gt_boxes']: expected (N, 7) x, y, z, length, width, height, yaw, got shape "
+                    f"{_shape(anns['gt_boxes'])}")
+        if boxes.size and not np.all(np.isfinite(boxes.astype(np.float64))):
+            return "anns['gt_boxes']: expected finite values, got NaN or inf"
+        if boxes.reshape(-1, 7).shape[0] != n or len(anns["track_tokens"]) != n:
+            return (f"anns: expected gt_boxes, gt_names and track_tokens of equal length, got "
+                    f"{boxes.reshape(-1, 7).shape[0]}, {n}, {len(anns['track_tokens'])}")
+    return None
+
+
+def _short(value: Any) -> str:
+    if value is None:
+        return "None"
+    try:
+        return str(np.round(np.asarray(value, dtype=np.float64), 4).tolist())[:80]
+    except (TypeError, ValueError):
+        return f"{type(value).__name__} {str(value)[:60]}"
+
+
+def frame_faults(path: Path, frames: list[dict[str, Any]]) -> dict[int, str]:
+    """{frame index: one-line message naming file, frame token, key and what was expected} for every frame whose
+    values cannot be used; scenes containing one are skipped (or, with --strict, the first is the error)."""
+    out = {}
+    for i, fr in enumerate(frames):
+        fault = value_fault(fr)
+        if fault is not None:
+            out[i] = f"{frame_where(path, i, fr)}: {fault}"
+    return out
 
 
 def quaternion_yaw(q: Any) -> float:
@@ -187,58 +254,76 @@ def global_pose(frame: dict[str, Any]) -> np.ndarray:
     return np.array([t[0], t[1], quaternion_yaw(frame["ego2global_rotation"])])
 
 
-def cut_scenes(frames: list[dict[str, Any]], flt: SceneFilter) -> tuple[list[int], Counter]:
-    """Start indices of the scenes NAVSIM's SceneLoader cuts from one log, and why others were not taken."""
+class SkipScene(Exception):
+    """A scene that cannot be converted: `reason` is the counter's key, the message one line naming file, frame
+    token, key and what was expected. Dropped and counted, or with --strict the error."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def cut_scenes(frames: list[dict[str, Any]], flt: SceneFilter, faults: dict[int, str] | None = None
+               ) -> tuple[list[int], Counter, list[tuple[str, str]]]:
+    """Start indices of the scenes NAVSIM's SceneLoader cuts from one log, why others were not taken, and (scene
+    token, message) of the scenes skipped for a bad frame (`faults` from frame_faults)."""
     n, h = flt.num_frames, flt.num_history_frames
     step = flt.frame_interval or n
-    starts, why = [], Counter()
+    starts, why, skipped = [], Counter(), []
+    faults = faults or {}
     tokens = None if flt.tokens is None else set(flt.tokens)
     if len(frames) < n:
         why["log_shorter_than_a_scene"] += 1
     for i in range(0, len(frames) - n + 1, step):
         current = frames[i + h - 1]
+        bad = [faults[j] for j in range(i, i + n) if j in faults]
+        if bad:
+            if tokens is None or current["token"] in tokens:
+                why["bad_frame"] += 1
+                skipped.append((str(current["token"]), bad[0]))
+            continue
         if flt.has_route and len(current["roadblock_ids"]) == 0:
             why["no_route"] += 1
             continue
         if tokens is not None and current["token"] not in tokens:
             continue  # not asked for: not a drop
         starts.append(i)
-    return starts, why
+    return starts, why, skipped
 
 
 # ----------------------------------------------------------------------------------------------- samples
-def _read_image(path: Path) -> np.ndarray:
+def _read_image(path: Path, where: str, key: str) -> np.ndarray:
+    """A camera JPEG as NAVSIM's PIL load gives it (uint8 RGB); a truncated or undecodable file is a SkipScene
+    (PIL refuses truncated files; OpenCV would decode the first rows and grey the rest)."""
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if not path.is_file():
+        raise SkipScene("missing_camera", f"{where}: {key} {path} not found")
+    data = path.read_bytes()
+    img = None
+    if data[:2] == b"\xff\xd8" and b"\xff\xd9" in data[-64:]:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
-        raise FileNotFoundError(path)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # NAVSIM loads images with PIL: RGB
+        raise SkipScene("corrupt_camera", f"{where}: {key} {path}: expected a complete JPEG image, got "
+                        f"{len(data)} bytes that do not decode (truncated?)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-class MissingBlob(Exception):
-    def __init__(self, reason: str, path: Path) -> None:
-        super().__init__(f"{reason}: {path}")
-        self.reason, self.path = reason, path
-
-
-def frame_sample(frame: dict[str, Any], blobs: Path, preset: Preset) -> dict[str, np.ndarray]:
-    """camera, lidar_bev, ego_status of one frame, through the same SensorFrame the live agent publishes."""
-    images = []
-    for cam in ("CAM_L0", "CAM_F0", "CAM_R0"):
-        path = blobs / frame["cams"][cam]["data_path"]
-        if not path.is_file():
-            raise MissingBlob("missing_camera", path)
-        images.append(_read_image(path))
+def frame_sample(frame: dict[str, Any], blobs: Path, preset: Preset, where: str = "") -> dict[str, np.ndarray]:
+    """camera, lidar_bev, ego_status of one frame, through the same SensorFrame the live agent publishes. `where`
+    (frame_where) names the frame in SkipScene messages."""
+    where = where or f"frame (token {frame.get('token', '?')})"
+    images = [_read_image(blobs / frame["cams"][cam]["data_path"], where, f"cams[{cam!r}]['data_path']")
+              for cam in ("CAM_L0", "CAM_F0", "CAM_R0")]
     if frame["lidar_path"] is None:
-        raise MissingBlob("missing_lidar", blobs / "<lidar_path None>")
+        raise SkipScene("missing_lidar", f"{where}: lidar_path is None (no LiDAR for this frame)")
     lpath = blobs / frame["lidar_path"]
     if not lpath.is_file():
-        raise MissingBlob("missing_lidar", lpath)
+        raise SkipScene("missing_lidar", f"{where}: lidar_path {lpath} not found")
     try:
         points = read_pcd(lpath.read_bytes())
     except PcdError as exc:
-        raise LayoutError(f"{lpath}: {exc}") from None
+        raise SkipScene("corrupt_lidar", f"{where}: lidar_path {lpath}: expected a binary PCD, {exc}") from None
     dyn = np.asarray(frame["ego_dynamic_state"], dtype=np.float32)
     feats = navsim_agent.frame_features(images[0], images[1], images[2], points, dyn[:2], dyn[2:],
                                         frame["driving_command"], preset.name)
@@ -300,14 +385,15 @@ def world_agents(frame: dict[str, Any], pose: np.ndarray) -> np.ndarray:
 
 def scene_sample(window: list[dict[str, Any]], flt: SceneFilter, blobs: Path, preset: Preset,
                  fields: dict[str, tuple[str, tuple[int, ...]]], road: Any = None,
-                 map_origin: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                 map_origin: np.ndarray | None = None, where: str = "") -> dict[str, np.ndarray]:
     """One scene (history + future frames) -> one sample of `fields` (episode/step set by the caller). `road` is
-    the log's RoadGeometry from the map, shifted by `map_origin` (None: no map target)."""
+    the log's RoadGeometry from the map, shifted by `map_origin` (None: no map target); `where` names the current
+    frame in SkipScene messages."""
     h = flt.num_history_frames
     poses = np.stack([global_pose(fr) for fr in window])
     origin = poses[h - 1]
     sample = {k: np.zeros(shape, dtype=dtype) for k, (dtype, shape) in fields.items()}
-    sample.update(frame_sample(window[h - 1], blobs, preset))
+    sample.update(frame_sample(window[h - 1], blobs, preset, where))
     if road is not None:
         from world.sensors import renderer_for
 
@@ -322,6 +408,17 @@ def scene_sample(window: list[dict[str, Any]], flt: SceneFilter, blobs: Path, pr
     return sample
 
 
+def skip_examples(skipped: list[tuple[str, str]], per_reason: int = 2) -> list[str]:
+    """A few (reason, message) skips for the summary: the first `per_reason` of each reason."""
+    seen: Counter = Counter()
+    out = []
+    for reason, line in skipped:
+        if seen[reason] < per_reason:
+            out.append(f"{reason}: {line}")
+        seen[reason] += 1
+    return out
+
+
 def _log_job(job: dict[str, Any]) -> dict[str, Any]:
     """All samples of one log (runs in a worker process when --workers > 1)."""
     path = Path(job["path"])
@@ -329,29 +426,32 @@ def _log_job(job: dict[str, Any]) -> dict[str, Any]:
     preset = get_preset(job["preset"])
     fields = dataset_fields(preset)
     out: dict[str, Any] = {"index": job["index"], "log": path.stem, "drops": Counter(), "tokens": [], "steps": [],
-                           "samples": [], "no_anns": 0, "error": None, "missing": []}
+                           "samples": [], "no_anns": 0, "error": None, "skipped": []}
     try:
         frames = load_log(path)
-        starts, why = cut_scenes(frames, flt)
+        faults = frame_faults(path, frames)
+        starts, why, bad = cut_scenes(frames, flt, faults)
+        if bad and job["strict"]:
+            raise LayoutError(bad[0][1])
         out["drops"].update(why)
+        out["skipped"] += [("bad_frame", f"scene {token}: {msg}") for token, msg in bad]
         out["n_frames"] = len(frames)
         out["map_location"] = frames[0]["map_location"] if frames else None
         road = map_origin = None
         if job["maps"] and starts:
-            road, map_origin = log_road(job["maps"], frames, preset)
+            road, map_origin = log_road(job["maps"], [f for j, f in enumerate(frames) if j not in faults], preset)
         for i in starts:
             window = frames[i : i + flt.num_frames]
-            try:
-                s = scene_sample(window, flt, Path(job["blobs"]), preset, fields, road, map_origin)
-            except MissingBlob as exc:
-                if job["strict"]:
-                    raise LayoutError(f"{exc.path} not found (scene {window[flt.num_history_frames - 1]['token']})"
-                                      ) from None
-                out["drops"][exc.reason] += 1
-                if len(out["missing"]) < 3:
-                    out["missing"].append(str(exc.path))
-                continue
             current = window[flt.num_history_frames - 1]
+            try:
+                s = scene_sample(window, flt, Path(job["blobs"]), preset, fields, road, map_origin,
+                                 frame_where(path, i + flt.num_history_frames - 1, current))
+            except SkipScene as exc:
+                if job["strict"]:
+                    raise LayoutError(str(exc)) from None
+                out["drops"][exc.reason] += 1
+                out["skipped"].append((exc.reason, f"scene {current['token']}: {exc}"))
+                continue
             if current.get("anns") is None:
                 out["no_anns"] += 1
             out["tokens"].append(str(current["token"]))
@@ -425,7 +525,7 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
         paths = [p for p in paths if p.stem in wanted]
     if not paths:
         raise LayoutError(f"{logs_dir} holds no log pickles" + (" named in the filter" if flt.log_names else ""))
-    out = prepare_dataset_dir(out, overwrite, ("shards",))
+    out = prepare_dataset_dir(out, overwrite, OUTPUT_PARTS, check_only=True)
     fields = dataset_fields(preset)
     maps = find_maps(maps_root)
     if maps_root and maps is None:
@@ -436,10 +536,16 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
         MapSet(maps)  # a broken map set is one line now, not one per worker
     jobs = [{"index": i, "path": str(p), "blobs": str(blobs), "filter": flt, "preset": preset.name, "strict": strict,
              "maps": str(maps) if maps else None} for i, p in enumerate(paths)]
-    writer = _ShardWriter(out, fields, shard_size)
+    # everything is written to a staging folder beside --out and swapped in at the end: an error or Ctrl-C leaves
+    # --out as it was (no half-written shards next to an old manifest)
+    stage = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir(parents=True)
+    writer = _ShardWriter(stage, fields, shard_size)
     episodes: list[dict[str, Any]] = []
     drops: Counter = Counter()
-    missing_examples: list[str] = []
+    skipped: list[tuple[str, str]] = []  # (reason, message) of every scene not converted
     no_anns = frames_read = 0
     t0 = time.perf_counter()
     bar = tqdm(total=len(jobs), unit="log", desc=f"navsim {split}", disable=not progress, dynamic_ncols=True)
@@ -450,7 +556,7 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
                 raise LayoutError(res["error"])
             frames_read += res.get("n_frames", 0)
             drops.update(res["drops"])
-            missing_examples += res["missing"][: max(0, 3 - len(missing_examples))]
+            skipped += res["skipped"]
             no_anns += res["no_anns"]
             room = None if flt.max_scenes is None else flt.max_scenes - writer.total
             samples = res["samples"][:room] if room is not None else res["samples"]
@@ -465,9 +571,13 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
             bar.set_postfix(samples=writer.total, dropped=sum(drops.values()))
             if flt.max_scenes is not None and writer.total >= flt.max_scenes:
                 break
+        writer.close()
+    except BaseException:
+        writer.close()
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
     finally:
         bar.close()
-        writer.close()
     notes = [f"map target: drawn from the nuPlan maps at {maps}" if maps else
              "map target: no nuPlan maps (NUPLAN_MAPS_ROOT / --maps); bev_semantic is background and `mimir train` "
              "masks the BEV-semantic and DAC losses"]
@@ -486,13 +596,21 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
         "source": {"root": str(root.resolve()), "split": split, "filter": flt.source, "logs": len(paths),
                    "frames": frames_read, "num_history_frames": flt.num_history_frames,
                    "num_future_frames": flt.num_future_frames, "frame_interval": flt.frame_interval,
-                   "has_route": flt.has_route, "missing_examples": missing_examples},
+                   "has_route": flt.has_route},
+        "skipped_examples": skip_examples(skipped), "skipped_file": SKIPPED if skipped else None,
         "frames": "rear axle, NAVSIM ego frame (x forward, y left); trajectory 8 poses at 0.5 s",
         "notes": notes,
     }
-    tmp = out / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, out / MANIFEST)
+    try:
+        if skipped:
+            (stage / SKIPPED).write_text("".join(f"{r}: {line}\n" for r, line in skipped), encoding="utf-8")
+        (stage / MANIFEST).write_text(json.dumps(manifest, indent=1))
+        prepare_dataset_dir(out, overwrite, OUTPUT_PARTS)  # the old dataset goes only now
+        for part in (*OUTPUT_PARTS, MANIFEST):  # the manifest last: it is what makes --out a dataset
+            if (stage / part).exists():
+                os.replace(stage / part, out / part)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
     manifest["_elapsed_s"] = time.perf_counter() - t0
     return manifest
 
@@ -547,7 +665,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--maps", default=None, help="nuPlan maps root (default $NUPLAN_MAPS_ROOT)")
     parser.add_argument("--max-scenes", type=int, default=None, help="stop after N scenes (overrides the filter)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes, one log each (default 1)")
-    parser.add_argument("--strict", action="store_true", help="a missing sensor blob is an error, not a drop")
+    parser.add_argument("--strict", action="store_true", help="a scene that cannot be converted (missing or corrupt "
+                        "sensor blob, NaN or malformed frame values) is an error, not a counted drop")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -566,8 +685,10 @@ def run(args: argparse.Namespace) -> int:
     drops = ", ".join(f"{k} {v}" for k, v in man["dropped"].items()) or "none"
     print(f"read {src['logs']} logs ({src['frames']} frames) of {args.split} with filter {src['filter']}; wrote {n} "
           f"samples from {len(man['episodes'])} logs to {args.out} in {man['_elapsed_s']:.1f} s; not taken: {drops}")
-    for ex in src["missing_examples"]:
-        print(f"  e.g. missing {ex}")
+    for ex in man["skipped_examples"]:
+        print(f"  skipped {ex}")
+    if man["skipped_file"]:
+        print(f"  every skipped scene and why: {Path(args.out) / man['skipped_file']}")
     for note in man["notes"]:
         print(f"note: {note}")
     if n == 0:

@@ -1,8 +1,10 @@
 """Binary PCD files as nuPlan / OpenScene store merged point clouds (numpy only; Python 3.9 compatible).
 
 nuPlan's parser wants a text header with VERSION, FIELDS, SIZE, TYPE, COUNT, WIDTH, HEIGHT, VIEWPOINT (integers),
-POINTS, DATA; every COUNT 1, `DATA binary`, fields `x y z intensity ring lidar_info`. It returns a (6, N) float32
-array in that field order, points in the ego (rear-axle) frame. We read and write exactly that.
+POINTS, DATA and `DATA binary`; it builds one record type from FIELDS / TYPE / SIZE / COUNT and picks the columns
+by name, returning a (6, N) float32 array x, y, z, intensity, ring, lidar_info, points in the ego (rear-axle) frame.
+We read the same way: fields in any order, extra fields (of any COUNT) skipped; the six must be there with COUNT 1.
+We write exactly those six as float32.
 """
 
 from __future__ import annotations
@@ -63,18 +65,26 @@ def read_pcd(data: bytes) -> np.ndarray:
     if head["DATA"] != ["binary"]:
         raise PcdError(f"PCD DATA must be binary, got {' '.join(head['DATA'])}")
     names = head["FIELDS"]
-    if tuple(names) != FIELDS:
-        raise PcdError(f"PCD FIELDS must be {' '.join(FIELDS)}, got {' '.join(names)}")
-    if any(c != "1" for c in head["COUNT"]):
-        raise PcdError("PCD COUNT must be 1 for every field")
+    lacking = [f for f in FIELDS if f not in names]
+    if lacking:
+        raise PcdError(f"PCD FIELDS lack {' '.join(lacking)} (got {' '.join(names)}; need {' '.join(FIELDS)})")
+    if not (len(names) == len(head["TYPE"]) == len(head["SIZE"]) == len(head["COUNT"])):
+        raise PcdError("PCD FIELDS, TYPE, SIZE and COUNT differ in length")
     try:
-        dtypes = [_TYPES[(t, int(s))] for t, s in zip(head["TYPE"], head["SIZE"])]
+        counts = [int(c) for c in head["COUNT"]]
+        dtypes = [_TYPES[(t, int(z))] for t, z in zip(head["TYPE"], head["SIZE"])]
         n = int(head["POINTS"][0])
         [int(v) for v in head["VIEWPOINT"]]
     except (KeyError, ValueError, IndexError):
-        raise PcdError("PCD TYPE/SIZE/POINTS/VIEWPOINT not understood") from None
-    record = np.dtype([(name, dt) for name, dt in zip(names, dtypes)])
+        raise PcdError("PCD TYPE/SIZE/COUNT/POINTS/VIEWPOINT not understood") from None
+    if any(counts[names.index(f)] != 1 for f in FIELDS) or min(counts) < 1:
+        raise PcdError(f"PCD COUNT must be 1 for {' '.join(FIELDS)} (and >= 1 for every field)")
+    if any(names.count(f) > 1 for f in FIELDS):
+        raise PcdError(f"PCD FIELDS name one of {' '.join(FIELDS)} twice")
+    if len(set(names)) != len(names):  # padding fields are often all called "_": keep them apart
+        names = [nm if nm in FIELDS else f"_extra{i}" for i, nm in enumerate(names)]
+    record = np.dtype([(name, dt) if c == 1 else (name, dt, (c,)) for name, dt, c in zip(names, dtypes, counts)])
     if len(data) - offset < n * record.itemsize:
         raise PcdError(f"PCD holds {len(data) - offset} data bytes, {n} points need {n * record.itemsize}")
     rec = np.frombuffer(data, dtype=record, count=n, offset=offset)
-    return np.stack([rec[name].astype(np.float32) for name in names])
+    return np.stack([rec[name].astype(np.float32) for name in FIELDS])

@@ -138,6 +138,111 @@ def test_reader_errors_are_one_line(tree: dict, tmp_path: Path, capsys: pytest.C
     assert "not found" in run(tree["root"], "--strict", "--filter", str(tree["root"] / "navtest_like.yaml"))
 
 
+def _light_copy(tree: dict, dst: Path) -> Path:
+    """The fixture's logs copied (to be corrupted) and its sensor folders linked, plus an empty `corrupt/` folder."""
+    shutil.copytree(tree["root"] / "navsim_logs", dst / "navsim_logs")
+    blobs = dst / "sensor_blobs" / "mini"
+    (blobs / "corrupt").mkdir(parents=True)
+    for d in (tree["root"] / "sensor_blobs" / "mini").iterdir():
+        (blobs / d.name).symlink_to(d)
+    return dst
+
+
+def _corrupt_jpeg(frame: dict, blobs: Path) -> None:
+    data = (blobs / frame["cams"]["CAM_F0"]["data_path"]).read_bytes()
+    (blobs / "corrupt" / "f0.jpg").write_bytes(data[: len(data) // 2])  # a download cut short
+    frame["cams"]["CAM_F0"]["data_path"] = "corrupt/f0.jpg"
+
+
+def _corrupt_pcd(frame: dict, blobs: Path) -> None:
+    data = (blobs / frame["lidar_path"]).read_bytes()
+    (blobs / "corrupt" / "pc.pcd").write_bytes(data[: len(data) - 100])
+    frame["lidar_path"] = "corrupt/pc.pcd"
+
+
+BAD_INPUTS = [  # (what, frame offset from the last scene's current frame, corrupt(frame, blobs), reason, words)
+    ("nan_quaternion", 10, lambda f, b: f.update(ego2global_rotation=np.array([np.nan, 0.0, 0.0, 1.0])),
+     "bad_frame", ("ego2global_rotation", "quaternion")),
+    ("zero_quaternion", 10, lambda f, b: f.update(ego2global_rotation=np.zeros(4)), "bad_frame",
+     ("ego2global_rotation", "non-zero norm")),
+    ("roadblocks_none", 10, lambda f, b: f.update(roadblock_ids=None), "bad_frame", ("roadblock_ids", "list")),
+    ("boxes_n9", 10, lambda f, b: f["anns"].update(gt_boxes=np.zeros((len(f["anns"]["gt_names"]), 9))),
+     "bad_frame", ("gt_boxes", "(N, 7)")),
+    ("nan_dynamics", 10, lambda f, b: f.update(ego_dynamic_state=[np.nan, 0.0, 0.0, 0.0]), "bad_frame",
+     ("ego_dynamic_state", "finite")),
+    ("truncated_jpeg", 0, _corrupt_jpeg, "corrupt_camera", ("CAM_F0", "complete JPEG")),
+    ("truncated_pcd", 0, _corrupt_pcd, "corrupt_lidar", ("lidar_path", "binary PCD")),
+]
+
+
+@pytest.mark.parametrize("what,offset,corrupt,reason,words", BAD_INPUTS, ids=[b[0] for b in BAD_INPUTS])
+def test_bad_input_is_skipped_with_a_one_line_reason_or_is_the_strict_error(
+        tree: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str], what: str, offset: int, corrupt: object,
+        reason: str, words: tuple[str, ...]) -> None:
+    """Six scenes of one log; one frame of the last scene is corrupted: non-strict converts five and says which
+    scene was skipped and why (file, frame token, key, what was expected), strict fails with that line and leaves
+    the previous dataset in --out untouched."""
+    root = _light_copy(tree, tmp_path / "tree")
+    name = tree["names"][0]
+    tokens = tree["written"][name]["tokens"][3:9]
+    openscene_fixture.write_filter(root / "six.yaml", tokens, [name])
+    path = root / "navsim_logs" / "mini" / f"{name}.pkl"
+    frames = pickle.loads(path.read_bytes())
+    bad = frames[8 + offset]  # scene 6's current frame is 8; +10 is its last future frame (no other scene has it)
+    corrupt(bad, root / "sensor_blobs" / "mini")
+    path.write_bytes(pickle.dumps(frames))
+    out = tmp_path / "out"
+    args = ["data", "navsim", "--root", str(root), "--split", "mini", "--filter", str(root / "six.yaml"), "--out",
+            str(out), "--no-progress", "--overwrite"]
+    assert cli.main(args) == 0
+    printed = capsys.readouterr().out
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["n_samples"] == 5 and man["dropped"] == {reason: 1}
+    lines = (out / "skipped.txt").read_text().splitlines()
+    assert len(lines) == 1 and lines[0] in printed, printed  # the summary says what was skipped and why
+    for word in (str(path) if reason == "bad_frame" else name, bad["token"], tokens[-1], *words):
+        assert word in lines[0], (word, lines[0])
+    before = (out / "manifest.json").read_bytes()
+    assert cli.main([*args, "--strict"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and bad["token"] in err and all(w in err for w in words), err
+    assert (out / "manifest.json").read_bytes() == before and SampleReader(out).manifest["n_samples"] == 5
+    assert [p.name for p in tmp_path.iterdir() if "partial" in p.name] == []
+
+
+def test_pcd_is_read_by_field_name() -> None:
+    from datasources.pcd import FIELDS, PcdError, read_pcd, write_pcd
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(6, 50)).astype(np.float32)
+    tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"pcd-{os.getpid()}.pcd"
+    write_pcd(str(tmp), pts)
+    try:
+        np.testing.assert_array_equal(read_pcd(tmp.read_bytes()), pts)
+    finally:
+        tmp.unlink()
+    # another order, a float64 field, an extra field, padding fields named "_" (one with COUNT 3)
+    order = ["ring", "_", "x", "lidar_info", "timestamp", "z", "y", "_", "intensity"]
+    types = {"ring": ("U", 2, 1), "_": ("U", 1, 3), "x": ("F", 8, 1), "lidar_info": ("U", 1, 1),
+             "timestamp": ("F", 8, 1), "z": ("F", 4, 1), "y": ("F", 4, 1), "intensity": ("F", 4, 1)}
+    spec = [types[f] for f in order]
+    rec = np.zeros(50, dtype=[(f"f{i}", f"<{'f' if t == 'F' else 'u'}{z}", (c,)) if c > 1 else
+                              (f"f{i}", f"<{'f' if t == 'F' else 'u'}{z}") for i, (t, z, c) in enumerate(spec)])
+    want = np.stack([pts[0], pts[1], pts[2], np.abs(pts[3]) * 100, np.round(np.abs(pts[4]) * 10),
+                     np.round(np.abs(pts[5]) * 2)]).astype(np.float32)  # x float64 on disk, ring and lidar_info ints
+    for i, f in enumerate(order):
+        if f in FIELDS:
+            rec[f"f{i}"] = want[FIELDS.index(f)]
+    rec["f4"] = 1.7e9
+    header = ("VERSION 0.7\nFIELDS " + " ".join(order) + "\nSIZE " + " ".join(str(z) for _, z, _ in spec)
+              + "\nTYPE " + " ".join(t for t, _, _ in spec) + "\nCOUNT " + " ".join(str(c) for _, _, c in spec)
+              + "\nWIDTH 50\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 50\nDATA binary\n")
+    got = read_pcd(header.encode() + rec.tobytes())
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    with pytest.raises(PcdError, match="lack intensity"):
+        read_pcd(header.replace("intensity", "reflectance").encode() + rec.tobytes())
+
+
 def test_fixture_pickles_load_under_numpy_1(tree: dict, tmp_path: Path) -> None:
     path = next((tree["root"] / "navsim_logs" / "mini").glob("*.pkl"))
     assert b"numpy._core" not in path.read_bytes()

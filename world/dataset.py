@@ -242,12 +242,15 @@ class _ShardWriter:
                 np.save(path, data)
 
 
-def prepare_dataset_dir(out: str | Path, overwrite: bool, parts: tuple[str, ...]) -> Path:
-    """Create `out`; an existing manifest or one of `parts` there is an error unless `overwrite` (then removed)."""
+def prepare_dataset_dir(out: str | Path, overwrite: bool, parts: tuple[str, ...], check_only: bool = False) -> Path:
+    """Create `out`; an existing manifest or one of `parts` there is an error unless `overwrite` (then removed).
+    `check_only`: raise that error, touch nothing (writers that stage the dataset elsewhere and swap it in)."""
     root = Path(out)
     existing = [p for p in (root / MANIFEST, *(root / name for name in parts)) if p.exists()]
     if existing and not overwrite:
         raise ValueError(f"{root} already holds a dataset ({existing[0].name}); pass --overwrite to replace it")
+    if check_only:
+        return root
     for p in existing:
         shutil.rmtree(p) if p.is_dir() else p.unlink()
     root.mkdir(parents=True, exist_ok=True)
