@@ -14,9 +14,18 @@ none of Mimir's packages. NAVSIM's classes are imported when first needed, so th
 The feature code (TransFuser's camera cut and stitch, the LiDAR histogram on the preset's BEV grid, the ego
 status fields) is the one Mimir's OpenScene reader (`mimir data navsim`) uses, so training and serving agree.
 
-Consecutive scenes of one log (navtest: frame_interval 1) are recognised from the overlapping history poses and
-sent as consecutive frames of one episode, so the goal cache extends guidance between them exactly as on a car;
-any other scene starts a new episode (the services reset guidance and cache on a new episode).
+Order of tokens: NAVSIM's run_pdm_score iterates over a set of tokens, so the scenes of a log arrive in no useful
+order. The agent therefore keeps no state that depends on the previous call: each scene is keyed by (log,
+timestamp) and served as its own episode, on the schedule the stack keeps on a car (guidance on every 2nd frame,
+the goal cache extending it 0.5 s on the frames between): a scene at an even 0.5 s step gets fresh guidance on its
+current frame; at an odd step the agent first sends the scene's own previous history frame (fresh guidance), then
+the current frame, which the cache serves by extending that goal. Both frames come from the same AgentInput, so
+a token's plan is the same whatever came before it. The timestamp comes from the Scene when NAVSIM passes one
+(requires_scene), else from `navsim_log_path` (the log pickles: the current CAM_F0 path -> frame timestamp);
+without either every scene gets fresh guidance on its current frame.
+
+LiDAR is optional (`lidar: false`): upstream leaves `lidar_path` None on synthetic (navhard stage 2) and private
+test scenes, where asking for LiDAR fails inside NAVSIM's loader; without it the agent sends an empty cloud.
 """
 
 from __future__ import annotations
@@ -135,19 +144,6 @@ def invert(a: Sequence[float]) -> np.ndarray:
     return np.array([-(c * a[0] + s * a[1]), s * a[0] - c * a[1], _wrap(-a[2])])
 
 
-def follows(previous: Optional[np.ndarray], current: np.ndarray, tol_m: float = 1e-2, tol_rad: float = 1e-3) -> bool:
-    """True when `current`'s history (poses in its own frame, oldest first) is `previous`'s shifted by one frame."""
-    if previous is None or len(previous) != len(current) or len(current) < 2:
-        return False
-    origin = current[-2]  # the previous frame's pose, seen from the current one
-    for j in range(1, len(previous)):
-        p = compose(origin, previous[j])
-        q = current[j - 1]
-        if np.hypot(p[0] - q[0], p[1] - q[1]) > tol_m or abs(_wrap(p[2] - q[2])) > tol_rad:
-            return False
-    return True
-
-
 # ------------------------------------------------------------------------------------------------ wire
 def _wire_array(arr: np.ndarray, dtype: str) -> Dict[str, Any]:
     a = np.ascontiguousarray(arr, dtype=np.dtype(dtype))
@@ -235,6 +231,36 @@ def shared_session(base_port: int, unix_dir: Optional[str]) -> Any:
     return _SESSIONS[key]
 
 
+# ------------------------------------------------------------------------------------- scenes and time
+def step_of(timestamp_us: Any) -> int:
+    """A frame's 0.5 s step: OpenScene timestamps are microseconds 0.5 s apart (jitter far below 0.25 s)."""
+    return int(round(int(timestamp_us) / (POSE_DT_S * 1e6)))
+
+
+def log_timestamps(path: str) -> Dict[str, int]:
+    """{CAM_F0 image file name: frame timestamp (us)} of one OpenScene log pickle ({} if it cannot be read)."""
+    import pickle
+
+    try:
+        with open(path, "rb") as f:
+            frames = pickle.load(f)
+        return {os.path.basename(str(fr["cams"]["CAM_F0"]["data_path"])): int(fr["timestamp"]) for fr in frames}
+    except (OSError, pickle.UnpicklingError, EOFError, KeyError, TypeError, ValueError):
+        return {}
+
+
+def check_sampling(sampling: Any) -> None:
+    """The agent plans 8 poses 0.5 s apart (4 s); any other trajectory_sampling is an error, not ignored."""
+    if sampling is None:
+        return
+    n = getattr(sampling, "num_poses", None)
+    dt = getattr(sampling, "interval_length", None)
+    if n != NUM_POSES or dt is None or abs(float(dt) - POSE_DT_S) > 1e-9:
+        raise ValueError("MimirAgent plans %d poses %.1f s apart (4 s); trajectory_sampling asks for %s poses at "
+                         "%s s: set time_horizon: 4 and interval_length: 0.5 in the agent YAML"
+                         % (NUM_POSES, POSE_DT_S, n, dt))
+
+
 # ----------------------------------------------------------------------------------------- NAVSIM API
 _API: Dict[str, Any] = {}
 
@@ -271,7 +297,9 @@ class MimirAgent(_AgentBase):
 
     def __init__(self, trajectory_sampling: Any = None, preset: str = "tiny", namespace: str = "default",
                  base_port: int = 7447, unix_dir: Optional[str] = None, connect_timeout_s: float = 60.0,
-                 plan_timeout_s: float = 60.0, requires_scene: bool = False) -> None:
+                 plan_timeout_s: float = 60.0, requires_scene: bool = False, lidar: bool = True,
+                 navsim_log_path: Optional[str] = None) -> None:
+        check_sampling(trajectory_sampling)
         try:  # NAVSIM v2's AbstractAgent takes the sampling; v1's takes only requires_scene
             super().__init__(trajectory_sampling=trajectory_sampling, requires_scene=requires_scene)
         except TypeError:
@@ -287,28 +315,32 @@ class MimirAgent(_AgentBase):
         self.unix_dir = unix_dir
         self.connect_timeout_s = float(connect_timeout_s)
         self.plan_timeout_s = float(plan_timeout_s)
+        self.lidar = bool(lidar)
+        self.navsim_log_path = navsim_log_path
         self._session: Any = None
         self._pub: Any = None
         self._sub: Any = None
         self._cond = threading.Condition()
         self._plans: Dict[int, Dict[str, Any]] = {}
-        self._episode = random.randrange(1, 1000)  # a fresh episode per process, never the previous run's
-        self._frame = -1
-        self._world = np.zeros(3)
-        self._history: Optional[np.ndarray] = None
+        self._episode = random.randrange(1, 1000) * 1000  # fresh episode ids per process, never the previous run's
+        self._log_index: Dict[str, Dict[str, int]] = {}
         self.modes: Dict[str, int] = {}
+        self.scenes: Dict[Tuple[str, int], str] = {}  # (log, 0.5 s step) -> the served plan's guidance mode
+        # scenes served with fresh guidance on their current frame although the schedule says otherwise, and why
+        self.fallbacks: Dict[str, int] = {}
 
     # --- NAVSIM's AbstractAgent interface -----------------------------------------------------------------
     def name(self) -> str:
         return "mimir_live"
 
     def get_sensor_config(self) -> Any:
-        """The three front cameras and the merged LiDAR, current frame only (index 3 of 4 history frames): index
-        lists, not True, which would also load future frames (navtrain ships none)."""
+        """The three front cameras (and the merged LiDAR unless `lidar: false`) of the current and the previous
+        history frame (indices 3 and 2 of 4): the previous one seeds the goal cache on odd steps. Index lists, not
+        True, which would also load future frames (navtrain ships none)."""
         api = navsim_api()
-        now = [3]
-        return api["SensorConfig"](cam_f0=now, cam_l0=now, cam_l1=False, cam_l2=False, cam_r0=now, cam_r1=False,
-                                   cam_r2=False, cam_b0=False, lidar_pc=now)
+        frames = [2, 3]
+        return api["SensorConfig"](cam_f0=frames, cam_l0=frames, cam_l1=False, cam_l2=False, cam_r0=frames,
+                                   cam_r1=False, cam_r2=False, cam_b0=False, lidar_pc=frames if self.lidar else False)
 
     def initialize(self) -> None:
         """Join the stack's zenoh mesh and wait (bounded) until its planner is alive."""
@@ -337,11 +369,94 @@ class MimirAgent(_AgentBase):
                        self.base_port))
             time.sleep(0.2)
 
-    def compute_trajectory(self, agent_input: Any) -> Any:
-        """AgentInput -> SensorFrame -> the stack -> Plan -> Trajectory (8 poses at 0.5 s, current ego frame)."""
+    def compute_trajectory(self, agent_input: Any, scene: Any = None) -> Any:
+        """AgentInput -> SensorFrame(s) -> the stack -> Plan -> Trajectory (8 poses at 0.5 s, current ego frame).
+        `scene` is what NAVSIM passes with requires_scene (its metadata gives the log and timestamp)."""
         if self._session is None:
             self.initialize()
-        payload, frame_id, stamp_ns = self.frame_message(agent_input)
+        key = self.scene_key(agent_input, scene)
+        plan = None
+        for payload, frame_id, stamp_ns in self.scene_messages(agent_input, key):
+            plan = self._request(payload, frame_id, stamp_ns)
+        self.modes[plan["mode"]] = self.modes.get(plan["mode"], 0) + 1
+        if key is not None:
+            self.scenes[key] = plan["mode"]
+        api = navsim_api()
+        sampling = self._sampling_arg or getattr(self, "_trajectory_sampling", None)
+        if sampling is None:
+            sampling = api["TrajectorySampling"](time_horizon=NUM_POSES * POSE_DT_S, interval_length=POSE_DT_S)
+        return api["Trajectory"](plan["poses"].astype(np.float32), sampling)
+
+    # --- ours ----------------------------------------------------------------------------------------------
+    def scene_key(self, agent_input: Any, scene: Any = None) -> Optional[Tuple[str, int]]:
+        """(log name, 0.5 s step of the current frame's timestamp) or None when neither the Scene nor the log
+        pickles (navsim_log_path, found from the current CAM_F0 path) tell the timestamp."""
+        if scene is not None:
+            meta = scene.scene_metadata
+            now = scene.frames[meta.num_history_frames - 1]
+            return str(meta.log_name), step_of(now.timestamp)
+        if self.navsim_log_path is None:
+            return None
+        path = getattr(agent_input.cameras[-1].cam_f0, "camera_path", None)  # NAVSIM v2 keeps it; v1 does not
+        if path is None:
+            return None
+        parts = os.path.normpath(str(path)).split(os.sep)
+        if len(parts) < 3:
+            return None
+        log = parts[-3]
+        if log not in self._log_index:
+            self._log_index[log] = log_timestamps(os.path.join(self.navsim_log_path, log + ".pkl"))
+        ts = self._log_index[log].get(parts[-1])
+        return None if ts is None else (log, step_of(ts))
+
+    def scene_messages(self, agent_input: Any, key: Optional[Tuple[str, int]]) -> List[Tuple[bytes, int, int]]:
+        """The SensorFrame payloads (payload, frame_id, stamp_ns) that serve this scene, as one new episode: the
+        current frame alone (even step, or no timestamp), or on an odd step the previous history frame then the
+        current one, so the goal cache extends the previous frame's guidance as it would on a car."""
+        statuses = list(agent_input.ego_statuses)
+        if not statuses:
+            raise ValueError("AgentInput has no ego_statuses")
+        history = np.array([np.asarray(st.ego_pose, dtype=np.float64).reshape(3) for st in statuses])
+        now = len(statuses) - 1
+        frames = [now]
+        if key is None:
+            self.fallbacks["no_timestamp"] = self.fallbacks.get("no_timestamp", 0) + 1
+        elif key[1] % 2 == 1 and now >= 1 and self._has_images(agent_input, now - 1):
+            frames = [now - 1, now]
+        elif key[1] % 2 == 1:
+            self.fallbacks["no_previous_frame"] = self.fallbacks.get("no_previous_frame", 0) + 1
+        self._episode += 1
+        out = []
+        for frame_id, j in enumerate(frames):
+            feats = self._features(agent_input, j)
+            stamp_ns = (self._episode * 10 + frame_id) * int(POSE_DT_S * 1e9)  # unique, 0.5 s apart in an episode
+            out.append((sensor_frame_payload(feats, history[j], frame_id, self._episode, stamp_ns), frame_id,
+                        stamp_ns))
+        return out
+
+    def _has_images(self, agent_input: Any, j: int) -> bool:
+        cams = agent_input.cameras[j]
+        return all(getattr(cams, n).image is not None and np.asarray(getattr(cams, n).image).size for n in STITCHED)
+
+    def _features(self, agent_input: Any, j: int) -> Dict[str, Any]:
+        """frame_features of history frame j of the AgentInput (no LiDAR: an empty cloud)."""
+        cams = agent_input.cameras[j]
+        images = []
+        for name in STITCHED:
+            img = getattr(cams, name).image
+            if img is None or np.asarray(img).size == 0:
+                raise ValueError(f"AgentInput's history frame {j} has no {name} image; get_sensor_config() asks "
+                                 "for it")
+            images.append(np.asarray(img))
+        lidar = agent_input.lidars[j].lidar_pc if self.lidar else None
+        if lidar is None or np.asarray(lidar).size == 0:
+            lidar = np.zeros((6, 0), dtype=np.float32)
+        st = agent_input.ego_statuses[j]
+        return frame_features(images[0], images[1], images[2], lidar, st.ego_velocity, st.ego_acceleration,
+                              st.driving_command, self.preset)
+
+    def _request(self, payload: bytes, frame_id: int, stamp_ns: int) -> Dict[str, Any]:
+        """Publish one frame and wait (bounded) for its plan."""
         with self._cond:
             self._plans.clear()
         self._pub.put(payload)
@@ -354,44 +469,7 @@ class MimirAgent(_AgentBase):
                                        "`mimir launch --profile navsim` still running?)"
                                        % (frame_id, self.plan_timeout_s))
                 self._cond.wait(left)
-            plan = self._plans.pop(frame_id)
-        self.modes[plan["mode"]] = self.modes.get(plan["mode"], 0) + 1
-        api = navsim_api()
-        sampling = self._sampling_arg or getattr(self, "_trajectory_sampling", None)
-        if sampling is None:
-            sampling = api["TrajectorySampling"](time_horizon=NUM_POSES * POSE_DT_S, interval_length=POSE_DT_S)
-        return api["Trajectory"](plan["poses"].astype(np.float32), sampling)
-
-    # --- ours ----------------------------------------------------------------------------------------------
-    def frame_message(self, agent_input: Any) -> Tuple[bytes, int, int]:
-        """(payload, frame_id, stamp_ns) of the SensorFrame for this AgentInput; advances the episode state."""
-        statuses = list(agent_input.ego_statuses)
-        if not statuses:
-            raise ValueError("AgentInput has no ego_statuses")
-        history = np.array([np.asarray(s.ego_pose, dtype=np.float64).reshape(3) for s in statuses])
-        if follows(self._history, history):
-            self._world = compose(self._world, invert(history[-2]))
-            self._frame += 1
-        else:
-            self._episode += 1
-            self._frame = 0
-            self._world = np.zeros(3)
-        self._history = history
-        cams = agent_input.cameras[-1]
-        images = []
-        for name in STITCHED:
-            img = getattr(cams, name).image
-            if img is None or np.asarray(img).size == 0:
-                raise ValueError(f"AgentInput's current frame has no {name} image; get_sensor_config() asks for it")
-            images.append(np.asarray(img))
-        lidar = agent_input.lidars[-1].lidar_pc
-        if lidar is None or np.asarray(lidar).size == 0:
-            lidar = np.zeros((6, 0), dtype=np.float32)
-        now = statuses[-1]
-        feats = frame_features(images[0], images[1], images[2], lidar, now.ego_velocity, now.ego_acceleration,
-                               now.driving_command, self.preset)
-        stamp_ns = (self._episode * 100_000 + self._frame) * int(POSE_DT_S * 1e9)
-        return sensor_frame_payload(feats, self._world, self._frame, self._episode, stamp_ns), self._frame, stamp_ns
+            return self._plans.pop(frame_id)
 
     def alive_nodes(self, timeout_s: float = 1.0) -> List[str]:
         """Names of the stack's nodes whose liveliness tokens are up."""

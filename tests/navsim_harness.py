@@ -2,7 +2,11 @@
 then per token get_agent_input_from_token + compute_trajectory. Run as a script, under NAVSIM's Python (3.9) when
 one is installed; imports the agent from its file path (as NAVSIM imports a copied agent) with stand-in classes.
 
-Writes --out JSON: {"ok", "error", "elapsed_s", "tokens", "poses", "modes", "python"}.
+NAVSIM's run_pdm_score iterates over a set of tokens, so --shuffle-seed adds a second pass over the same tokens
+in a shuffled order (fresh agents, as another worker would make): its plans must equal the in-order ones.
+
+Writes --out JSON: {"ok", "error", "elapsed_s", "tokens", "poses", "modes", "scene_modes", "fallbacks", "python"}
+and with --shuffle-seed also "shuffled_tokens" and "shuffled_poses" (by token).
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import random
 import sys
 import time
 from pathlib import Path
@@ -30,9 +35,13 @@ def main(argv=None) -> int:  # noqa: ANN001 - 3.9-compatible script entry
     p.add_argument("--connect-timeout", type=float, default=60.0)
     p.add_argument("--plan-timeout", type=float, default=60.0)
     p.add_argument("--instances", type=int, default=1, help="agent instances, each taking a chunk of the tokens")
+    p.add_argument("--shuffle-seed", type=int, default=None, help="also run the tokens in a shuffled order")
+    p.add_argument("--no-lidar", action="store_true", help="the agent's `lidar: false`")
+    p.add_argument("--log-root", default=None, help="the agent's navsim_log_path (default ROOT/navsim_logs/SPLIT)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
-    report = {"ok": False, "error": None, "tokens": [], "poses": [], "modes": {}, "python": sys.version.split()[0]}
+    report = {"ok": False, "error": None, "tokens": [], "poses": [], "modes": {}, "scene_modes": {}, "fallbacks": {},
+              "python": sys.version.split()[0]}
     t0 = time.monotonic()
     agent = None
     try:
@@ -41,21 +50,37 @@ def main(argv=None) -> int:  # noqa: ANN001 - 3.9-compatible script entry
         spec.loader.exec_module(mod)
         mod.use_navsim_api(ns.SensorConfig, ns.Trajectory, ns.TrajectorySampling)
         tokens = args.tokens.split(",")
-        size = -(-len(tokens) // args.instances)
-        for chunk in [tokens[i:i + size] for i in range(0, len(tokens), size)]:
-            # run_pdm_score instantiates the agent per chunk of work, then initialize() and one call per token
-            agent = mod.MimirAgent(trajectory_sampling=ns.TrajectorySampling(time_horizon=4, interval_length=0.5),
-                                   base_port=args.base_port, connect_timeout_s=args.connect_timeout,
-                                   plan_timeout_s=args.plan_timeout)
-            agent.initialize()
-            loader = ns.SceneLoader(args.root, args.split, agent.get_sensor_config(), tokens=chunk)
-            for token in chunk:
-                traj = agent.compute_trajectory(loader.get_agent_input_from_token(token))
-                assert isinstance(traj, ns.Trajectory)
-                report["tokens"].append(token)
-                report["poses"].append(traj.poses.tolist())
-            for mode, n in agent.modes.items():
-                report["modes"][mode] = report["modes"].get(mode, 0) + n
+        log_root = args.log_root or str(Path(args.root) / "navsim_logs" / args.split)
+        passes = [("", tokens)]
+        if args.shuffle_seed is not None:
+            shuffled = list(tokens)
+            random.Random(args.shuffle_seed).shuffle(shuffled)
+            passes.append(("shuffled_", shuffled))
+        for prefix, order in passes:
+            report[prefix + "tokens"], report[prefix + "poses"] = [], []
+            size = -(-len(order) // args.instances)
+            for chunk in [order[i:i + size] for i in range(0, len(order), size)]:
+                # run_pdm_score instantiates the agent per chunk of work, then initialize() and one call per token
+                agent = mod.MimirAgent(trajectory_sampling=ns.TrajectorySampling(time_horizon=4, interval_length=0.5),
+                                       base_port=args.base_port, connect_timeout_s=args.connect_timeout,
+                                       plan_timeout_s=args.plan_timeout, lidar=not args.no_lidar,
+                                       navsim_log_path=log_root)
+                agent.initialize()
+                loader = ns.SceneLoader(args.root, args.split, agent.get_sensor_config(), tokens=chunk)
+                for token in chunk:
+                    traj = agent.compute_trajectory(loader.get_agent_input_from_token(token))
+                    assert isinstance(traj, ns.Trajectory)
+                    report[prefix + "tokens"].append(token)
+                    report[prefix + "poses"].append(traj.poses.tolist())
+                if not prefix:
+                    for mode, n in agent.modes.items():
+                        report["modes"][mode] = report["modes"].get(mode, 0) + n
+                    for (log, step), mode in agent.scenes.items():
+                        report["scene_modes"]["%s:%d" % (log, step)] = mode
+                    for why, n in agent.fallbacks.items():
+                        report["fallbacks"][why] = report["fallbacks"].get(why, 0) + n
+        if args.shuffle_seed is not None:
+            report["shuffled_poses"] = dict(zip(report.pop("shuffled_tokens"), report["shuffled_poses"]))
         report["ok"] = True
     except Exception as exc:  # noqa: BLE001 - the test reads the message
         report["error"] = f"{type(exc).__name__}: {exc}"

@@ -70,6 +70,7 @@ class Camera:
     sensor2lidar_translation: Optional[np.ndarray] = None
     intrinsics: Optional[np.ndarray] = None
     distortion: Optional[np.ndarray] = None
+    camera_path: Optional[Path] = None  # NAVSIM v2: the relative data_path of a loaded image
 
 
 @dataclass
@@ -87,6 +88,11 @@ class Cameras:
 @dataclass
 class Lidar:
     lidar_pc: Optional[np.ndarray] = None
+    lidar_path: Optional[Path] = None  # NAVSIM v2
+
+
+class LidarPathMissing(TypeError):
+    """What NAVSIM's loader hits when the sensor config asks for LiDAR and the frame's lidar_path is None."""
 
 
 @dataclass
@@ -161,14 +167,17 @@ class SceneLoader:
             cams = {}
             for name in CAMERAS:
                 entry = f["cams"][name.upper()]
-                image = None
+                cams[name] = Camera()
                 if self.sensor_config.wants(name, j):
-                    image = np.array(Image.open(self.blobs / entry["data_path"]))
-                cams[name] = Camera(image, entry["sensor2lidar_rotation"], entry["sensor2lidar_translation"],
-                                    entry["cam_intrinsic"], entry["distortion"])
+                    cams[name] = Camera(np.array(Image.open(self.blobs / entry["data_path"])),
+                                        entry["sensor2lidar_rotation"], entry["sensor2lidar_translation"],
+                                        entry["cam_intrinsic"], entry["distortion"], Path(entry["data_path"]))
             cameras.append(Cameras(**cams))
-            pc = None
+            lidar = Lidar()
             if self.sensor_config.wants("lidar_pc", j):
-                pc = read_pcd((self.blobs / f["lidar_path"]).read_bytes())
-            lidars.append(Lidar(pc))
+                if f["lidar_path"] is None:  # upstream joins the sensor root with it and fails
+                    raise LidarPathMissing("frame %s has lidar_path None but the sensor config asks for LiDAR"
+                                           % f["token"])
+                lidar = Lidar(read_pcd((self.blobs / f["lidar_path"]).read_bytes()), Path(f["lidar_path"]))
+            lidars.append(lidar)
         return AgentInput(statuses, cameras, lidars)

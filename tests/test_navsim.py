@@ -300,13 +300,97 @@ def test_agent_payload_is_a_valid_sensor_frame() -> None:
     np.testing.assert_allclose(st, [0, 0, 1, 0, 5.0, 0.1, 0.5, -0.2], rtol=1e-6)
 
 
-def test_agent_recognises_consecutive_scenes() -> None:
-    rng = np.random.default_rng(1)
-    poses = np.cumsum(rng.normal([2.0, 0.1, 0.02], 0.05, (8, 3)), axis=0)
-    hist = [np.array([navsim_agent.compose(navsim_agent.invert(poses[k + 3]), poses[k + j]) for j in range(4)])
-            for k in range(4)]
-    assert all(navsim_agent.follows(hist[k], hist[k + 1]) for k in range(3))
-    assert not navsim_agent.follows(hist[0], hist[2])
+def _agent(**kw: object) -> object:
+    """A MimirAgent on the stand-in classes (no stack: only its message building is used)."""
+    from tests import navsim_standins as ns
+
+    navsim_agent.use_navsim_api(ns.SensorConfig, ns.Trajectory, ns.TrajectorySampling)
+    return navsim_agent.MimirAgent(trajectory_sampling=ns.TrajectorySampling(time_horizon=4, interval_length=0.5),
+                                   **kw)
+
+
+def _decoded(messages: list) -> list:
+    from schemas.codec import decode
+    from schemas.messages import SensorFrame
+
+    return [decode(payload, SensorFrame) for payload, _, _ in messages]
+
+
+def test_agent_serves_each_scene_from_its_own_input_in_any_order(tree: dict) -> None:
+    """Scenes keyed by (log, 0.5 s step) from the log pickles: an odd step is served as the scene's previous history
+    frame then its current one (the goal cache extends the first's guidance), an even step as the current frame;
+    the frames sent for a token are the same whichever tokens came before it."""
+    from tests import navsim_standins as ns
+
+    name = tree["names"][0]
+    written = tree["written"][name]
+    tokens = written["tokens"][3:9]
+    agent = _agent(navsim_log_path=str(tree["root"] / "navsim_logs" / "mini"))
+    loader = ns.SceneLoader(str(tree["root"]), "mini", agent.get_sensor_config(), tokens=tokens)
+    t0 = openscene_fixture.T0_US
+
+    def serve(order: list[str]) -> dict[str, list]:
+        out = {}
+        for token in order:
+            agent_input = loader.get_agent_input_from_token(token)
+            key = agent.scene_key(agent_input)
+            assert key == (name, navsim_agent.step_of(t0 + written["tokens"].index(token) * 500_000))
+            msgs = _decoded(agent.scene_messages(agent_input, key))
+            assert [m.frame_id for m in msgs] == list(range(len(msgs))) and len({m.episode for m in msgs}) == 1
+            assert len(msgs) == (2 if key[1] % 2 else 1)
+            if len(msgs) == 2:  # the previous history frame, in the current frame's coordinates
+                np.testing.assert_allclose(msgs[0].ego_pose, agent_input.ego_statuses[2].ego_pose, atol=1e-12)
+            np.testing.assert_allclose(msgs[-1].ego_pose, 0.0, atol=1e-9)
+            out[token] = [(m.ego_pose, m.camera, m.lidar_bev, m.ego_velocity, m.command) for m in msgs]
+        return out
+
+    in_order = serve(tokens)
+    shuffled = serve([tokens[i] for i in (4, 1, 5, 0, 3, 2)])
+    for token in tokens:
+        for a, b in zip(in_order[token], shuffled[token], strict=True):
+            for x, y in zip(a, b, strict=True):
+                np.testing.assert_array_equal(x, y)
+    assert agent.fallbacks == {}
+    # the Scene (requires_scene) gives the key too; without either source every scene is served alone, counted
+    from types import SimpleNamespace
+
+    scene = SimpleNamespace(scene_metadata=SimpleNamespace(log_name="L", num_history_frames=4),
+                            frames=[SimpleNamespace(timestamp=t0 + k * 500_000) for k in range(14)])
+    assert agent.scene_key(None, scene) == ("L", navsim_agent.step_of(t0 + 3 * 500_000))
+    plain = _agent()
+    agent_input = loader.get_agent_input_from_token(tokens[1])
+    assert plain.scene_key(agent_input) is None and len(plain.scene_messages(agent_input, None)) == 1
+    assert plain.fallbacks == {"no_timestamp": 1}
+
+
+def test_agent_plans_without_lidar_and_rejects_other_samplings(tree: dict, tmp_path: Path) -> None:
+    """Stage-2 / private-test scenes have lidar_path None: asking for LiDAR fails in NAVSIM's loader (the stand-in
+    does the same), `lidar: false` leaves it out of the sensor config and the agent sends an empty cloud."""
+    from tests import navsim_standins as ns
+
+    root = _light_copy(tree, tmp_path / "nolidar")
+    name = tree["names"][0]
+    path = root / "navsim_logs" / "mini" / f"{name}.pkl"
+    frames = pickle.loads(path.read_bytes())
+    for f in frames:
+        f["lidar_path"] = None
+    path.write_bytes(pickle.dumps(frames))
+    token = tree["written"][name]["tokens"][4]
+    with_lidar = _agent()
+    with pytest.raises(ns.LidarPathMissing):
+        ns.SceneLoader(str(root), "mini", with_lidar.get_sensor_config(), tokens=[token]
+                       ).get_agent_input_from_token(token)
+    agent = _agent(lidar=False, navsim_log_path=str(root / "navsim_logs" / "mini"))
+    assert agent.get_sensor_config().lidar_pc is False
+    agent_input = ns.SceneLoader(str(root), "mini", agent.get_sensor_config(), tokens=[token]
+                                 ).get_agent_input_from_token(token)
+    msgs = _decoded(agent.scene_messages(agent_input, agent.scene_key(agent_input)))
+    assert msgs and all(not m.lidar_bev.any() and m.camera.std() > 5 for m in msgs)
+    for bad in (ns.TrajectorySampling(num_poses=10, interval_length=0.5),
+                ns.TrajectorySampling(time_horizon=4, interval_length=0.25),
+                ns.TrajectorySampling(num_poses=8, interval_length=0.1)):
+        with pytest.raises(ValueError, match="plans 8 poses 0.5 s apart"):
+            navsim_agent.MimirAgent(trajectory_sampling=bad)
 
 
 def _tilted(yaw: float, pitch: float, roll: float) -> np.ndarray:
@@ -481,7 +565,7 @@ def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
     try:
         assert sup.start(timeout=180), "\n".join(sup.status_lines())
         rep, _ = _harness(py, first + other, tree["root"], port, tmp_path / "h.json", 240, plan_timeout=60.0,
-                          instances=2)
+                          instances=2, shuffle_seed=3)
     finally:
         started = {e.pid for e in sup.events(kind="start") if e.pid}
         sup.close(timeout=30)
@@ -492,10 +576,20 @@ def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
     poses = np.array(rep["poses"])
     assert poses.shape == (6, 8, 3) and np.isfinite(poses).all()
     assert poses[:, -1, 0].min() > 5.0  # the expert drives on; so does the planner
-    # two agent instances in one process (as run_pdm_score makes per chunk) share one zenoh session; each starts
-    # an episode. Lockstep k = 2: instance 1 serves scenes 1-3 as frames 0, 1, 2 (fresh, L-KE, fresh), instance 2
-    # scenes 4-5 as frames 0, 1 and the other log's scene as a new episode's frame 0 (fresh, L-KE, fresh)
-    assert rep["modes"] == {"fresh": 4, "linear": 2}
+    # two agent instances in one process (as run_pdm_score makes per chunk) share one zenoh session. Each scene is
+    # keyed by (log, 0.5 s step): odd steps are served through the goal cache (L-KE of the previous history frame's
+    # fresh guidance), even steps fresh, whatever the order of the calls
+    want = {}
+    for token in first + other:
+        log = next(n for n in names if token in tree["written"][n]["tokens"])
+        step = navsim_agent.step_of(openscene_fixture.T0_US + tree["written"][log]["tokens"].index(token) * 500_000)
+        want[f"{log}:{step}"] = "linear" if step % 2 else "fresh"
+    assert rep["scene_modes"] == want and rep["fallbacks"] == {}
+    assert rep["modes"] == {m: list(want.values()).count(m) for m in set(want.values())}
+    # NAVSIM iterates over a set of tokens: the shuffled pass gives the same plans token by token
+    assert list(rep["shuffled_poses"]) != rep["tokens"]
+    for token, got in zip(rep["tokens"], rep["poses"], strict=True):
+        np.testing.assert_allclose(rep["shuffled_poses"][token], got, atol=1e-5, err_msg=token)
 
 
 def test_workers_give_the_same_shards_and_anns_are_optional(tree: dict, tmp_path: Path,
