@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "world expert": ("world.logs", "expert rollouts: dropped episodes and comfort (p99 lat acc, yaw rate, jerk)"),
     "world calibrate": ("mimir.calibrate", "PDMS/EPDMS of expert, reference, CV and stop per scenario"),
     "data navsim": ("datasources.openscene", "convert OpenScene/NAVSIM logs and sensor blobs into dataset shards"),
+    "navsim score": ("datasources.navsim_score", "score a planner on converted NAVSIM scenes: upstream NAVSIM's "
+                     "pdm_score where installed, else the proxy; write the submission pickle"),
     "train": ("training.train", "train guidance, planner or a baseline for a preset"),
     "eval": ("training.evaluate", "score a planner on a protocol and split"),
     "ablate": ("training.ablate", "the paper's ablation tables"),

@@ -651,3 +651,151 @@ def test_map_target_from_nuplan_style_maps(tree: dict, tmp_path: Path, capsys: p
                      "--maps", str(bad), "--no-progress"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "nuplan-maps-v1.0.json" in err and len(err.splitlines()) == 1
+
+
+# ------------------------------------------------------------------------------------- official scoring
+def _fake_upstream(monkeypatch: pytest.MonkeyPatch, tokens: list[str], calls: list[dict]) -> dict:
+    """Stand-ins for the upstream modules `mimir navsim score` uses, under upstream's module names (so pickles name
+    navsim.common.dataclasses.Trajectory as a real submission does). pdm_score checks its arguments and records the
+    call order; its score is a function of the trajectory it is given."""
+    import importlib.machinery
+    import types
+    from dataclasses import dataclass
+
+    from tests import navsim_standins as ns
+
+    def module(name: str, package: bool = True, **attrs: object) -> types.ModuleType:
+        m = types.ModuleType(name)
+        m.__spec__ = importlib.machinery.ModuleSpec(name, None, is_package=package)
+        if package:
+            m.__path__ = []
+        m.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, m)
+        return m
+
+    traj_cls = type("Trajectory", (ns.Trajectory,), {"__module__": "navsim.common.dataclasses"})
+    sampling_cls = type("TrajectorySampling", (ns.TrajectorySampling,),
+                        {"__module__": "nuplan.planning.simulation.trajectory.trajectory_sampling"})
+
+    class MetricCacheLoader:
+        def __init__(self, root: Path) -> None:
+            self.root, self.tokens = Path(root), list(tokens)
+
+        def get_from_token(self, token: str) -> dict:
+            return {"token": token}
+
+    class PDMSimulator:
+        def __init__(self, proposal_sampling: object) -> None:
+            self.proposal_sampling = proposal_sampling
+
+    @dataclass
+    class PDMScorerConfig:
+        progress_weight: float = 5.0
+
+    class PDMScorer:
+        def __init__(self, proposal_sampling: object, config: object) -> None:
+            assert isinstance(config, PDMScorerConfig)
+            self.proposal_sampling = proposal_sampling
+
+    @dataclass
+    class PDMResults:
+        no_at_fault_collisions: float
+        ego_progress: float
+        score: float
+
+    def pdm_score(metric_cache: dict, model_trajectory: object, future_sampling: object, simulator: PDMSimulator,
+                  scorer: PDMScorer) -> PDMResults:
+        assert type(model_trajectory) is traj_cls and model_trajectory.poses.dtype == np.float32
+        assert model_trajectory.poses.shape == (8, 3)
+        s = model_trajectory.trajectory_sampling
+        assert (s.num_poses, s.interval_length) == (8, 0.5)
+        assert future_sampling is simulator.proposal_sampling is scorer.proposal_sampling
+        assert (future_sampling.num_poses, future_sampling.interval_length) == (40, 0.1)
+        calls.append({"token": metric_cache["token"], "poses": model_trajectory.poses.copy()})
+        x = float(model_trajectory.poses[-1, 0])
+        return PDMResults(1.0, min(1.0, max(0.0, x / 30.0)), 1.0 / (1.0 + abs(x - 20.0)))
+
+    module("navsim")
+    module("navsim.common")
+    module("navsim.common.dataclasses", False, Trajectory=traj_cls)
+    module("navsim.common.dataloader", False, MetricCacheLoader=MetricCacheLoader)
+    module("navsim.evaluate")
+    module("navsim.evaluate.pdm_score", False, pdm_score=pdm_score)
+    for name in ("navsim.planning", "navsim.planning.simulation", "navsim.planning.simulation.planner",
+                 "navsim.planning.simulation.planner.pdm_planner",
+                 "navsim.planning.simulation.planner.pdm_planner.simulation",
+                 "navsim.planning.simulation.planner.pdm_planner.scoring", "nuplan", "nuplan.planning",
+                 "nuplan.planning.simulation", "nuplan.planning.simulation.trajectory"):
+        module(name)
+    module("navsim.planning.simulation.planner.pdm_planner.simulation.pdm_simulator", False,
+           PDMSimulator=PDMSimulator)
+    module("navsim.planning.simulation.planner.pdm_planner.scoring.pdm_scorer", False, PDMScorer=PDMScorer,
+           PDMScorerConfig=PDMScorerConfig)
+    module("nuplan.planning.simulation.trajectory.trajectory_sampling", False, TrajectorySampling=sampling_cls)
+    return {"Trajectory": traj_cls, "TrajectorySampling": sampling_cls}
+
+
+def test_navsim_score_calls_upstream_pdm_score_in_timestamp_order_and_writes_the_submission(
+        tree: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    reader = SampleReader(tree["out"])
+    order = []  # what upstream's loop sees: logs, then frames, in time order (2 scenes per log spread as --max)
+    from training.jobs import spread
+
+    for e in sorted(reader.episodes, key=lambda e: e["log_name"]):
+        for i in spread(list(range(e["n_samples"])), 2):
+            order.append((e["log_name"], int(reader[e["first_sample"] + i]["step"]), e["tokens"][i]))
+    assert [o[:2] for o in order] == sorted(o[:2] for o in order)
+    cached = [t for _, _, t in order][1:]  # the first scene has no metric-cache entry
+    calls: list[dict] = []
+    classes = _fake_upstream(monkeypatch, cached, calls)
+    (tmp_path / "cache").mkdir()
+    sub, rep_path = tmp_path / "submission.pkl", tmp_path / "score.json"
+    code = cli.main(["navsim", "score", "--data", str(tree["out"]), "--metric-cache", str(tmp_path / "cache"),
+                     "--max-samples-per-episode", "2", "--submission", str(sub), "--team-name", "t",
+                     "--authors", "a, b", "--json", str(rep_path)])
+    assert code == 0, capsys.readouterr().err
+    assert "OFFICIAL (upstream NAVSIM" in capsys.readouterr().out
+    assert [c["token"] for c in calls] == cached  # token by token, in timestamp order
+    rep = json.loads(rep_path.read_text())
+    assert rep["official"] is True and rep["scorer"] == "upstream pdm_score"
+    assert rep["counters"] == {"not_in_metric_cache": 1} and rep["n_valid"] == len(cached)
+    want = [1.0 / (1.0 + abs(float(c["poses"][-1, 0]) - 20.0)) for c in calls]
+    assert rep["pdms"] == pytest.approx(np.mean(want), abs=1e-6)
+    # the submission: upstream's layout, upstream's classes, every planned token (also the uncached one)
+    assert b"navsim.common.dataclasses" in sub.read_bytes() and b"Trajectory" in sub.read_bytes()
+    back = pickle.loads(sub.read_bytes())
+    assert list(back) == ["team_name", "authors", "email", "institution", "country / region", "predictions"]
+    assert back["team_name"] == "t" and back["authors"] == ["a", "b"]
+    assert isinstance(back["predictions"], list) and len(back["predictions"]) == 1
+    preds = back["predictions"][0]
+    assert sorted(preds) == sorted(t for _, _, t in order)
+    for c in calls:
+        traj = preds[c["token"]]
+        assert type(traj) is classes["Trajectory"] and traj.trajectory_sampling.num_poses == 8
+        np.testing.assert_array_equal(traj.poses, c["poses"])
+
+
+def test_navsim_score_without_upstream_is_the_proxy_and_names_a_wrong_navsim(
+        tree: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import importlib.machinery
+    import types
+
+    from datasources import navsim_score
+
+    api, why = navsim_score.upstream_api()
+    assert api is None and "not installed" in why  # this machine has no NAVSIM
+    rep_path = tmp_path / "proxy.json"
+    assert cli.main(["navsim", "score", "--data", str(tree["out"]), "--max-samples-per-episode", "1", "--json",
+                     str(rep_path)]) == 0
+    assert "UNOFFICIAL proxy" in capsys.readouterr().out
+    rep = json.loads(rep_path.read_text())
+    assert rep["official"] is False and rep["pdms"] is None and "l2_4s_m" in rep["metrics"]
+    assert cli.main(["navsim", "score", "--data", str(tree["out"]), "--metric-cache", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "needs upstream NAVSIM" in err
+    wrong = types.ModuleType("navsim")  # what `pip install navsim` gives: a module of that name, none of NAVSIM's
+    wrong.__spec__ = importlib.machinery.ModuleSpec("navsim", None)
+    wrong.__spec__.origin = "/site-packages/navsim/__init__.py"
+    monkeypatch.setitem(sys.modules, "navsim", wrong)
+    api, why = navsim_score.upstream_api()
+    assert api is None and "is not autonomousvision's NAVSIM" in why and "navsim.common.dataclasses" in why

@@ -60,34 +60,52 @@ def sample_scores(plan: np.ndarray, sample: dict[str, np.ndarray]) -> dict[str, 
     return out
 
 
-def run_proxy(args: argparse.Namespace, planner_name: str) -> int:
-    """`mimir eval --protocol open --data <navsim dataset>`: proxy scores to --json, a one-line summary."""
-    from training.jobs import jsonable, spread
-    from training.planners import get_planner, safe_plan
+def load_planner(data: str, planner_name: str, checkpoint_dir: str | None, device: str) -> tuple[Any, Any]:
+    """(SampleReader of converted OpenScene data, a learned planner of the data's preset), or a one-line error."""
+    from training.planners import get_planner
     from world.dataset import SampleReader
 
-    if args.protocol != "open":
-        raise ValueError(f"{args.data} is converted OpenScene data: only --protocol open works on it (no maps, so "
-                         "no synthetic stage-2 scenes and no closed loop)")
-    reader = SampleReader(args.data)
-    planner = get_planner(planner_name, args.checkpoint_dir, args.device)
+    reader = SampleReader(data)
+    planner = get_planner(planner_name, checkpoint_dir, device)
     if not planner.uses_sample:
         raise ValueError(f"planner {planner_name!r} plans from the scoring scene, which needs nuPlan maps; on "
                          "converted OpenScene data use a learned planner")
     if planner.preset and planner.preset != reader.manifest["preset"]:
-        raise ValueError(f"planner {planner_name!r} expects preset {planner.preset!r}, {args.data} holds "
+        raise ValueError(f"planner {planner_name!r} expects preset {planner.preset!r}, {data} holds "
                          f"{reader.manifest['preset']!r} samples (convert with --preset {planner.preset})")
+    return reader, planner
+
+
+def planned_samples(reader: Any, planner: Any, episodes: list[dict[str, Any]], max_per_episode: int | None,
+                    counters: dict[str, int]) -> Any:
+    """(token, log name, step, plan (8, 3), sample) for the samples of `episodes`, in log then step (timestamp)
+    order; a garbage plan is the stop plan, counted in `counters` (training.planners.safe_plan)."""
+    from training.jobs import spread
+    from training.planners import safe_plan
+
+    for e in episodes:
+        idx = list(range(e["first_sample"], e["first_sample"] + e["n_samples"]))
+        for i in spread(idx, max_per_episode):
+            s = reader[i]
+            plan = safe_plan(counters, planner.plan_frame, {k: s[k] for k in ("camera", "lidar_bev", "ego_status")},
+                             None)
+            yield e["tokens"][i - e["first_sample"]], e.get("log_name", ""), int(s["step"]), plan, s
+
+
+def run_proxy(args: argparse.Namespace, planner_name: str) -> int:
+    """`mimir eval --protocol open --data <navsim dataset>`: proxy scores to --json, a one-line summary."""
+    from training.jobs import jsonable
+
+    if args.protocol != "open":
+        raise ValueError(f"{args.data} is converted OpenScene data: only --protocol open works on it (no maps, so "
+                         "no synthetic stage-2 scenes and no closed loop)")
+    reader, planner = load_planner(args.data, planner_name, args.checkpoint_dir, args.device)
     episodes = reader.episodes[: args.episodes] if args.episodes is not None else reader.episodes
     t0 = time.perf_counter()
     counters: dict[str, int] = {}
-    records: list[dict[str, Any]] = []
-    for e in episodes:
-        idx = list(range(e["first_sample"], e["first_sample"] + e["n_samples"]))
-        for i in spread(idx, args.max_samples_per_episode):
-            s = reader[i]
-            plan = safe_plan(counters, planner.plan_frame, {k: s[k] for k in ("camera", "lidar_bev", "ego_status")},
-                              None)
-            records.append({"token": e["tokens"][i - e["first_sample"]], **sample_scores(plan, s)})
+    records = [{"token": token, **sample_scores(plan, s)}
+               for token, _, _, plan, s in planned_samples(reader, planner, episodes, args.max_samples_per_episode,
+                                                           counters)]
     wall = time.perf_counter() - t0
     keys = [k for k in records[0] if k != "token"] if records else []
     means = {k: float(np.mean([r[k] for r in records])) for k in keys}
