@@ -18,7 +18,7 @@ import numpy as np
 
 from scoring.pdms import score_trajectory
 from scoring.reference import constant_velocity_plan, expert_plan, reference_plan, stop_plan
-from scoring.scene import ScoringScene, scene_from_log
+from scoring.scene import SCORING_OPTIONS, ScoringScene, scene_from_log, scoring_mode
 from world.logs import rollout_episode
 from world.splits import SPLITS, parse_scenarios, parse_seeds, seed_range
 
@@ -39,18 +39,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--json", dest="json_path", default="", help="write the raw table as JSON here")
     parser.add_argument("--markdown", default="", help="write the markdown table here")
+    parser.add_argument("--scoring", default="world", help="`world` (the port's adaptations, default), `upstream` "
+                        f"(every upstream-exact option) or a comma list of {', '.join(SCORING_OPTIONS)}")
 
 
-def score_episode(job: tuple[str, int, str, float]) -> list[dict[str, object]]:
+def score_episode(job: tuple[str, int, str, float, str]) -> list[dict[str, object]]:
     """Every planner on every sampled scene of one expert episode (empty if the episode is dropped)."""
-    scenario, seed, split, duration = job
+    scenario, seed, split, duration, mode = job
     log = rollout_episode(scenario, seed, split, duration_s=duration)
     if log is None:
         return []
     rows: list[dict[str, object]] = []
     for step in range(FIRST_STEP, log.n_steps - 40, SAMPLE_EVERY):
-        scene = scene_from_log(log, step)
-        prev_scene = scene_from_log(log, step - 5)
+        scene = scene_from_log(log, step, mode)
+        prev_scene = scene_from_log(log, step - 5, mode)
         for name, planner in PLANNERS.items():
             res = score_trajectory(scene, planner(scene), previous_poses=planner(prev_scene))
             rows.append({"scenario": scenario, "seed": seed, "step": step, "planner": name, **res.as_dict()})
@@ -99,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds) if args.seeds else seed_range(args.split)
     if args.episodes > len(seeds):
         raise ValueError(f"--episodes {args.episodes} needs {args.episodes} seeds but --seeds has {len(seeds)}")
-    jobs = [(s, seeds[i], args.split, args.duration) for s in scenarios for i in range(args.episodes)]
+    mode = scoring_mode(args.scoring)
+    jobs = [(s, seeds[i], args.split, args.duration, mode.name) for s in scenarios for i in range(args.episodes)]
     rows: list[dict[str, object]] = []
     t0 = time.perf_counter()
     with get_context("spawn").Pool(args.workers) as pool:
@@ -111,9 +114,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("every episode was dropped; nothing to score")
     summary = summarise(rows)
     table = markdown(summary)
+    print(f"scoring: {mode.name}")
     print(table)
     if args.json_path:
-        Path(args.json_path).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+        Path(args.json_path).write_text(json.dumps({"scoring": mode.as_dict(), "summary": summary, "rows": rows},
+                                                   indent=1))
     if args.markdown:
         Path(args.markdown).write_text(table + "\n")
     return 0

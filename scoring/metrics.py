@@ -16,7 +16,7 @@ from scipy.signal import savgol_filter
 
 from scoring.overlap import bounding_circles, boxes_overlap
 from scoring.scene import ScoringScene, agent_corners
-from scoring.tracker import AX, AY, HEADING, SIM_DT_S, VX, VY, YAW_ACCEL, YAW_RATE, box_corners
+from scoring.tracker import AX, AY, HEADING, SIM_DT_S, VX, VY, YAW_ACCEL, YAW_RATE, X, Y, box_corners
 
 STOPPED_SPEED = 0.05
 TTC_OFFSETS = (0, 3, 6, 9)
@@ -55,6 +55,7 @@ class EgoAreas:
     non_drivable: np.ndarray
     oncoming: np.ndarray
     center_in_junction: np.ndarray
+    ttc_in_junction: np.ndarray  # TTC's intersection test: the centre's, or the rear axle's (ScoringMode)
     corners: np.ndarray  # (B, 41, 4, 2)
     centers: np.ndarray  # (B, 41, 2)
     cache: dict[str, object] = field(default_factory=dict, repr=False)  # shared by TTC v1 and v2
@@ -63,9 +64,10 @@ class EgoAreas:
 def ego_areas(scene: ScoringScene, states: np.ndarray) -> EgoAreas:
     """MULTIPLE_LANES, NON_DRIVABLE_AREA, ONCOMING_TRAFFIC and the junction test, per step.
 
-    ONCOMING_TRAFFIC is NAVSIM's (centre outside every on-route lane) plus one adaptation: our lane strips
-    of one roadblock carry their direction, so a centre inside on-route lanes whose direction is against
-    the ego's motion (reversing along a one-way road) also counts as oncoming.
+    ONCOMING_TRAFFIC is NAVSIM's (centre outside every on-route lane) plus one adaptation unless the scene's
+    mode turns it off (ddc_lane_direction): our lane strips of one roadblock carry their direction, so a centre
+    inside on-route lanes whose direction is against the ego's motion (reversing along a one-way road) also
+    counts as oncoming. TTC's junction test is at the centre, or at the rear axle (ttc_junction_at_rear_axle).
     """
     b, t = states.shape[:2]
     corners = box_corners(states, scene.ego)
@@ -87,10 +89,17 @@ def ego_areas(scene: ScoringScene, states: np.ndarray) -> EgoAreas:
         mask = center_in[i]
         if not mask.any():
             continue
+        if not scene.mode.ddc_lane_direction:  # NAVSIM: inside any on-route lane is not oncoming
+            agree |= mask
+            continue
         lane_h = smap.lane_paths[i].tangent(centers[mask])
         agree[mask] |= np.cos(motion[mask] - lane_h) >= 0.0
     junction = shapely.contains_xy(smap.junctions, centers[..., 0].ravel(), centers[..., 1].ravel()).reshape(b, t)
-    return EgoAreas(multiple, non_drivable, ~agree, junction, corners, centers)
+    ttc_junction = junction
+    if scene.mode.ttc_junction_at_rear_axle:
+        ttc_junction = shapely.contains_xy(smap.junctions, states[..., X].ravel(), states[..., Y].ravel()
+                                           ).reshape(b, t)
+    return EgoAreas(multiple, non_drivable, ~agree, junction, ttc_junction, corners, centers)
 
 
 def agent_boxes(scene: ScoringScene) -> np.ndarray:
@@ -173,7 +182,7 @@ def time_to_collision(scene: ScoringScene, states: np.ndarray, areas: EgoAreas, 
             if speed[p, ti] < TTC_MIN_SPEED or not hits[p, ti].any():
                 continue
             ego_pose = states[p, ti, :3]
-            risky_area = areas.multiple_lanes[p, ti] or areas.non_drivable[p, ti] or areas.center_in_junction[p, ti]
+            risky_area = areas.multiple_lanes[p, ti] or areas.non_drivable[p, ti] or areas.ttc_in_junction[p, ti]
             for fi, f in enumerate(TTC_OFFSETS):
                 for ni in np.flatnonzero(hits[p, ti, fi]):
                     if ni in ignored:

@@ -44,6 +44,62 @@ MERGE_MAX_ANGLE_RAD = np.deg2rad(70.0)  # highway-env's roundabout entries meet 
 MERGE_MARGIN_M = 1.0  # a merge/diverge point must lie this far inside the other lane (not at its seams)
 
 
+PACIFICA_BOX_M = (5.176, 2.297)  # NAVSIM's ego: nuPlan's Chrysler Pacifica, length x width
+
+
+@dataclass(frozen=True)
+class ScoringMode:
+    """Where the port may follow upstream NAVSIM exactly instead of the world's adaptations (docs/world.md).
+
+    `pacifica_box`: score with NAVSIM's 5.176 x 2.297 m ego box instead of the world ego's own (5 x 2 m; the
+    axles are NAVSIM's either way). `ttc_junction_at_rear_axle`: TTC's "ego in an intersection" test at the rear
+    axle, as NAVSIM, instead of the box centre. `ddc_lane_direction`: the world's extra ONCOMING_TRAFFIC test (the
+    centre in an on-route lane whose direction is against the motion); off is NAVSIM's rule (centre outside every
+    on-route lane)."""
+
+    pacifica_box: bool = False
+    ttc_junction_at_rear_axle: bool = False
+    ddc_lane_direction: bool = True
+
+    @property
+    def name(self) -> str:
+        if self == WORLD_SCORING:
+            return "world"
+        if self == UPSTREAM_SCORING:
+            return "upstream"
+        return ",".join(k for k, v in SCORING_OPTIONS.items() if getattr(self, v[0]) == v[1])
+
+    def as_dict(self) -> dict[str, object]:
+        return {"name": self.name, "pacifica_box": self.pacifica_box,
+                "ttc_junction_at_rear_axle": self.ttc_junction_at_rear_axle,
+                "ddc_lane_direction": self.ddc_lane_direction}
+
+
+# option name -> (field, its upstream-exact value)
+SCORING_OPTIONS = {"pacifica": ("pacifica_box", True), "ttc-rear-axle": ("ttc_junction_at_rear_axle", True),
+                   "ddc-navsim": ("ddc_lane_direction", False)}
+WORLD_SCORING = ScoringMode()
+UPSTREAM_SCORING = ScoringMode(pacifica_box=True, ttc_junction_at_rear_axle=True, ddc_lane_direction=False)
+
+
+def scoring_mode(spec: str | ScoringMode | None) -> ScoringMode:
+    """`world` (default), `upstream` (every upstream-exact option) or a comma list of SCORING_OPTIONS."""
+    if isinstance(spec, ScoringMode):
+        return spec
+    if spec is None or spec == "world":
+        return WORLD_SCORING
+    if spec == "upstream":
+        return UPSTREAM_SCORING
+    values = {}
+    for part in (p.strip() for p in str(spec).split(",") if p.strip()):
+        if part not in SCORING_OPTIONS:
+            raise ValueError(f"unknown scoring option {part!r}; use world, upstream or a comma list of "
+                             f"{', '.join(SCORING_OPTIONS)}")
+        fld, value = SCORING_OPTIONS[part]
+        values[fld] = value
+    return ScoringMode(**values)
+
+
 @dataclass
 class ScoringMap:
     """Lane strips, which of them are on the route, drivable area with junction fillers, junction areas."""
@@ -350,6 +406,7 @@ class ScoringScene:
     prev_state: np.ndarray | None = None  # (11,) logged ego state 0.5 s earlier, to simulate the previous plan
     expert_poses: np.ndarray | None = None  # (8, 3) logged future in the ego frame (human filter, calibration)
     synthetic: bool = False  # stage-2 scenes: no human filter
+    mode: ScoringMode = WORLD_SCORING  # the world's adaptations or upstream-exact options
     meta: dict[str, object] = field(default_factory=dict)
     cache: dict[str, object] = field(default_factory=dict, repr=False)
     centerline_path: Polyline | None = field(default=None, repr=False)  # built from `centerline` when None
@@ -415,11 +472,14 @@ def first_appearance_stopped(agents: np.ndarray) -> np.ndarray:
     return np.where(present.any(axis=0), np.abs(np.nan_to_num(speed, nan=0.0)) <= 0.05, False)
 
 
-def scene_from_log(log: EpisodeLog, step: int) -> ScoringScene:
-    """The scoring scene of `log` at 10 Hz step `step` (the ego frame of that step is the plan's frame)."""
+def scene_from_log(log: EpisodeLog, step: int, mode: str | ScoringMode | None = None) -> ScoringScene:
+    """The scoring scene of `log` at 10 Hz step `step` (the ego frame of that step is the plan's frame); `mode`
+    (scoring_mode) picks the world's adaptations (default) or upstream-exact options."""
     if not 0 <= step < log.n_steps:
         raise ValueError(f"step {step} outside the log's 0..{log.n_steps - 1}")
-    ego = ego_params(float(log.ego_length_m), float(log.ego_width_m))
+    mode = scoring_mode(mode)
+    box = PACIFICA_BOX_M if mode.pacifica_box else (float(log.ego_length_m), float(log.ego_width_m))
+    ego = ego_params(*box)
     state0 = log_state(log.ego[step])
     smap = map_for(log.geometry, list(log.route_lanes))
     path, limit = route_centerline_path(smap, state0[:3])
@@ -447,4 +507,5 @@ def scene_from_log(log: EpisodeLog, step: int) -> ScoringScene:
         prev_state=prev,
         expert_poses=expert,
         meta={"scenario": log.scenario, "seed": log.seed, "split": log.split, "step": step},
+        mode=mode,
     )

@@ -20,6 +20,7 @@ from schemas.world_types import EpisodeLog
 from scoring.pdms import ScoreResult, score_trajectory, simulate_plans
 from scoring.scene import (
     HISTORY_STEPS,
+    ScoringMode,
     ScoringScene,
     first_appearance_stopped,
     interpolated_history,
@@ -95,14 +96,16 @@ def synthetic_scene(base: ScoringScene, state: np.ndarray, history: np.ndarray |
         initial_state=state, ego=base.ego, agents=agents, agent_ids=base.agent_ids,
         agent_stopped=first_appearance_stopped(agents), map=base.map, centerline=centerline,
         speed_limit_mps=limit, history=history, prev_state=prev_state, expert_poses=None, synthetic=True,
-        meta={**base.meta, "synthetic": True},
+        meta={**base.meta, "synthetic": True}, mode=base.mode,
     )
 
 
 def two_stage_score(log: EpisodeLog, step: int, planner: Planner,
                     lateral_offsets: tuple[float, ...] = LATERAL_OFFSETS_M,
-                    speed_factors: tuple[float, ...] = SPEED_FACTORS) -> TwoStageResult:
-    """Two-stage EPDMS of `planner` (scene -> (8, 3) ego-frame plan) from log step `step`."""
+                    speed_factors: tuple[float, ...] = SPEED_FACTORS, mode: str | ScoringMode | None = None
+                    ) -> TwoStageResult:
+    """Two-stage EPDMS of `planner` (scene -> (8, 3) ego-frame plan) from log step `step`; `mode` as
+    scoring.scene.scoring_mode."""
     prev_step = step - 5
     if prev_step < HISTORY_STEPS:
         raise ValueError(f"step must be >= {HISTORY_STEPS + 5} (history and previous frame), got {step}")
@@ -110,13 +113,14 @@ def two_stage_score(log: EpisodeLog, step: int, planner: Planner,
         raise ValueError(f"step {step} leaves less than 8 s of log (log has {log.n_steps} steps)")
     if not lateral_offsets or not speed_factors:
         raise ValueError("need at least one lateral offset and one speed factor")
-    now, prev = scene_from_log(log, step), scene_from_log(log, prev_step)
+    now, prev = scene_from_log(log, step, mode), scene_from_log(log, prev_step, mode)
     plan_now, plan_prev = np.asarray(planner(now), np.float64), np.asarray(planner(prev), np.float64)
     s1_now = score_trajectory(now, plan_now, previous_poses=plan_prev)
     s1_prev = _with_ec(score_trajectory(prev, plan_prev), s1_now.ec)
     # stage-1 outcome of the current frame's plan: its simulated states at 3.5 s and 4.0 s
     sim = rear_axle_to_center(simulate_plans(now, plan_now[None])[0], now.ego)  # scenes hold box-centre states
-    base_now, base_prev = scene_from_log(log, step + STAGE_STEPS), scene_from_log(log, step + STAGE_STEPS - 5)
+    base_now = scene_from_log(log, step + STAGE_STEPS, mode)
+    base_prev = scene_from_log(log, step + STAGE_STEPS - 5, mode)
     s2_now, s2_prev, starts_now, starts_prev = [], [], [], []
     for lat in lateral_offsets:
         for sf in speed_factors:

@@ -45,7 +45,7 @@ from schemas.messages import SensorFrame
 from schemas.presets import get_preset
 from scoring.pdms import score_trajectory
 from scoring.reference import reference_plan
-from scoring.scene import FUTURE_FRAMES, scene_from_log
+from scoring.scene import FUTURE_FRAMES, SCORING_OPTIONS, scene_from_log, scoring_mode
 from scoring.tracker import AX, AY, HEADING, VX, X, Y
 from scoring.two_stage import STAGE_STEPS, two_stage_score
 from training.jobs import (
@@ -117,7 +117,7 @@ def open_job(job: dict[str, Any]) -> dict[str, Any]:
 
     def scene_at(step: int) -> Any:  # one ScoringScene per step: the planner and the scorer share it
         if step not in scenes:
-            scenes[step] = scene_from_log(log, step)
+            scenes[step] = scene_from_log(log, step, job.get("scoring"))
         return scenes[step]
 
     def plan_at(step: int) -> np.ndarray | None:
@@ -172,7 +172,7 @@ def two_stage_job(job: dict[str, Any]) -> dict[str, Any]:
     for step in spread(steps, job["max_samples"]):
         t0 = time.perf_counter()
         plan_before = out["plan_s"]
-        r = two_stage_score(log, step, fn)
+        r = two_stage_score(log, step, fn, mode=job.get("scoring"))
         out["score_s"] += time.perf_counter() - t0 - (out["plan_s"] - plan_before)
         w2 = r.weights_now
         stage2 = {k: float(np.nansum([w * s.as_dict()[k] for w, s in zip(w2, r.stage2_now, strict=True)]))
@@ -236,7 +236,7 @@ def closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
         ep.take_plan(plan)
         ep.advance()
     t0 = time.perf_counter()
-    out["records"] = ep.scored_plans()
+    out["records"] = ep.scored_plans(job.get("scoring"))
     result = ep.result(records=out["records"])
     out["score_s"] = time.perf_counter() - t0
     out["episode_s"] = time.perf_counter() - t_start
@@ -325,6 +325,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--every-k", type=int, default=2, help="closed: guidance every k-th frame (default 2)")
     parser.add_argument("--extension", choices=("dac", "linear", "mlp"), default="dac",
                         help="closed: goal-cache extension on frames without fresh guidance")
+    parser.add_argument("--scoring", default="world", help="how plans are scored: `world` (the port's adaptations, "
+                        "default), `upstream` (every upstream-exact option) or a comma list of "
+                        f"{', '.join(SCORING_OPTIONS)} (docs/world.md)")
     parser.add_argument("--json", required=True, help="write the report here")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -344,7 +347,8 @@ def build_jobs(args: argparse.Namespace, planner: str) -> list[EvalJob]:
     common = {"planner": planner, "checkpoint_dir": args.checkpoint_dir, "device": args.device,
               "preset": args.preset, "split": args.split, "duration_s": duration, "density": float(args.density),
               "max_samples": args.max_samples_per_episode, "two_stage_stride": int(args.two_stage_stride),
-              "every_k": int(args.every_k), "extension": args.extension}
+              "every_k": int(args.every_k), "extension": args.extension,
+              "scoring": scoring_mode(args.scoring).name}
     if args.data and args.protocol == "closed":
         raise ValueError("--data is for the open and two-stage protocols; closed runs its own episodes")
     sources = episode_jobs(args.split, args.seeds, args.scenarios, args.episodes, args.data)
@@ -369,6 +373,7 @@ def run(args: argparse.Namespace) -> int:
                        desc=f"{planner} {args.protocol}")
     wall = time.perf_counter() - t0
     report = summarize(args.protocol, planner, results)
+    report["scoring"] = scoring_mode(args.scoring).as_dict()  # which mode scored
     report.update({"split": args.split, "seeds": args.seeds, "scenarios": sorted({j["scenario"] for j in jobs}),
                    "checkpoint_dir": args.checkpoint_dir, "preset": loaded.preset or args.preset,
                    "data": args.data, "workers": args.workers, "wall_s": wall})

@@ -48,6 +48,7 @@ class EvalJob(TypedDict, total=False):
     every_k: int
     extension: str
     use_b_next: bool
+    scoring: str  # scoring.scene.scoring_mode: world, upstream or upstream-exact options
     # protocol / table parameters
     max_samples: int | None
     samples_per_episode: int

@@ -185,10 +185,11 @@ class ClosedLoopEpisode:
         """(n_ticks,) bool: the ego off the road at each 10 Hz state (world.sim.OFF_ROAD_TOLERANCE_M)."""
         return np.asarray(self._off_road_m) > OFF_ROAD_TOLERANCE_M
 
-    def scored_plans(self) -> list[dict[str, Any]]:
-        """One record per scorable executed plan (scoring.driving: what the ego did while executing it counts)."""
+    def scored_plans(self, mode: Any = None) -> list[dict[str, Any]]:
+        """One record per scorable executed plan (scoring.driving: what the ego did while executing it counts);
+        `mode` as scoring.scene.scoring_mode."""
         return score_executed_plans(self.episode_log(), self.executed, self.off_road_ticks(),
-                                    np.asarray(self._crashed, dtype=bool))
+                                    np.asarray(self._crashed, dtype=bool), mode)
 
     def result(self, score: bool = True, records: list[dict[str, Any]] | None = None) -> EpisodeResult:
         """The episode's outcome; `records` (from `scored_plans`) saves scoring twice."""
@@ -233,7 +234,7 @@ def _mean(records: list[dict[str, Any]], key: str) -> float | None:
 
 
 def score_executed_plans(log: EpisodeLog, executed: list[tuple[int, np.ndarray]], off_road: np.ndarray,
-                         crashed: np.ndarray) -> list[dict[str, Any]]:
+                         crashed: np.ndarray, mode: Any = None) -> list[dict[str, Any]]:
     """Score each executed plan against what the traffic really did, as the closed loop must (docs/world.md):
 
     - no human filter: the logged future is the ego's own, so it would forgive the planner its own mistakes;
@@ -252,7 +253,7 @@ def score_executed_plans(log: EpisodeLog, executed: list[tuple[int, np.ndarray]]
         window = slice(step + 1, max(end, step) + 1)  # the states this plan drove to
         was_off, collided = bool(off_road[window].any()), bool(crashed[window].any())
         if step + FUTURE_FRAMES <= log.n_steps:
-            scene = scene_from_log(log, step)
+            scene = scene_from_log(log, step, mode)
             scene.expert_poses = None  # no human filter in closed loop
             res = with_executed_infractions(score_trajectory(scene, poses, previous), was_off, collided)
             records.append({"step": step, **res.as_dict()})
