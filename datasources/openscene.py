@@ -327,7 +327,13 @@ def frame_sample(frame: dict[str, Any], blobs: Path, preset: Preset, where: str 
     dyn = np.asarray(frame["ego_dynamic_state"], dtype=np.float32)
     feats = navsim_agent.frame_features(images[0], images[1], images[2], points, dyn[:2], dyn[2:],
                                         frame["driving_command"], preset.name)
-    msg = SensorFrame(ego_pose=global_pose(frame), ego_velocity=feats["ego_velocity"],
+    return features_sample(feats, global_pose(frame))
+
+
+def features_sample(feats: dict[str, Any], pose: np.ndarray) -> dict[str, np.ndarray]:
+    """navsim_agent.frame_features -> the SensorFrame the live agent publishes -> its network sample (camera,
+    lidar_bev, ego_status): the one builder of converted data, NAVSIM-side training features and serving."""
+    msg = SensorFrame(ego_pose=np.asarray(pose, np.float64), ego_velocity=feats["ego_velocity"],
                       ego_acceleration=feats["ego_acceleration"], command=feats["command"], camera=feats["camera"],
                       lidar_bev=feats["lidar_bev"], scenario="navsim")
     return msg.to_sample()

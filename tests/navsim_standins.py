@@ -111,6 +111,50 @@ class AgentInput:
     lidars: List[Lidar]
 
 
+@dataclass
+class Annotations:
+    boxes: np.ndarray  # (N, 7) x, y, z, length, width, height, heading, ego frame
+    names: List[str]
+    velocity_3d: np.ndarray
+    instance_tokens: List[str]
+    track_tokens: List[str]
+
+
+@dataclass
+class Frame:
+    token: str
+    timestamp: int
+    roadblock_ids: List[str]
+    traffic_lights: List[Any]
+    annotations: Optional[Annotations]
+    ego_status: EgoStatus  # global pose (in_global_frame True)
+
+
+@dataclass
+class SceneMetadata:
+    log_name: str
+    scene_token: str
+    map_name: str
+    initial_token: str
+    num_history_frames: int
+    num_future_frames: int
+
+
+@dataclass
+class Scene:
+    """NAVSIM's Scene without map and sensors: metadata, frames, the future trajectory as NAVSIM cuts it."""
+
+    scene_metadata: SceneMetadata
+    frames: List[Frame]
+
+    def get_future_trajectory(self, num_trajectory_frames: Optional[int] = None) -> Trajectory:
+        h = self.scene_metadata.num_history_frames
+        n = num_trajectory_frames or self.scene_metadata.num_future_frames
+        origin = self.frames[h - 1].ego_status.ego_pose
+        poses = np.stack([_local(origin, self.frames[h + k].ego_status.ego_pose) for k in range(n)])
+        return Trajectory(poses.astype(np.float32), TrajectorySampling(num_poses=n, interval_length=0.5))
+
+
 def _yaw(q: Any) -> float:
     """NAVSIM's own call: pyquaternion's Quaternion(w, x, y, z).yaw_pitch_roll[0] (not our reader's formula)."""
     from pyquaternion import Quaternion
@@ -150,6 +194,25 @@ class SceneLoader:
     @property
     def tokens(self) -> List[str]:
         return list(self.scenes)
+
+    def get_scene_from_token(self, token: str) -> Scene:
+        """The scene's frames with global ego poses and annotations (no map, no sensors: not needed here)."""
+        window = self.scenes[token]
+        frames = []
+        for f in window:
+            pose = np.array([*np.asarray(f["ego2global_translation"], dtype=np.float64)[:2],
+                             _yaw(f["ego2global_rotation"])])
+            dyn = np.asarray(f["ego_dynamic_state"], dtype=np.float32)
+            anns = f.get("anns")
+            annotations = None if anns is None else Annotations(
+                np.asarray(anns["gt_boxes"]), list(anns["gt_names"]), np.asarray(anns["gt_velocity_3d"]),
+                list(anns["instance_tokens"]), list(anns["track_tokens"]))
+            frames.append(Frame(f["token"], f["timestamp"], list(f["roadblock_ids"]), list(f["traffic_lights"]),
+                                annotations, EgoStatus(pose, dyn[:2], dyn[2:], np.asarray(f["driving_command"]),
+                                                       True)))
+        meta = SceneMetadata(window[0]["log_name"], window[self.h - 1]["scene_token"], window[0]["map_location"],
+                             token, self.h, len(window) - self.h)
+        return Scene(meta, frames)
 
     def get_agent_input_from_token(self, token: str) -> AgentInput:
         from PIL import Image

@@ -799,3 +799,54 @@ def test_navsim_score_without_upstream_is_the_proxy_and_names_a_wrong_navsim(
     monkeypatch.setitem(sys.modules, "navsim", wrong)
     api, why = navsim_score.upstream_api()
     assert api is None and "is not autonomousvision's NAVSIM" in why and "navsim.common.dataclasses" in why
+
+
+# ------------------------------------------------------------------------------------------ NAVSIM training
+@pytest.mark.parametrize("network", ["planner", "guidance"])
+def test_one_navsim_training_step_through_the_agents_builders(tree: dict, tmp_path: Path, network: str) -> None:
+    """NAVSIM's run_training, as its Dataset and Lightning module call the agent: builders per token (AgentInput,
+    Scene from the stand-in loader), a collated batch, forward, compute_loss, the agent's optimizer, one step. The
+    features and targets equal what `mimir data navsim` wrote for the same tokens."""
+    import torch
+
+    from tests import navsim_standins as ns
+    from training.navsim_training import MimirTrainingAgent
+    from training.vocabulary import build_vocabulary
+
+    navsim_agent.use_navsim_api(ns.SensorConfig, ns.Trajectory, ns.TrajectorySampling)
+    reader = SampleReader(tree["out"])
+    voc = tmp_path / "vocabulary.npz"
+    build_vocabulary(np.stack([reader[i]["trajectory"] for i in range(len(reader))]), 32, 20).save(voc)
+    agent = MimirTrainingAgent(str(voc), network=network)
+    ep = reader.episodes[0]
+    tokens = ep["tokens"][:4]
+    loader = ns.SceneLoader(str(tree["root"]), "mini", agent.get_sensor_config(), tokens=tokens)
+    (fb,), (tb,) = agent.get_feature_builders(), agent.get_target_builders()
+    feats, targs = [], []
+    for j, token in enumerate(tokens):
+        f = fb.compute_features(loader.get_agent_input_from_token(token))
+        t = tb.compute_targets(loader.get_scene_from_token(token))
+        s = reader[ep["first_sample"] + j]
+        np.testing.assert_array_equal(f["lidar_bev"].numpy(), s["lidar_bev"])
+        np.testing.assert_allclose(f["ego_status"].numpy(), s["ego_status"], atol=1e-6)
+        assert np.abs(f["camera"].numpy().astype(int) - s["camera"]).mean() < 2.0  # PIL vs OpenCV JPEG decoding
+        for k in ("trajectory", "agents", "agents_future"):
+            np.testing.assert_allclose(t[k].numpy(), s[k], atol=1e-4, err_msg=k)
+        for k in ("agents_mask", "agents_future_mask"):
+            np.testing.assert_array_equal(t[k].numpy(), s[k])
+        feats.append(f)
+        targs.append(t)
+    features = {k: torch.stack([f[k] for f in feats]) for k in feats[0]}
+    targets = {k: torch.stack([t[k] for t in targs]) for k in targs[0]}
+    opt = agent.get_optimizers()
+    before = [p.detach().clone() for p in agent.parameters()]
+    agent.train()
+    loss = agent.compute_loss(features, targets, agent.forward(features))
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.parameters(), strict=True))
+    assert agent.cfg.w_bev == 0.0 and agent.last_parts
+    with pytest.raises(RuntimeError, match="MimirAgent"):
+        agent.compute_trajectory(None)

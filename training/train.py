@@ -14,6 +14,7 @@ import math
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -276,6 +277,22 @@ def run(args: argparse.Namespace) -> int:
             dist.destroy_process_group()
 
 
+def build_step(network: str, preset: Any, voc: Vocabulary, overrides: dict
+               ) -> tuple[Any, nn.Module, nn.Module, str, str]:
+    """(config, network, its training step module, checkpoint kind, key validation metric) of guidance, planner
+    or a baseline: what `mimir train` and NAVSIM's run_training (training.navsim_training) both train."""
+    if network == "guidance":
+        cfg: Any = GuidanceConfig.from_preset(preset, vocab_size=int(voc.goals.shape[0]), **overrides)
+        net: nn.Module = GuidanceNet(cfg, voc.goals, voc.vocab_id)
+        return cfg, net, GuidanceStep(net, torch.from_numpy(voc.goals)), GUIDANCE_KIND, "goal_err_m"
+    if network in BASELINE_NETWORKS:
+        cfg, net = build_baseline(network, preset, overrides)
+        return cfg, net, BaselineStep(net), baseline_kind(network), "ade_m"  # type: ignore[arg-type]
+    cfg = PlannerConfig.from_preset(preset, **overrides)
+    net = PlannerNet(cfg, voc.anchors, voc.vocab_id)
+    return cfg, net, PlannerStep(net), PLANNER_KIND, "ade_m"
+
+
 def _train(args: argparse.Namespace, name: str, network: str, overrides: dict, rank: int, world: int,
            device: torch.device) -> int:
     if args.threads > 0:
@@ -298,20 +315,7 @@ def _train(args: argparse.Namespace, name: str, network: str, overrides: dict, r
         samples.arrays.update(guidance_goals(samples, Path(args.goals), preset.name, voc.vocab_id, device,
                                              out_dir / f"{name}_goals.npz", rank == 0 and not args.no_progress))
     train, val = split_by_episode(samples, args.val_fraction, args.seed)
-    if network == "guidance":
-        cfg: GuidanceConfig | PlannerConfig = GuidanceConfig.from_preset(preset, vocab_size=vocab_size, **overrides)
-        net: nn.Module = GuidanceNet(cfg, voc.goals, voc.vocab_id)
-        step: nn.Module = GuidanceStep(net, torch.from_numpy(voc.goals))
-        kind, key_metric = GUIDANCE_KIND, "goal_err_m"
-    elif network in BASELINE_NETWORKS:
-        cfg, net = build_baseline(network, preset, overrides)  # type: ignore[assignment]
-        step = BaselineStep(net)  # type: ignore[arg-type]
-        kind, key_metric = baseline_kind(network), "ade_m"
-    else:
-        cfg = PlannerConfig.from_preset(preset, **overrides)
-        net = PlannerNet(cfg, voc.anchors, voc.vocab_id)
-        step = PlannerStep(net)
-        kind, key_metric = PLANNER_KIND, "ade_m"
+    cfg, net, step, kind, key_metric = build_step(network, preset, voc, overrides)
     from datasources.openscene import mask_map_losses
 
     masked = mask_map_losses(cfg, args.data)  # data without a map target (OpenScene without nuPlan maps)
