@@ -1,22 +1,20 @@
 """nuPlan GPKG maps -> a local RoadGeometry, so world.sensors draws the BEV map target for OpenScene samples.
 
 A map set is `<root>/nuplan-maps-v1.0.json` ({location: {"version": ...}}) plus `<root>/<location>/<version>/map.gpkg`.
-A GPKG is SQLite: each vector layer is a table whose geometry column (named in `gpkg_geometry_columns`) holds GPKG
-blobs (a "GP" header with the layer's srs id and an optional envelope, then WKB). nuplan-devkit reads a layer with
-geopandas and reprojects it to the UTM system named by the `meta` table's `projectedCoordSystem`, the frame the
-ego poses of the logs are in; we do the same with pyproj, reading the layer's CRS from `gpkg_spatial_ref_sys`.
+The GeoPackages are read with pyogrio (GDAL's GeoPackage driver, into geopandas frames), as nuplan-devkit reads them
+with geopandas: each vector layer in its own CRS, reprojected to the UTM system named by the `meta` layer's
+`projectedCoordSystem` (the frame the logs' ego poses are in). GDAL handles the GeoPackage details (geometry blob
+headers, empty and extended geometries, envelopes, the spatial reference table).
 
 Layers used (nuplan-devkit's names): `lanes_polygons`, `gen_lane_connectors_scaled_width_polygons`,
 `intersections`, `carpark_areas` -> drivable (NAVSIM's drivable area: roadblocks and their connectors' lanes,
-intersections, car parks); `baseline_paths` -> centrelines; `boundaries` -> lane boundaries. Unverified against a
-real nuPlan map file here (none can be downloaded): only against GPKGs the fixture writes the same way.
+intersections, car parks); `baseline_paths` -> centrelines; `boundaries` -> lane boundaries. Checked against
+GeoPackages written by the same library with these layer names (no real nuPlan map could be downloaded here).
 """
 
 from __future__ import annotations
 
 import json
-import sqlite3
-import struct
 from functools import lru_cache
 from pathlib import Path
 
@@ -32,28 +30,12 @@ MAP_VERSION = "nuplan-maps-v1.0"
 DRIVABLE_LAYERS = ("lanes_polygons", "gen_lane_connectors_scaled_width_polygons", "intersections", "carpark_areas")
 CENTRELINE_LAYER = "baseline_paths"
 BOUNDARY_LAYER = "boundaries"
+META_LAYER = "meta"
 ALIASES = {"las_vegas": "us-nv-las-vegas-strip"}
-_ENVELOPE_BYTES = {0: 0, 1: 32, 2: 48, 3: 48, 4: 64}
 
 
 class MapError(ValueError):
     """A map set or GPKG file is not laid out as nuPlan's."""
-
-
-def gpkg_geometry(blob: bytes) -> BaseGeometry:
-    """One GPKG geometry blob -> shapely geometry (header: 'GP', version, flags, srs id, envelope; then WKB)."""
-    if len(blob) < 8 or blob[:2] != b"GP":
-        raise MapError("not a GPKG geometry blob")
-    flags = blob[3]
-    env = _ENVELOPE_BYTES.get((flags >> 1) & 0x07)
-    if env is None:
-        raise MapError(f"bad GPKG envelope flag in {flags:#x}")
-    return shapely.from_wkb(bytes(blob[8 + env :]))
-
-
-def gpkg_blob(geom: BaseGeometry, srs_id: int) -> bytes:
-    """shapely geometry -> GPKG blob (little endian, no envelope): what the fixture writes."""
-    return b"GP" + bytes([0, 0b00000001]) + struct.pack("<i", srs_id) + shapely.to_wkb(geom, byte_order=1)
 
 
 class MapSet:
@@ -105,38 +87,29 @@ class MapSet:
 @lru_cache(maxsize=4)  # the four nuPlan cities: logs of several cities interleave in a split
 def _load_map(path: str) -> dict[str, tuple[shapely.STRtree | None, list[BaseGeometry]]]:
     """Every used layer of one GPKG in its projected (UTM) frame, with a spatial index; cached per process."""
-    pyproj = require("pyproj", "navsim", "reading a nuPlan map")
+    pyogrio = require("pyogrio", "navsim", "reading a nuPlan map")
+    require("geopandas", "navsim", "reading a nuPlan map")
 
     try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-    except sqlite3.Error as exc:
-        raise MapError(f"{path}: {exc}") from None
-    try:
-        try:
-            meta = dict(con.execute("SELECT key, value FROM meta").fetchall())
-            cols = {t: (c, s) for t, c, s in con.execute(
-                "SELECT table_name, column_name, srs_id FROM gpkg_geometry_columns").fetchall()}
-            srs = {i: (o, c, d) for i, o, c, d in con.execute(
-                "SELECT srs_id, organization, organization_coordsys_id, definition FROM gpkg_spatial_ref_sys")}
-        except sqlite3.Error as exc:
-            raise MapError(f"{path}: not a nuPlan GPKG ({exc})") from None
-        target = meta.get("projectedCoordSystem")
-        if not target:
-            raise MapError(f"{path}: the meta table has no projectedCoordSystem")
-        out: dict[str, tuple[shapely.STRtree | None, list[BaseGeometry]]] = {}
-        for layer in (*DRIVABLE_LAYERS, CENTRELINE_LAYER, BOUNDARY_LAYER):
-            if layer not in cols:
-                continue
-            column, srs_id = cols[layer]
-            blobs = [r[0] for r in con.execute(f'SELECT "{column}" FROM "{layer}"') if r[0] is not None]
-            geoms = [gpkg_geometry(b) for b in blobs]
-            org, code, definition = srs.get(srs_id, ("", None, ""))
-            source = f"{org}:{code}" if org and code is not None and org.upper() == "EPSG" else definition
-            if geoms and pyproj.CRS.from_user_input(source) != pyproj.CRS.from_user_input(target):
-                tf = pyproj.Transformer.from_crs(source, target, always_xy=True)
-                geoms = list(shapely.transform(np.array(geoms, dtype=object),
-                                               lambda xy, tf=tf: np.stack(tf.transform(xy[:, 0], xy[:, 1]), 1)))
-            out[layer] = (shapely.STRtree(geoms) if geoms else None, geoms)
-        return out
-    finally:
-        con.close()
+        present = {str(name) for name, _ in pyogrio.list_layers(path)}
+    except Exception as exc:  # noqa: BLE001 - GDAL's DataSourceError and friends: one line naming the file
+        raise MapError(f"{path}: not a readable GeoPackage ({str(exc).splitlines()[0][:160]})") from None
+    if META_LAYER not in present:
+        raise MapError(f"{path}: no `meta` layer (nuPlan's GPKGs name their UTM system there)")
+    meta = pyogrio.read_dataframe(path, layer=META_LAYER, read_geometry=False)
+    if not {"key", "value"} <= set(meta.columns):
+        raise MapError(f"{path}: the meta layer needs key and value columns, has {', '.join(meta.columns)}")
+    target = dict(zip(meta["key"].astype(str), meta["value"].astype(str), strict=True)).get("projectedCoordSystem")
+    if not target:
+        raise MapError(f"{path}: the meta layer has no projectedCoordSystem")
+    out: dict[str, tuple[shapely.STRtree | None, list[BaseGeometry]]] = {}
+    for layer in (*DRIVABLE_LAYERS, CENTRELINE_LAYER, BOUNDARY_LAYER):
+        if layer not in present:
+            continue
+        frame = pyogrio.read_dataframe(path, layer=layer)
+        if frame.crs is None:
+            raise MapError(f"{path}: layer {layer} has no coordinate system")
+        frame = frame[~(frame.geometry.isna() | frame.geometry.is_empty)]
+        geoms = list(frame.to_crs(target).geometry)
+        out[layer] = (shapely.STRtree(geoms) if geoms else None, geoms)
+    return out

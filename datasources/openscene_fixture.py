@@ -207,12 +207,14 @@ def write_maps(maps_root: Path, roads: list[tuple[Any, tuple[float, float]]]) ->
     Layers: the drivable polygons as lanes_polygons, lane centrelines as baseline_paths, boundaries as boundaries.
     """
     import json
-    import sqlite3
 
+    import geopandas as gpd
+    import pandas as pd
+    import pyogrio
     import pyproj
     import shapely
 
-    from datasources.nuplan_maps import MAP_VERSION, gpkg_blob
+    from datasources.nuplan_maps import MAP_VERSION
 
     folder = maps_root / MAP_LOCATION / MAP_DATA_VERSION
     folder.mkdir(parents=True, exist_ok=True)
@@ -228,23 +230,12 @@ def write_maps(maps_root: Path, roads: list[tuple[Any, tuple[float, float]]]) ->
         rows["boundaries"] += [shift(shapely.LineString(b)) for b in road.boundaries if len(b) >= 2]
     path = folder / "map.gpkg"
     path.unlink(missing_ok=True)
-    con = sqlite3.connect(path)
-    con.execute("CREATE TABLE gpkg_spatial_ref_sys (srs_name TEXT, srs_id INTEGER PRIMARY KEY, organization TEXT, "
-                "organization_coordsys_id INTEGER, definition TEXT, description TEXT)")
-    con.execute("INSERT INTO gpkg_spatial_ref_sys VALUES ('WGS 84', 4326, 'EPSG', 4326, ?, '')",
-                (pyproj.CRS.from_epsg(4326).to_wkt(),))
-    con.execute("CREATE TABLE gpkg_geometry_columns (table_name TEXT, column_name TEXT, geometry_type_name TEXT, "
-                "srs_id INTEGER, z INTEGER, m INTEGER)")
-    con.execute("CREATE TABLE meta (fid INTEGER PRIMARY KEY, key TEXT, value TEXT)")
-    con.executemany("INSERT INTO meta (key, value) VALUES (?, ?)",
-                    [("geographicCoordSystem", "EPSG:4326"), ("projectedCoordSystem", UTM_CRS)])
+    # written by GDAL's GeoPackage driver (pyogrio), as nuPlan's maps are GeoPackages any GIS library reads
+    pyogrio.write_dataframe(pd.DataFrame({"key": ["geographicCoordSystem", "projectedCoordSystem"],
+                                          "value": ["EPSG:4326", UTM_CRS]}), path, layer="meta", driver="GPKG")
     for layer, geoms in rows.items():
-        kind = "POLYGON" if layer == "lanes_polygons" else "LINESTRING"
-        con.execute(f'CREATE TABLE "{layer}" (fid INTEGER PRIMARY KEY, geom BLOB)')
-        con.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, 4326, 0, 0)", (layer, kind))
-        con.executemany(f'INSERT INTO "{layer}" (geom) VALUES (?)', [(gpkg_blob(g, 4326),) for g in geoms])
-    con.commit()
-    con.close()
+        gpd.GeoDataFrame({"fid_source": np.arange(len(geoms))}, geometry=geoms, crs="EPSG:4326").to_file(
+            path, layer=layer, driver="GPKG", engine="pyogrio")
     return maps_root
 
 

@@ -850,3 +850,49 @@ def test_one_navsim_training_step_through_the_agents_builders(tree: dict, tmp_pa
     assert agent.cfg.w_bev == 0.0 and agent.last_parts
     with pytest.raises(RuntimeError, match="MimirAgent"):
         agent.compute_trajectory(None)
+
+
+def test_nuplan_map_read_with_pyogrio_in_each_layers_crs(tmp_path: Path) -> None:
+    """A GeoPackage written by GDAL (pyogrio / geopandas) with nuPlan's layer names, layers in different CRSs (one
+    with an empty geometry), a `meta` layer naming the UTM zone: MapSet reprojects every layer to UTM."""
+    import geopandas as gpd
+    import pandas as pd
+    import pyogrio
+    import pyproj
+    import shapely
+
+    from datasources.nuplan_maps import MapError, MapSet
+
+    utm = "EPSG:32611"  # Las Vegas
+    x0, y0 = 664_000.0, 3_997_000.0
+    lane = shapely.box(x0, y0, x0 + 60, y0 + 3.5)
+    connector = shapely.box(x0 + 60, y0, x0 + 70, y0 + 3.5)
+    centre = shapely.LineString([(x0, y0 + 1.75), (x0 + 70, y0 + 1.75)])
+    root = tmp_path / "maps"
+    folder = root / "us-nv-las-vegas-strip" / "9.15.1915"
+    folder.mkdir(parents=True)
+    (root / "nuplan-maps-v1.0.json").write_text(json.dumps({"us-nv-las-vegas-strip": {"version": "9.15.1915"}}))
+    path = folder / "map.gpkg"
+
+    def write(layer: str, geoms: list, crs: str) -> None:
+        to = pyproj.Transformer.from_crs(utm, crs, always_xy=True)
+        moved = [g if g.is_empty else shapely.transform(g, lambda xy: np.stack(to.transform(xy[:, 0], xy[:, 1]), 1))
+                 for g in geoms]
+        gpd.GeoDataFrame({"id": np.arange(len(moved))}, geometry=moved, crs=crs).to_file(
+            path, layer=layer, driver="GPKG", engine="pyogrio")
+
+    pyogrio.write_dataframe(pd.DataFrame({"key": ["projectedCoordSystem"], "value": [utm]}), path, layer="meta",
+                            driver="GPKG")
+    write("lanes_polygons", [lane, shapely.Polygon()], "EPSG:4326")
+    write("gen_lane_connectors_scaled_width_polygons", [connector], "EPSG:3857")
+    write("baseline_paths", [centre], utm)
+    road = MapSet(root).road_geometry("las_vegas", (x0 - 10, y0 - 10, x0 + 80, y0 + 20), (x0, y0))
+    assert abs(road.drivable.area - 70 * 3.5) < 0.5 and road.drivable.bounds == pytest.approx((0, 0, 70, 3.5),
+                                                                                              abs=1e-3)
+    assert len(road.lanes) == 1 and np.allclose(road.lanes[0].centerline, [[0, 1.75], [70, 1.75]], atol=1e-3)
+    bad = tmp_path / "bad"
+    shutil.copytree(root, bad)
+    (bad / "us-nv-las-vegas-strip" / "9.15.1915" / "map.gpkg").write_bytes(b"not a geopackage")
+    with pytest.raises(MapError, match="not a readable GeoPackage") as err:
+        MapSet(bad).road_geometry("us-nv-las-vegas-strip", (0, 0, 1, 1))
+    assert "\n" not in str(err.value)
