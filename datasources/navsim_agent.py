@@ -139,11 +139,6 @@ def compose(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
     return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], _wrap(a[2] + b[2])])
 
 
-def invert(a: Sequence[float]) -> np.ndarray:
-    c, s = np.cos(a[2]), np.sin(a[2])
-    return np.array([-(c * a[0] + s * a[1]), s * a[0] - c * a[1], _wrap(-a[2])])
-
-
 # ------------------------------------------------------------------------------------------------ wire
 def _wire_array(arr: np.ndarray, dtype: str) -> Dict[str, Any]:
     a = np.ascontiguousarray(arr, dtype=np.dtype(dtype))
