@@ -1,11 +1,12 @@
 """Stand-ins for the NAVSIM classes the agent meets, and a loader that builds AgentInputs as NAVSIM's does.
 
-The `navsim` package cannot be installed here, so these mirror its interfaces as the NAVSIM reference
-(shared/reference/navsim_reference.md, sections 2-4) documents them: SensorConfig's nine fields (bool or frame
+The `navsim` package cannot be installed here, so these mirror its interfaces as docs/navsim.md and NAVSIM's
+own documentation describe them: SensorConfig's nine fields (bool or frame
 index list), AgentInput's per-history-frame lists of EgoStatus (poses local to the last history frame), Cameras
 (eight, images only where the sensor config asks) and Lidar ((6, N) float32), Trajectory's checks, and
 TrajectorySampling's "any two of num_poses / time_horizon / interval_length determine the third".
-Python 3.9 syntax and numpy / Pillow only: the harness runs this in NAVSIM's interpreter version.
+Python 3.9 syntax and numpy / Pillow / pyquaternion (NAVSIM pins all three) only: the harness runs this in
+NAVSIM's interpreter version. Poses take their yaw from pyquaternion as NAVSIM does, never from our reader's code.
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ class Camera:
     sensor2lidar_translation: Optional[np.ndarray] = None
     intrinsics: Optional[np.ndarray] = None
     distortion: Optional[np.ndarray] = None
+    camera_path: Optional[Path] = None  # NAVSIM v2: the relative data_path of a loaded image
 
 
 @dataclass
@@ -86,6 +88,11 @@ class Cameras:
 @dataclass
 class Lidar:
     lidar_pc: Optional[np.ndarray] = None
+    lidar_path: Optional[Path] = None  # NAVSIM v2
+
+
+class LidarPathMissing(TypeError):
+    """What NAVSIM's loader hits when the sensor config asks for LiDAR and the frame's lidar_path is None."""
 
 
 @dataclass
@@ -104,9 +111,55 @@ class AgentInput:
     lidars: List[Lidar]
 
 
+@dataclass
+class Annotations:
+    boxes: np.ndarray  # (N, 7) x, y, z, length, width, height, heading, ego frame
+    names: List[str]
+    velocity_3d: np.ndarray
+    instance_tokens: List[str]
+    track_tokens: List[str]
+
+
+@dataclass
+class Frame:
+    token: str
+    timestamp: int
+    roadblock_ids: List[str]
+    traffic_lights: List[Any]
+    annotations: Optional[Annotations]
+    ego_status: EgoStatus  # global pose (in_global_frame True)
+
+
+@dataclass
+class SceneMetadata:
+    log_name: str
+    scene_token: str
+    map_name: str
+    initial_token: str
+    num_history_frames: int
+    num_future_frames: int
+
+
+@dataclass
+class Scene:
+    """NAVSIM's Scene without map and sensors: metadata, frames, the future trajectory as NAVSIM cuts it."""
+
+    scene_metadata: SceneMetadata
+    frames: List[Frame]
+
+    def get_future_trajectory(self, num_trajectory_frames: Optional[int] = None) -> Trajectory:
+        h = self.scene_metadata.num_history_frames
+        n = num_trajectory_frames or self.scene_metadata.num_future_frames
+        origin = self.frames[h - 1].ego_status.ego_pose
+        poses = np.stack([_local(origin, self.frames[h + k].ego_status.ego_pose) for k in range(n)])
+        return Trajectory(poses.astype(np.float32), TrajectorySampling(num_poses=n, interval_length=0.5))
+
+
 def _yaw(q: Any) -> float:
-    w, x, y, z = (float(v) for v in q)
-    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+    """NAVSIM's own call: pyquaternion's Quaternion(w, x, y, z).yaw_pitch_roll[0] (not our reader's formula)."""
+    from pyquaternion import Quaternion
+
+    return float(Quaternion(*(float(v) for v in q)).yaw_pitch_roll[0])
 
 
 def _local(origin: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -142,6 +195,25 @@ class SceneLoader:
     def tokens(self) -> List[str]:
         return list(self.scenes)
 
+    def get_scene_from_token(self, token: str) -> Scene:
+        """The scene's frames with global ego poses and annotations (no map, no sensors: not needed here)."""
+        window = self.scenes[token]
+        frames = []
+        for f in window:
+            pose = np.array([*np.asarray(f["ego2global_translation"], dtype=np.float64)[:2],
+                             _yaw(f["ego2global_rotation"])])
+            dyn = np.asarray(f["ego_dynamic_state"], dtype=np.float32)
+            anns = f.get("anns")
+            annotations = None if anns is None else Annotations(
+                np.asarray(anns["gt_boxes"]), list(anns["gt_names"]), np.asarray(anns["gt_velocity_3d"]),
+                list(anns["instance_tokens"]), list(anns["track_tokens"]))
+            frames.append(Frame(f["token"], f["timestamp"], list(f["roadblock_ids"]), list(f["traffic_lights"]),
+                                annotations, EgoStatus(pose, dyn[:2], dyn[2:], np.asarray(f["driving_command"]),
+                                                       True)))
+        meta = SceneMetadata(window[0]["log_name"], window[self.h - 1]["scene_token"], window[0]["map_location"],
+                             token, self.h, len(window) - self.h)
+        return Scene(meta, frames)
+
     def get_agent_input_from_token(self, token: str) -> AgentInput:
         from PIL import Image
 
@@ -158,14 +230,17 @@ class SceneLoader:
             cams = {}
             for name in CAMERAS:
                 entry = f["cams"][name.upper()]
-                image = None
+                cams[name] = Camera()
                 if self.sensor_config.wants(name, j):
-                    image = np.array(Image.open(self.blobs / entry["data_path"]))
-                cams[name] = Camera(image, entry["sensor2lidar_rotation"], entry["sensor2lidar_translation"],
-                                    entry["cam_intrinsic"], entry["distortion"])
+                    cams[name] = Camera(np.array(Image.open(self.blobs / entry["data_path"])),
+                                        entry["sensor2lidar_rotation"], entry["sensor2lidar_translation"],
+                                        entry["cam_intrinsic"], entry["distortion"], Path(entry["data_path"]))
             cameras.append(Cameras(**cams))
-            pc = None
+            lidar = Lidar()
             if self.sensor_config.wants("lidar_pc", j):
-                pc = read_pcd((self.blobs / f["lidar_path"]).read_bytes())
-            lidars.append(Lidar(pc))
+                if f["lidar_path"] is None:  # upstream joins the sensor root with it and fails
+                    raise LidarPathMissing("frame %s has lidar_path None but the sensor config asks for LiDAR"
+                                           % f["token"])
+                lidar = Lidar(read_pcd((self.blobs / f["lidar_path"]).read_bytes()), Path(f["lidar_path"]))
+            lidars.append(lidar)
         return AgentInput(statuses, cameras, lidars)

@@ -138,6 +138,111 @@ def test_reader_errors_are_one_line(tree: dict, tmp_path: Path, capsys: pytest.C
     assert "not found" in run(tree["root"], "--strict", "--filter", str(tree["root"] / "navtest_like.yaml"))
 
 
+def _light_copy(tree: dict, dst: Path) -> Path:
+    """The fixture's logs copied (to be corrupted) and its sensor folders linked, plus an empty `corrupt/` folder."""
+    shutil.copytree(tree["root"] / "navsim_logs", dst / "navsim_logs")
+    blobs = dst / "sensor_blobs" / "mini"
+    (blobs / "corrupt").mkdir(parents=True)
+    for d in (tree["root"] / "sensor_blobs" / "mini").iterdir():
+        (blobs / d.name).symlink_to(d)
+    return dst
+
+
+def _corrupt_jpeg(frame: dict, blobs: Path) -> None:
+    data = (blobs / frame["cams"]["CAM_F0"]["data_path"]).read_bytes()
+    (blobs / "corrupt" / "f0.jpg").write_bytes(data[: len(data) // 2])  # a download cut short
+    frame["cams"]["CAM_F0"]["data_path"] = "corrupt/f0.jpg"
+
+
+def _corrupt_pcd(frame: dict, blobs: Path) -> None:
+    data = (blobs / frame["lidar_path"]).read_bytes()
+    (blobs / "corrupt" / "pc.pcd").write_bytes(data[: len(data) - 100])
+    frame["lidar_path"] = "corrupt/pc.pcd"
+
+
+BAD_INPUTS = [  # (what, frame offset from the last scene's current frame, corrupt(frame, blobs), reason, words)
+    ("nan_quaternion", 10, lambda f, b: f.update(ego2global_rotation=np.array([np.nan, 0.0, 0.0, 1.0])),
+     "bad_frame", ("ego2global_rotation", "quaternion")),
+    ("zero_quaternion", 10, lambda f, b: f.update(ego2global_rotation=np.zeros(4)), "bad_frame",
+     ("ego2global_rotation", "non-zero norm")),
+    ("roadblocks_none", 10, lambda f, b: f.update(roadblock_ids=None), "bad_frame", ("roadblock_ids", "list")),
+    ("boxes_n9", 10, lambda f, b: f["anns"].update(gt_boxes=np.zeros((len(f["anns"]["gt_names"]), 9))),
+     "bad_frame", ("gt_boxes", "(N, 7)")),
+    ("nan_dynamics", 10, lambda f, b: f.update(ego_dynamic_state=[np.nan, 0.0, 0.0, 0.0]), "bad_frame",
+     ("ego_dynamic_state", "finite")),
+    ("truncated_jpeg", 0, _corrupt_jpeg, "corrupt_camera", ("CAM_F0", "complete JPEG")),
+    ("truncated_pcd", 0, _corrupt_pcd, "corrupt_lidar", ("lidar_path", "binary PCD")),
+]
+
+
+@pytest.mark.parametrize("what,offset,corrupt,reason,words", BAD_INPUTS, ids=[b[0] for b in BAD_INPUTS])
+def test_bad_input_is_skipped_with_a_one_line_reason_or_is_the_strict_error(
+        tree: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str], what: str, offset: int, corrupt: object,
+        reason: str, words: tuple[str, ...]) -> None:
+    """Six scenes of one log; one frame of the last scene is corrupted: non-strict converts five and says which
+    scene was skipped and why (file, frame token, key, what was expected), strict fails with that line and leaves
+    the previous dataset in --out untouched."""
+    root = _light_copy(tree, tmp_path / "tree")
+    name = tree["names"][0]
+    tokens = tree["written"][name]["tokens"][3:9]
+    openscene_fixture.write_filter(root / "six.yaml", tokens, [name])
+    path = root / "navsim_logs" / "mini" / f"{name}.pkl"
+    frames = pickle.loads(path.read_bytes())
+    bad = frames[8 + offset]  # scene 6's current frame is 8; +10 is its last future frame (no other scene has it)
+    corrupt(bad, root / "sensor_blobs" / "mini")
+    path.write_bytes(pickle.dumps(frames))
+    out = tmp_path / "out"
+    args = ["data", "navsim", "--root", str(root), "--split", "mini", "--filter", str(root / "six.yaml"), "--out",
+            str(out), "--no-progress", "--overwrite"]
+    assert cli.main(args) == 0
+    printed = capsys.readouterr().out
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["n_samples"] == 5 and man["dropped"] == {reason: 1}
+    lines = (out / "skipped.txt").read_text().splitlines()
+    assert len(lines) == 1 and lines[0] in printed, printed  # the summary says what was skipped and why
+    for word in (str(path) if reason == "bad_frame" else name, bad["token"], tokens[-1], *words):
+        assert word in lines[0], (word, lines[0])
+    before = (out / "manifest.json").read_bytes()
+    assert cli.main([*args, "--strict"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and bad["token"] in err and all(w in err for w in words), err
+    assert (out / "manifest.json").read_bytes() == before and SampleReader(out).manifest["n_samples"] == 5
+    assert [p.name for p in tmp_path.iterdir() if "partial" in p.name] == []
+
+
+def test_pcd_is_read_by_field_name() -> None:
+    from datasources.pcd import FIELDS, PcdError, read_pcd, write_pcd
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(6, 50)).astype(np.float32)
+    tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"pcd-{os.getpid()}.pcd"
+    write_pcd(str(tmp), pts)
+    try:
+        np.testing.assert_array_equal(read_pcd(tmp.read_bytes()), pts)
+    finally:
+        tmp.unlink()
+    # another order, a float64 field, an extra field, padding fields named "_" (one with COUNT 3)
+    order = ["ring", "_", "x", "lidar_info", "timestamp", "z", "y", "_", "intensity"]
+    types = {"ring": ("U", 2, 1), "_": ("U", 1, 3), "x": ("F", 8, 1), "lidar_info": ("U", 1, 1),
+             "timestamp": ("F", 8, 1), "z": ("F", 4, 1), "y": ("F", 4, 1), "intensity": ("F", 4, 1)}
+    spec = [types[f] for f in order]
+    rec = np.zeros(50, dtype=[(f"f{i}", f"<{'f' if t == 'F' else 'u'}{z}", (c,)) if c > 1 else
+                              (f"f{i}", f"<{'f' if t == 'F' else 'u'}{z}") for i, (t, z, c) in enumerate(spec)])
+    want = np.stack([pts[0], pts[1], pts[2], np.abs(pts[3]) * 100, np.round(np.abs(pts[4]) * 10),
+                     np.round(np.abs(pts[5]) * 2)]).astype(np.float32)  # x float64 on disk, ring and lidar_info ints
+    for i, f in enumerate(order):
+        if f in FIELDS:
+            rec[f"f{i}"] = want[FIELDS.index(f)]
+    rec["f4"] = 1.7e9
+    header = ("VERSION 0.7\nFIELDS " + " ".join(order) + "\nSIZE " + " ".join(str(z) for _, z, _ in spec)
+              + "\nTYPE " + " ".join(t for t, _, _ in spec) + "\nCOUNT " + " ".join(str(c) for _, _, c in spec)
+              + "\nWIDTH 50\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 50\nDATA binary\n")
+    got = read_pcd(header.encode() + rec.tobytes())
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    with pytest.raises(PcdError, match="lack intensity"):
+        read_pcd(header.replace("intensity", "reflectance").encode() + rec.tobytes())
+
+
 def test_fixture_pickles_load_under_numpy_1(tree: dict, tmp_path: Path) -> None:
     path = next((tree["root"] / "navsim_logs" / "mini").glob("*.pkl"))
     assert b"numpy._core" not in path.read_bytes()
@@ -195,13 +300,148 @@ def test_agent_payload_is_a_valid_sensor_frame() -> None:
     np.testing.assert_allclose(st, [0, 0, 1, 0, 5.0, 0.1, 0.5, -0.2], rtol=1e-6)
 
 
-def test_agent_recognises_consecutive_scenes() -> None:
-    rng = np.random.default_rng(1)
-    poses = np.cumsum(rng.normal([2.0, 0.1, 0.02], 0.05, (8, 3)), axis=0)
-    hist = [np.array([navsim_agent.compose(navsim_agent.invert(poses[k + 3]), poses[k + j]) for j in range(4)])
-            for k in range(4)]
-    assert all(navsim_agent.follows(hist[k], hist[k + 1]) for k in range(3))
-    assert not navsim_agent.follows(hist[0], hist[2])
+def _agent(**kw: object) -> object:
+    """A MimirAgent on the stand-in classes (no stack: only its message building is used)."""
+    from tests import navsim_standins as ns
+
+    navsim_agent.use_navsim_api(ns.SensorConfig, ns.Trajectory, ns.TrajectorySampling)
+    return navsim_agent.MimirAgent(trajectory_sampling=ns.TrajectorySampling(time_horizon=4, interval_length=0.5),
+                                   **kw)
+
+
+def _decoded(messages: list) -> list:
+    from schemas.codec import decode
+    from schemas.messages import SensorFrame
+
+    return [decode(payload, SensorFrame) for payload, _, _ in messages]
+
+
+def test_agent_serves_each_scene_from_its_own_input_in_any_order(tree: dict) -> None:
+    """Scenes keyed by (log, 0.5 s step) from the log pickles: an odd step is served as the scene's previous history
+    frame then its current one (the goal cache extends the first's guidance), an even step as the current frame;
+    the frames sent for a token are the same whichever tokens came before it."""
+    from tests import navsim_standins as ns
+
+    name = tree["names"][0]
+    written = tree["written"][name]
+    tokens = written["tokens"][3:9]
+    agent = _agent(navsim_log_path=str(tree["root"] / "navsim_logs" / "mini"))
+    loader = ns.SceneLoader(str(tree["root"]), "mini", agent.get_sensor_config(), tokens=tokens)
+    t0 = openscene_fixture.T0_US
+
+    def serve(order: list[str]) -> dict[str, list]:
+        out = {}
+        for token in order:
+            agent_input = loader.get_agent_input_from_token(token)
+            key = agent.scene_key(agent_input)
+            assert key == (name, navsim_agent.step_of(t0 + written["tokens"].index(token) * 500_000))
+            msgs = _decoded(agent.scene_messages(agent_input, key))
+            assert [m.frame_id for m in msgs] == list(range(len(msgs))) and len({m.episode for m in msgs}) == 1
+            assert len(msgs) == (2 if key[1] % 2 else 1)
+            if len(msgs) == 2:  # the previous history frame, in the current frame's coordinates
+                np.testing.assert_allclose(msgs[0].ego_pose, agent_input.ego_statuses[2].ego_pose, atol=1e-12)
+            np.testing.assert_allclose(msgs[-1].ego_pose, 0.0, atol=1e-9)
+            out[token] = [(m.ego_pose, m.camera, m.lidar_bev, m.ego_velocity, m.command) for m in msgs]
+        return out
+
+    in_order = serve(tokens)
+    shuffled = serve([tokens[i] for i in (4, 1, 5, 0, 3, 2)])
+    for token in tokens:
+        for a, b in zip(in_order[token], shuffled[token], strict=True):
+            for x, y in zip(a, b, strict=True):
+                np.testing.assert_array_equal(x, y)
+    assert agent.fallbacks == {}
+    # the Scene (requires_scene) gives the key too; without either source every scene is served alone, counted
+    from types import SimpleNamespace
+
+    scene = SimpleNamespace(scene_metadata=SimpleNamespace(log_name="L", num_history_frames=4),
+                            frames=[SimpleNamespace(timestamp=t0 + k * 500_000) for k in range(14)])
+    assert agent.scene_key(None, scene) == ("L", navsim_agent.step_of(t0 + 3 * 500_000))
+    plain = _agent()
+    agent_input = loader.get_agent_input_from_token(tokens[1])
+    assert plain.scene_key(agent_input) is None and len(plain.scene_messages(agent_input, None)) == 1
+    assert plain.fallbacks == {"no_timestamp": 1}
+
+
+def test_agent_plans_without_lidar_and_rejects_other_samplings(tree: dict, tmp_path: Path) -> None:
+    """Stage-2 / private-test scenes have lidar_path None: asking for LiDAR fails in NAVSIM's loader (the stand-in
+    does the same), `lidar: false` leaves it out of the sensor config and the agent sends an empty cloud."""
+    from tests import navsim_standins as ns
+
+    root = _light_copy(tree, tmp_path / "nolidar")
+    name = tree["names"][0]
+    path = root / "navsim_logs" / "mini" / f"{name}.pkl"
+    frames = pickle.loads(path.read_bytes())
+    for f in frames:
+        f["lidar_path"] = None
+    path.write_bytes(pickle.dumps(frames))
+    token = tree["written"][name]["tokens"][4]
+    with_lidar = _agent()
+    with pytest.raises(ns.LidarPathMissing):
+        ns.SceneLoader(str(root), "mini", with_lidar.get_sensor_config(), tokens=[token]
+                       ).get_agent_input_from_token(token)
+    agent = _agent(lidar=False, navsim_log_path=str(root / "navsim_logs" / "mini"))
+    assert agent.get_sensor_config().lidar_pc is False
+    agent_input = ns.SceneLoader(str(root), "mini", agent.get_sensor_config(), tokens=[token]
+                                 ).get_agent_input_from_token(token)
+    msgs = _decoded(agent.scene_messages(agent_input, agent.scene_key(agent_input)))
+    assert msgs and all(not m.lidar_bev.any() and m.camera.std() > 5 for m in msgs)
+    for bad in (ns.TrajectorySampling(num_poses=10, interval_length=0.5),
+                ns.TrajectorySampling(time_horizon=4, interval_length=0.25),
+                ns.TrajectorySampling(num_poses=8, interval_length=0.1)):
+        with pytest.raises(ValueError, match="plans 8 poses 0.5 s apart"):
+            navsim_agent.MimirAgent(trajectory_sampling=bad)
+
+
+def _tilted(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """A w, x, y, z quaternion with roll and pitch (pyquaternion's own composition), as real ego poses have."""
+    from pyquaternion import Quaternion
+
+    q = (Quaternion(axis=[0, 0, 1], angle=yaw) * Quaternion(axis=[0, 1, 0], angle=pitch)
+         * Quaternion(axis=[1, 0, 0], angle=roll))
+    return np.array(q.q)
+
+
+def test_yaw_is_pyquaternions_on_non_level_unnormalised_quaternions() -> None:
+    from pyquaternion import Quaternion
+
+    rng = np.random.default_rng(7)
+    worst_naive = 0.0
+    for _ in range(500):
+        q = _tilted(rng.uniform(-np.pi, np.pi), rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2))
+        q *= rng.uniform(0.5, 2.0)  # not unit: NAVSIM's pyquaternion normalises first
+        want = Quaternion(*q).yaw_pitch_roll[0]
+        assert abs(openscene.quaternion_yaw(q) - want) < 1e-9
+        w, x, y, z = q
+        naive = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        worst_naive = max(worst_naive, abs(np.arctan2(np.sin(naive - want), np.cos(naive - want))))
+    assert worst_naive > 1e-3  # the formula this replaced is measurably off on such poses
+    for bad in ([np.nan, 0, 0, 1], [0, 0, 0, 0], [1, 0, 0]):
+        with pytest.raises(ValueError, match="quaternion"):
+            openscene.quaternion_yaw(bad)
+
+
+def test_tilted_poses_give_navsims_trajectory(tree: dict) -> None:
+    """Roll and pitch on every frame: the converted trajectory equals NAVSIM's (pyquaternion yaw, its SE(2) maths in
+    the stand-in), not the level one."""
+    from schemas.presets import get_preset
+    from tests import navsim_standins as ns
+    from world.dataset import dataset_fields
+
+    name = tree["names"][0]
+    frames = openscene.load_log(tree["root"] / "navsim_logs" / "mini" / f"{name}.pkl")
+    rng = np.random.default_rng(3)
+    for f in frames:
+        yaw = openscene.quaternion_yaw(f["ego2global_rotation"])
+        f["ego2global_rotation"] = _tilted(yaw, rng.uniform(-0.06, 0.06), rng.uniform(-0.04, 0.04))
+    flt, preset = openscene.SceneFilter(), get_preset("tiny")
+    window = frames[2 : 2 + flt.num_frames]
+    blobs = tree["root"] / "sensor_blobs" / "mini"
+    s = openscene.scene_sample(window, flt, blobs, preset, dataset_fields(preset))
+    poses = [np.array([*np.asarray(f["ego2global_translation"], float)[:2], ns._yaw(f["ego2global_rotation"])])
+             for f in window]
+    want = np.stack([ns._local(poses[3], p) for p in poses[4:12]])
+    np.testing.assert_allclose(s["trajectory"], want, atol=2e-5)
 
 
 # --------------------------------------------------------------------------------------- train and eval
@@ -325,7 +565,7 @@ def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
     try:
         assert sup.start(timeout=180), "\n".join(sup.status_lines())
         rep, _ = _harness(py, first + other, tree["root"], port, tmp_path / "h.json", 240, plan_timeout=60.0,
-                          instances=2)
+                          instances=2, shuffle_seed=3)
     finally:
         started = {e.pid for e in sup.events(kind="start") if e.pid}
         sup.close(timeout=30)
@@ -336,10 +576,20 @@ def test_agent_against_a_live_navsim_stack(tree: dict, tmp_path: Path) -> None:
     poses = np.array(rep["poses"])
     assert poses.shape == (6, 8, 3) and np.isfinite(poses).all()
     assert poses[:, -1, 0].min() > 5.0  # the expert drives on; so does the planner
-    # two agent instances in one process (as run_pdm_score makes per chunk) share one zenoh session; each starts
-    # an episode. Lockstep k = 2: instance 1 serves scenes 1-3 as frames 0, 1, 2 (fresh, L-KE, fresh), instance 2
-    # scenes 4-5 as frames 0, 1 and the other log's scene as a new episode's frame 0 (fresh, L-KE, fresh)
-    assert rep["modes"] == {"fresh": 4, "linear": 2}
+    # two agent instances in one process (as run_pdm_score makes per chunk) share one zenoh session. Each scene is
+    # keyed by (log, 0.5 s step): odd steps are served through the goal cache (L-KE of the previous history frame's
+    # fresh guidance), even steps fresh, whatever the order of the calls
+    want = {}
+    for token in first + other:
+        log = next(n for n in names if token in tree["written"][n]["tokens"])
+        step = navsim_agent.step_of(openscene_fixture.T0_US + tree["written"][log]["tokens"].index(token) * 500_000)
+        want[f"{log}:{step}"] = "linear" if step % 2 else "fresh"
+    assert rep["scene_modes"] == want and rep["fallbacks"] == {}
+    assert rep["modes"] == {m: list(want.values()).count(m) for m in set(want.values())}
+    # NAVSIM iterates over a set of tokens: the shuffled pass gives the same plans token by token
+    assert list(rep["shuffled_poses"]) != rep["tokens"]
+    for token, got in zip(rep["tokens"], rep["poses"], strict=True):
+        np.testing.assert_allclose(rep["shuffled_poses"][token], got, atol=1e-5, err_msg=token)
 
 
 def test_workers_give_the_same_shards_and_anns_are_optional(tree: dict, tmp_path: Path,
@@ -401,3 +651,248 @@ def test_map_target_from_nuplan_style_maps(tree: dict, tmp_path: Path, capsys: p
                      "--maps", str(bad), "--no-progress"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "nuplan-maps-v1.0.json" in err and len(err.splitlines()) == 1
+
+
+# ------------------------------------------------------------------------------------- official scoring
+def _fake_upstream(monkeypatch: pytest.MonkeyPatch, tokens: list[str], calls: list[dict]) -> dict:
+    """Stand-ins for the upstream modules `mimir navsim score` uses, under upstream's module names (so pickles name
+    navsim.common.dataclasses.Trajectory as a real submission does). pdm_score checks its arguments and records the
+    call order; its score is a function of the trajectory it is given."""
+    import importlib.machinery
+    import types
+    from dataclasses import dataclass
+
+    from tests import navsim_standins as ns
+
+    def module(name: str, package: bool = True, **attrs: object) -> types.ModuleType:
+        m = types.ModuleType(name)
+        m.__spec__ = importlib.machinery.ModuleSpec(name, None, is_package=package)
+        if package:
+            m.__path__ = []
+        m.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, m)
+        return m
+
+    traj_cls = type("Trajectory", (ns.Trajectory,), {"__module__": "navsim.common.dataclasses"})
+    sampling_cls = type("TrajectorySampling", (ns.TrajectorySampling,),
+                        {"__module__": "nuplan.planning.simulation.trajectory.trajectory_sampling"})
+
+    class MetricCacheLoader:
+        def __init__(self, root: Path) -> None:
+            self.root, self.tokens = Path(root), list(tokens)
+
+        def get_from_token(self, token: str) -> dict:
+            return {"token": token}
+
+    class PDMSimulator:
+        def __init__(self, proposal_sampling: object) -> None:
+            self.proposal_sampling = proposal_sampling
+
+    @dataclass
+    class PDMScorerConfig:
+        progress_weight: float = 5.0
+
+    class PDMScorer:
+        def __init__(self, proposal_sampling: object, config: object) -> None:
+            assert isinstance(config, PDMScorerConfig)
+            self.proposal_sampling = proposal_sampling
+
+    @dataclass
+    class PDMResults:
+        no_at_fault_collisions: float
+        ego_progress: float
+        score: float
+
+    def pdm_score(metric_cache: dict, model_trajectory: object, future_sampling: object, simulator: PDMSimulator,
+                  scorer: PDMScorer) -> PDMResults:
+        assert type(model_trajectory) is traj_cls and model_trajectory.poses.dtype == np.float32
+        assert model_trajectory.poses.shape == (8, 3)
+        s = model_trajectory.trajectory_sampling
+        assert (s.num_poses, s.interval_length) == (8, 0.5)
+        assert future_sampling is simulator.proposal_sampling is scorer.proposal_sampling
+        assert (future_sampling.num_poses, future_sampling.interval_length) == (40, 0.1)
+        calls.append({"token": metric_cache["token"], "poses": model_trajectory.poses.copy()})
+        x = float(model_trajectory.poses[-1, 0])
+        return PDMResults(1.0, min(1.0, max(0.0, x / 30.0)), 1.0 / (1.0 + abs(x - 20.0)))
+
+    module("navsim")
+    module("navsim.common")
+    module("navsim.common.dataclasses", False, Trajectory=traj_cls)
+    module("navsim.common.dataloader", False, MetricCacheLoader=MetricCacheLoader)
+    module("navsim.evaluate")
+    module("navsim.evaluate.pdm_score", False, pdm_score=pdm_score)
+    for name in ("navsim.planning", "navsim.planning.simulation", "navsim.planning.simulation.planner",
+                 "navsim.planning.simulation.planner.pdm_planner",
+                 "navsim.planning.simulation.planner.pdm_planner.simulation",
+                 "navsim.planning.simulation.planner.pdm_planner.scoring", "nuplan", "nuplan.planning",
+                 "nuplan.planning.simulation", "nuplan.planning.simulation.trajectory"):
+        module(name)
+    module("navsim.planning.simulation.planner.pdm_planner.simulation.pdm_simulator", False,
+           PDMSimulator=PDMSimulator)
+    module("navsim.planning.simulation.planner.pdm_planner.scoring.pdm_scorer", False, PDMScorer=PDMScorer,
+           PDMScorerConfig=PDMScorerConfig)
+    module("nuplan.planning.simulation.trajectory.trajectory_sampling", False, TrajectorySampling=sampling_cls)
+    return {"Trajectory": traj_cls, "TrajectorySampling": sampling_cls}
+
+
+def test_navsim_score_calls_upstream_pdm_score_in_timestamp_order_and_writes_the_submission(
+        tree: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    reader = SampleReader(tree["out"])
+    order = []  # what upstream's loop sees: logs, then frames, in time order (2 scenes per log spread as --max)
+    from training.jobs import spread
+
+    for e in sorted(reader.episodes, key=lambda e: e["log_name"]):
+        for i in spread(list(range(e["n_samples"])), 2):
+            order.append((e["log_name"], int(reader[e["first_sample"] + i]["step"]), e["tokens"][i]))
+    assert [o[:2] for o in order] == sorted(o[:2] for o in order)
+    cached = [t for _, _, t in order][1:]  # the first scene has no metric-cache entry
+    calls: list[dict] = []
+    classes = _fake_upstream(monkeypatch, cached, calls)
+    (tmp_path / "cache").mkdir()
+    sub, rep_path = tmp_path / "submission.pkl", tmp_path / "score.json"
+    code = cli.main(["navsim", "score", "--data", str(tree["out"]), "--metric-cache", str(tmp_path / "cache"),
+                     "--max-samples-per-episode", "2", "--submission", str(sub), "--team-name", "t",
+                     "--authors", "a, b", "--json", str(rep_path)])
+    assert code == 0, capsys.readouterr().err
+    assert "OFFICIAL (upstream NAVSIM" in capsys.readouterr().out
+    assert [c["token"] for c in calls] == cached  # token by token, in timestamp order
+    rep = json.loads(rep_path.read_text())
+    assert rep["official"] is True and rep["scorer"] == "upstream pdm_score"
+    assert rep["counters"] == {"not_in_metric_cache": 1} and rep["n_valid"] == len(cached)
+    want = [1.0 / (1.0 + abs(float(c["poses"][-1, 0]) - 20.0)) for c in calls]
+    assert rep["pdms"] == pytest.approx(np.mean(want), abs=1e-6)
+    # the submission: upstream's layout, upstream's classes, every planned token (also the uncached one)
+    assert b"navsim.common.dataclasses" in sub.read_bytes() and b"Trajectory" in sub.read_bytes()
+    back = pickle.loads(sub.read_bytes())
+    assert list(back) == ["team_name", "authors", "email", "institution", "country / region", "predictions"]
+    assert back["team_name"] == "t" and back["authors"] == ["a", "b"]
+    assert isinstance(back["predictions"], list) and len(back["predictions"]) == 1
+    preds = back["predictions"][0]
+    assert sorted(preds) == sorted(t for _, _, t in order)
+    for c in calls:
+        traj = preds[c["token"]]
+        assert type(traj) is classes["Trajectory"] and traj.trajectory_sampling.num_poses == 8
+        np.testing.assert_array_equal(traj.poses, c["poses"])
+
+
+def test_navsim_score_without_upstream_is_the_proxy_and_names_a_wrong_navsim(
+        tree: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import importlib.machinery
+    import types
+
+    from datasources import navsim_score
+
+    api, why = navsim_score.upstream_api()
+    assert api is None and "not installed" in why  # this machine has no NAVSIM
+    rep_path = tmp_path / "proxy.json"
+    assert cli.main(["navsim", "score", "--data", str(tree["out"]), "--max-samples-per-episode", "1", "--json",
+                     str(rep_path)]) == 0
+    assert "UNOFFICIAL proxy" in capsys.readouterr().out
+    rep = json.loads(rep_path.read_text())
+    assert rep["official"] is False and rep["pdms"] is None and "l2_4s_m" in rep["metrics"]
+    assert cli.main(["navsim", "score", "--data", str(tree["out"]), "--metric-cache", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "needs upstream NAVSIM" in err
+    wrong = types.ModuleType("navsim")  # what `pip install navsim` gives: a module of that name, none of NAVSIM's
+    wrong.__spec__ = importlib.machinery.ModuleSpec("navsim", None)
+    wrong.__spec__.origin = "/site-packages/navsim/__init__.py"
+    monkeypatch.setitem(sys.modules, "navsim", wrong)
+    api, why = navsim_score.upstream_api()
+    assert api is None and "is not autonomousvision's NAVSIM" in why and "navsim.common.dataclasses" in why
+
+
+# ------------------------------------------------------------------------------------------ NAVSIM training
+@pytest.mark.parametrize("network", ["planner", "guidance"])
+def test_one_navsim_training_step_through_the_agents_builders(tree: dict, tmp_path: Path, network: str) -> None:
+    """NAVSIM's run_training, as its Dataset and Lightning module call the agent: builders per token (AgentInput,
+    Scene from the stand-in loader), a collated batch, forward, compute_loss, the agent's optimizer, one step. The
+    features and targets equal what `mimir data navsim` wrote for the same tokens."""
+    import torch
+
+    from tests import navsim_standins as ns
+    from training.navsim_training import MimirTrainingAgent
+    from training.vocabulary import build_vocabulary
+
+    navsim_agent.use_navsim_api(ns.SensorConfig, ns.Trajectory, ns.TrajectorySampling)
+    reader = SampleReader(tree["out"])
+    voc = tmp_path / "vocabulary.npz"
+    build_vocabulary(np.stack([reader[i]["trajectory"] for i in range(len(reader))]), 32, 20).save(voc)
+    agent = MimirTrainingAgent(str(voc), network=network)
+    ep = reader.episodes[0]
+    tokens = ep["tokens"][:4]
+    loader = ns.SceneLoader(str(tree["root"]), "mini", agent.get_sensor_config(), tokens=tokens)
+    (fb,), (tb,) = agent.get_feature_builders(), agent.get_target_builders()
+    feats, targs = [], []
+    for j, token in enumerate(tokens):
+        f = fb.compute_features(loader.get_agent_input_from_token(token))
+        t = tb.compute_targets(loader.get_scene_from_token(token))
+        s = reader[ep["first_sample"] + j]
+        np.testing.assert_array_equal(f["lidar_bev"].numpy(), s["lidar_bev"])
+        np.testing.assert_allclose(f["ego_status"].numpy(), s["ego_status"], atol=1e-6)
+        assert np.abs(f["camera"].numpy().astype(int) - s["camera"]).mean() < 2.0  # PIL vs OpenCV JPEG decoding
+        for k in ("trajectory", "agents", "agents_future"):
+            np.testing.assert_allclose(t[k].numpy(), s[k], atol=1e-4, err_msg=k)
+        for k in ("agents_mask", "agents_future_mask"):
+            np.testing.assert_array_equal(t[k].numpy(), s[k])
+        feats.append(f)
+        targs.append(t)
+    features = {k: torch.stack([f[k] for f in feats]) for k in feats[0]}
+    targets = {k: torch.stack([t[k] for t in targs]) for k in targs[0]}
+    opt = agent.get_optimizers()
+    before = [p.detach().clone() for p in agent.parameters()]
+    agent.train()
+    loss = agent.compute_loss(features, targets, agent.forward(features))
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.parameters(), strict=True))
+    assert agent.cfg.w_bev == 0.0 and agent.last_parts
+    with pytest.raises(RuntimeError, match="MimirAgent"):
+        agent.compute_trajectory(None)
+
+
+def test_nuplan_map_read_with_pyogrio_in_each_layers_crs(tmp_path: Path) -> None:
+    """A GeoPackage written by GDAL (pyogrio / geopandas) with nuPlan's layer names, layers in different CRSs (one
+    with an empty geometry), a `meta` layer naming the UTM zone: MapSet reprojects every layer to UTM."""
+    import geopandas as gpd
+    import pandas as pd
+    import pyogrio
+    import pyproj
+    import shapely
+
+    from datasources.nuplan_maps import MapError, MapSet
+
+    utm = "EPSG:32611"  # Las Vegas
+    x0, y0 = 664_000.0, 3_997_000.0
+    lane = shapely.box(x0, y0, x0 + 60, y0 + 3.5)
+    connector = shapely.box(x0 + 60, y0, x0 + 70, y0 + 3.5)
+    centre = shapely.LineString([(x0, y0 + 1.75), (x0 + 70, y0 + 1.75)])
+    root = tmp_path / "maps"
+    folder = root / "us-nv-las-vegas-strip" / "9.15.1915"
+    folder.mkdir(parents=True)
+    (root / "nuplan-maps-v1.0.json").write_text(json.dumps({"us-nv-las-vegas-strip": {"version": "9.15.1915"}}))
+    path = folder / "map.gpkg"
+
+    def write(layer: str, geoms: list, crs: str) -> None:
+        to = pyproj.Transformer.from_crs(utm, crs, always_xy=True)
+        moved = [g if g.is_empty else shapely.transform(g, lambda xy: np.stack(to.transform(xy[:, 0], xy[:, 1]), 1))
+                 for g in geoms]
+        gpd.GeoDataFrame({"id": np.arange(len(moved))}, geometry=moved, crs=crs).to_file(
+            path, layer=layer, driver="GPKG", engine="pyogrio")
+
+    pyogrio.write_dataframe(pd.DataFrame({"key": ["projectedCoordSystem"], "value": [utm]}), path, layer="meta",
+                            driver="GPKG")
+    write("lanes_polygons", [lane, shapely.Polygon()], "EPSG:4326")
+    write("gen_lane_connectors_scaled_width_polygons", [connector], "EPSG:3857")
+    write("baseline_paths", [centre], utm)
+    road = MapSet(root).road_geometry("las_vegas", (x0 - 10, y0 - 10, x0 + 80, y0 + 20), (x0, y0))
+    assert abs(road.drivable.area - 70 * 3.5) < 0.5 and road.drivable.bounds == pytest.approx((0, 0, 70, 3.5),
+                                                                                              abs=1e-3)
+    assert len(road.lanes) == 1 and np.allclose(road.lanes[0].centerline, [[0, 1.75], [70, 1.75]], atol=1e-3)
+    bad = tmp_path / "bad"
+    shutil.copytree(root, bad)
+    (bad / "us-nv-las-vegas-strip" / "9.15.1915" / "map.gpkg").write_bytes(b"not a geopackage")
+    with pytest.raises(MapError, match="not a readable GeoPackage") as err:
+        MapSet(bad).road_geometry("us-nv-las-vegas-strip", (0, 0, 1, 1))
+    assert "\n" not in str(err.value)
