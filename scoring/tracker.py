@@ -175,10 +175,13 @@ def _fit_profiles(ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return velocity, curvature
 
 
-def simulate(initial_state: np.ndarray, reference: np.ndarray, ego: EgoParams = EgoParams()) -> np.ndarray:
+def simulate(initial_state: np.ndarray, reference: np.ndarray, ego: EgoParams = EgoParams(),
+             lateral_weights: tuple[float, float] | None = None) -> np.ndarray:
     """Track (B, 41, 3) world references from an (11,) or (B, 11) initial state: returns (B, 41, 11) states.
 
     Everything here is at the rear axle (reference, initial state, returned states); see `center_to_rear_axle`.
+    `lateral_weights` = (Q lateral error, Q heading error) of the lateral LQR; None is NAVSIM's (Q_LATERAL), which
+    the scorer always uses. Only the world's vehicle controller (world/vehicle.py) tracks with other weights.
 
     The loop works on per-column (B,) arrays with every per-step reference quantity precomputed, since the
     per-call overhead of numpy, not arithmetic, dominates for the usual B of 1 to 30.
@@ -210,8 +213,7 @@ def simulate(initial_state: np.ndarray, reference: np.ndarray, ego: EgoParams = 
     p1 = float(sum(j * (kk + j) for kk, j in pairs_j))
     p2 = float(sum(j * kk * j for kk, j in pairs_j))
     s0, s1, s2 = float(horizon), float(k.sum()), float((k**2).sum())
-    q_head = Q_LATERAL[1, 1]
-    q_lat = Q_LATERAL[0, 0]
+    q_lat, q_head = (float(Q_LATERAL[0, 0]), float(Q_LATERAL[1, 1])) if lateral_weights is None else lateral_weights
     ref_x = reference[:, :SIM_STEPS, 0].T.copy()  # (40, B)
     ref_y = reference[:, :SIM_STEPS, 1].T.copy()
     ref_h = reference[:, :SIM_STEPS, 2].T.copy()

@@ -60,6 +60,16 @@ def test_closed_cv_and_expert_scored(tmp_path: Path) -> None:
         assert r["timings"]["s_per_episode"] > 0
 
 
+def test_closed_controller_is_used_and_reported(tmp_path: Path) -> None:
+    """--controller reaches the episodes (a different car path, so different scores) and the report names it."""
+    common = ("--planner", "expert", "--protocol", "closed", "--seeds", "900000:900001", "--split", "holdout",
+              "--scenarios", "roundabout", "--duration", "6", "--workers", "1")
+    lqr = _eval(tmp_path, *common, name="lqr.json")
+    tight = _eval(tmp_path, *common, "--controller", "lqr-tight", name="tight.json")
+    assert lqr["controller"] == "lqr" and tight["controller"] == "lqr-tight"
+    assert lqr["episode_results"][0]["distance_m"] != tight["episode_results"][0]["distance_m"]
+
+
 @pytest.mark.slow
 def test_open_expert_two_workers(tmp_path: Path) -> None:
     r = _eval(tmp_path, "--planner", "expert", "--protocol", "open", "--seeds", "200000:200002", "--scenarios",

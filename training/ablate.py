@@ -40,6 +40,7 @@ from typing import Any
 
 import torch
 
+from training import evaluate
 from training.ablations import TABLES
 from training.ablations.horizon import HORIZONS
 from training.ablations.planners import ALL_PLANNERS
@@ -66,6 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--closed-episodes", type=int, default=None, help="closed loop: episodes (default "
                         "--episodes, else 8)")
     parser.add_argument("--closed-duration", type=float, default=15.0, help="closed loop: seconds per episode")
+    evaluate.add_controller_argument(parser)
     parser.add_argument("--two-stage-episodes", type=int, default=8)
     parser.add_argument("--two-stage-groups", type=int, default=1, help="two-stage groups per episode")
     parser.add_argument("--protocols", default="open,two-stage,closed", help="components: which protocols")

@@ -71,6 +71,7 @@ from world.episode import ClosedLoopEpisode
 from world.logs import rollout_episode
 from world.sensors import renderer_for
 from world.splits import SCENARIOS, SPLITS
+from world.vehicle import CONTROLLERS, DEFAULT_CONTROLLER
 
 PROTOCOLS = ("open", "two-stage", "closed")
 # ------------------------------------------------------------------------------------------------ helpers
@@ -193,7 +194,8 @@ def closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
     planner = get_planner(job["planner"], job["checkpoint_dir"], job["device"])
     spec = get_preset(planner.preset or job["preset"]).sensors
     t_start = time.perf_counter()
-    ep = ClosedLoopEpisode(job["scenario"], job["seed"], spec, job["duration_s"], job["density"], episode=job["index"])
+    ep = ClosedLoopEpisode(job["scenario"], job["seed"], spec, job["duration_s"], job["density"], episode=job["index"],
+                           controller=job.get("controller", DEFAULT_CONTROLLER))
     model = StepPlanner(planner, out["counters"])
     cache = None
     if planner.guided and planner.vocabulary is not None:
@@ -328,8 +330,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scoring", default="world", help="how plans are scored: `world` (the port's adaptations, "
                         "default), `upstream` (every upstream-exact option) or a comma list of "
                         f"{', '.join(SCORING_OPTIONS)} (docs/world.md)")
+    add_controller_argument(parser)
     parser.add_argument("--json", required=True, help="write the report here")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def add_controller_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--controller", choices=tuple(CONTROLLERS), default=DEFAULT_CONTROLLER,
+                        help="closed: the vehicle's controller; lqr = the scorer's own tracker (default), lqr-tight "
+                        "= 5x its lateral weight (docs/world.md)")
 
 
 DEFAULT_DURATION = {"open": 20.0, "two-stage": 20.0, "closed": 15.0}
@@ -349,6 +358,9 @@ def build_jobs(args: argparse.Namespace, planner: str) -> list[EvalJob]:
               "max_samples": args.max_samples_per_episode, "two_stage_stride": int(args.two_stage_stride),
               "every_k": int(args.every_k), "extension": args.extension,
               "scoring": scoring_mode(args.scoring).name}
+    controller = getattr(args, "controller", DEFAULT_CONTROLLER)
+    if args.protocol == "closed" and controller != DEFAULT_CONTROLLER:  # the default keeps earlier cache keys
+        common["controller"] = controller
     if args.data and args.protocol == "closed":
         raise ValueError("--data is for the open and two-stage protocols; closed runs its own episodes")
     sources = episode_jobs(args.split, args.seeds, args.scenarios, args.episodes, args.data)
@@ -374,6 +386,8 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     report = summarize(args.protocol, planner, results)
     report["scoring"] = scoring_mode(args.scoring).as_dict()  # which mode scored
+    if args.protocol == "closed":
+        report["controller"] = getattr(args, "controller", DEFAULT_CONTROLLER)
     report.update({"split": args.split, "seeds": args.seeds, "scenarios": sorted({j["scenario"] for j in jobs}),
                    "checkpoint_dir": args.checkpoint_dir, "preset": loaded.preset or args.preset,
                    "data": args.data, "workers": args.workers, "wall_s": wall})

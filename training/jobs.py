@@ -49,6 +49,7 @@ class EvalJob(TypedDict, total=False):
     extension: str
     use_b_next: bool
     scoring: str  # scoring.scene.scoring_mode: world, upstream or upstream-exact options
+    controller: str  # closed loop: the vehicle's controller (world.vehicle.CONTROLLERS)
     # protocol / table parameters
     max_samples: int | None
     samples_per_episode: int

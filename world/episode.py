@@ -23,7 +23,7 @@ from scoring.scene import FUTURE_FRAMES, scene_from_log
 from world.logs import align_agent_frames
 from world.sensors import render_sensors
 from world.sim import DT_S, OFF_ROAD_TOLERANCE_M, WorldSim
-from world.vehicle import PLAN_DT_S, PlanFollower
+from world.vehicle import DEFAULT_CONTROLLER, PLAN_DT_S, PlanFollower
 
 TICKS_PER_FRAME = int(round(PLAN_DT_S / DT_S))
 
@@ -76,7 +76,7 @@ class ClosedLoopEpisode:
     """One episode of the world driven by plans; every frame is 0.5 s of simulated time (2 Hz, as NAVSIM)."""
 
     def __init__(self, scenario: str, seed: int, spec: SensorSpec, duration_s: float = 15.0, density: float = 1.0,
-                 episode: int = 0) -> None:
+                 episode: int = 0, controller: str = DEFAULT_CONTROLLER) -> None:
         if duration_s <= 0:
             raise ValueError(f"duration_s must be > 0, got {duration_s}")
         self.sim = WorldSim(scenario, seed, density)
@@ -84,7 +84,7 @@ class ClosedLoopEpisode:
         self.scenario, self.seed, self.episode, self.density = scenario, int(seed), int(episode), float(density)
         self.n_frames = int(round(duration_s / PLAN_DT_S))
         self.frame_id = 0
-        self.follower = PlanFollower()
+        self.follower = PlanFollower(controller)
         self._poses_at_frame: dict[int, np.ndarray] = {}
         self._ego_rows: list[np.ndarray] = [self.sim.ego_state()]
         self._commands: list[int] = [self.sim.command()]

@@ -38,6 +38,20 @@ from scoring.tracker import (
 PLAN_DT_S = 0.5
 EGO = ego_params(EGO_LENGTH_M, EGO_WIDTH_M)  # the scorer's model of the same vehicle (scene_from_log)
 
+# The vehicle's controller: the lateral LQR weights (Q lateral error, Q heading error) it tracks a plan with.
+# `lqr` is the scorer's own tracker (NAVSIM's weights), so the car does what the scorer simulated. `lqr-tight`
+# weighs the lateral error 5x: NAVSIM's loose lateral weight lets the car swing ~0.3 m across the planned
+# path on a curve (docs/world.md, "The vehicle's controller").
+CONTROLLERS: dict[str, tuple[float, float] | None] = {"lqr": None, "lqr-tight": (5.0, 10.0)}
+DEFAULT_CONTROLLER = "lqr"
+
+
+def check_controller(name: str) -> str:
+    """`name` if it is one of CONTROLLERS, else a one-line ValueError listing them."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+    return name
+
 
 def tracker_state(ego_row: np.ndarray) -> np.ndarray:
     """schemas.world_types.EGO_FIELDS row (box centre) -> the tracker's 11-column state at the rear axle.
@@ -62,7 +76,9 @@ def tracker_state(ego_row: np.ndarray) -> np.ndarray:
 class PlanFollower:
     """Holds the latest plan (world-frame reference) and produces the next 10 Hz ego states."""
 
-    def __init__(self) -> None:
+    def __init__(self, controller: str = DEFAULT_CONTROLLER) -> None:
+        self.controller = check_controller(controller)
+        self._lateral_weights = CONTROLLERS[controller]
         self._reference: np.ndarray | None = None  # (41, 3) world poses from the plan's frame time
         self._t_plan = 0.0
         self.plans_used = 0
@@ -94,5 +110,5 @@ class PlanFollower:
             offset = int(round((t_now_s - self._t_plan) / SIM_DT_S))
             idx = np.clip(np.arange(n_ref) + max(0, offset), 0, n_ref - 1)
             ref = self._reference[idx]
-        nxt = simulate(state, ref[None], EGO)[0, 1]
+        nxt = simulate(state, ref[None], EGO, lateral_weights=self._lateral_weights)[0, 1]
         return float(nxt[AX]), float(nxt[STEER])

@@ -12,6 +12,7 @@ import numpy as np
 from training.ablations.common import closed_jobs, closed_row, closed_variant_job, fmt, header, meta, run
 from training.jobs import ci95
 from training.planners import canonical_name
+from world.vehicle import DEFAULT_CONTROLLER
 
 NAME = "closed"
 EVERY_K = 2
@@ -63,7 +64,8 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
     if not names:
         raise ValueError("--planners is empty")
     pairs = _pairs(args, names)
-    report: dict[str, Any] = {"table": NAME, "every_k": EVERY_K, "extension": EXTENSION, "rows": {}, "paired": {}}
+    report: dict[str, Any] = {"table": NAME, "every_k": EVERY_K, "extension": EXTENSION,
+                              "controller": getattr(args, "controller", DEFAULT_CONTROLLER), "rows": {}, "paired": {}}
     per_episode = {}
     for name in names:
         results = run(closed_variant_job, closed_jobs(args, name, EVERY_K, EXTENSION, True), args, f"{name} closed")

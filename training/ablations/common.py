@@ -27,6 +27,7 @@ from training.jobs import (
 from world.dataset import log_frame, plan_episodes, sample_steps
 from world.sensors import renderer_for
 from world.splits import parse_scenarios, parse_seeds
+from world.vehicle import DEFAULT_CONTROLLER
 
 STRIDE = 5  # 10 Hz log steps per 2 Hz frame
 SUB_METRICS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")
@@ -125,10 +126,12 @@ def closed_jobs(args: argparse.Namespace, planner: str, every_k: int, extension:
         n = len(seeds)
     plan = plan_episodes(args.split, n, seeds, parse_scenarios(args.scenarios))
     stamp = checkpoint_stamp(planner, args.checkpoint_dir)
+    controller = getattr(args, "controller", DEFAULT_CONTROLLER)
+    extra = {} if controller == DEFAULT_CONTROLLER else {"controller": controller}  # default: cache keys unchanged
     return [{"planner": planner, "checkpoint_dir": args.checkpoint_dir, "device": args.device, "preset": "tiny",
              "split": args.split, "duration_s": float(args.closed_duration), "density": 1.0, "max_samples": None,
              "two_stage_stride": 20, "every_k": int(every_k), "extension": extension, "use_b_next": use_b_next,
-             "index": i, "scenario": s, "seed": seed, "stamp": stamp, "cache_dir": args.cache_dir}
+             "index": i, "scenario": s, "seed": seed, "stamp": stamp, "cache_dir": args.cache_dir, **extra}
             for i, (s, seed) in enumerate(plan)]
 
 
