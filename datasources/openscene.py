@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import pickle
 import time
@@ -45,6 +44,7 @@ import numpy as np
 from datasources import navsim_agent
 from datasources.pcd import PcdError, read_pcd
 from modelio.extras import require
+from runtime.workers import Runner, WorkerOptions, add_worker_arguments, options_from_args
 from schemas.geometry import absolute_to_relative
 from schemas.messages import SensorFrame
 from schemas.presets import Preset, get_preset
@@ -365,15 +365,6 @@ def log_road(maps: str, frames: list[dict[str, Any]], preset: Preset) -> tuple[A
     return road, origin
 
 
-def _run_jobs(jobs: list[dict[str, Any]], workers: int):  # noqa: ANN202 - iterator of job results
-    if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            yield _log_job(job)
-        return
-    with mp.get_context("spawn").Pool(processes=min(workers, len(jobs))) as pool:
-        yield from pool.imap(_log_job, jobs, chunksize=1)
-
-
 # ---------------------------------------------------------------------------------------------- converter
 def find_maps(maps_root: str | None) -> Path | None:
     """The nuPlan maps folder when it looks complete (nuplan-maps-v1.0.json present), else None."""
@@ -385,7 +376,8 @@ def find_maps(maps_root: str | None) -> Path | None:
 
 
 def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, preset_name: str = "tiny",
-            maps_root: str | None = None, workers: int = 1, overwrite: bool = False, strict: bool = False,
+            maps_root: str | None = None, workers: int | WorkerOptions = 1, overwrite: bool = False,
+            strict: bool = False,
             progress: bool = True, shard_size: int = SHARD_SIZE) -> dict[str, Any]:
     """Convert one split; returns the manifest (plus `_elapsed_s` and `_notes`, not written to disk)."""
     from tqdm import tqdm
@@ -433,7 +425,9 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
     t0 = time.perf_counter()
     bar = tqdm(total=len(jobs), unit="log", desc=f"navsim {split}", disable=not progress, dynamic_ncols=True)
     try:
-        for res in _run_jobs(jobs, workers):
+        options = workers if isinstance(workers, WorkerOptions) else WorkerOptions(workers=int(workers))
+        runner = Runner(options, label=lambda job: f"log {Path(job['path']).name}")
+        for res in runner.map(_log_job, jobs):
             bar.update(1)
             if res["error"] is not None:
                 raise LayoutError(res["error"])
@@ -535,21 +529,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="tiny", help="sensor sizes: tiny or paper (default tiny)")
     parser.add_argument("--maps", default=None, help="nuPlan maps root (default $NUPLAN_MAPS_ROOT)")
     parser.add_argument("--max-scenes", type=int, default=None, help="stop after N scenes (overrides the filter)")
-    parser.add_argument("--workers", type=int, default=1, help="worker processes, one log each (default 1)")
+    add_worker_arguments(parser, 1, "worker processes, one log each (default 1), CPUs of a local Ray")
     parser.add_argument("--strict", action="store_true", help="a missing sensor blob is an error, not a drop")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    options = options_from_args(args)
     flt = load_filter(args.filter)
     if args.max_scenes is not None:
         if args.max_scenes < 1:
             raise ValueError("--max-scenes must be >= 1")
         flt.max_scenes = args.max_scenes
-    man = convert(args.root, args.split, args.out, flt, args.preset, args.maps, args.workers, args.overwrite,
+    man = convert(args.root, args.split, args.out, flt, args.preset, args.maps, options, args.overwrite,
                   args.strict, not args.no_progress)
     src, n = man["source"], man["n_samples"]
     drops = ", ".join(f"{k} {v}" for k, v in man["dropped"].items()) or "none"

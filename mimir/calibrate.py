@@ -11,11 +11,11 @@ import json
 import sys
 import time
 from collections.abc import Callable
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
+from runtime.workers import Runner, add_worker_arguments, options_from_args
 from scoring.pdms import score_trajectory
 from scoring.reference import constant_velocity_plan, expert_plan, reference_plan, stop_plan
 from scoring.scene import ScoringScene, scene_from_log
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "also outside every split (the first --episodes of them are used)")
     parser.add_argument("--scenarios", default="all", help="comma-separated scenarios (default all)")
     parser.add_argument("--duration", type=float, default=12.0, help="episode length in seconds (default 12)")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    add_worker_arguments(parser, 2, "worker processes (default 2), CPUs of a local Ray")
     parser.add_argument("--json", dest="json_path", default="", help="write the raw table as JSON here")
     parser.add_argument("--markdown", default="", help="write the markdown table here")
 
@@ -91,8 +91,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"unknown split {args.split!r}; choose one of {', '.join(SPLITS)}")
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    options = options_from_args(args)
     if args.duration < 6.0:
         raise ValueError(f"--duration must be >= 6 s (1.5 s history + 4 s future), got {args.duration}")
     scenarios = parse_scenarios(args.scenarios)
@@ -100,20 +99,22 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes > len(seeds):
         raise ValueError(f"--episodes {args.episodes} needs {args.episodes} seeds but --seeds has {len(seeds)}")
     jobs = [(s, seeds[i], args.split, args.duration) for s in scenarios for i in range(args.episodes)]
-    rows: list[dict[str, object]] = []
+    parts: list[list[dict[str, object]]] = [[] for _ in jobs]
     t0 = time.perf_counter()
-    with get_context("spawn").Pool(args.workers) as pool:
-        for k, part in enumerate(pool.imap_unordered(score_episode, jobs), 1):
-            rows.extend(part)
-            print(f"\r{k}/{len(jobs)} episodes scored ({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr)
+    runner = Runner(options, label=lambda job: f"{job[0]} seed {job[1]}")
+    for k, (pos, part) in enumerate(runner.map_unordered(score_episode, jobs), 1):
+        parts[pos] = part
+        print(f"\r{k}/{len(jobs)} episodes scored ({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr)
     print(file=sys.stderr)
+    rows = [r for part in parts for r in part]  # job order, whichever worker finished first
     if not rows:
         raise ValueError("every episode was dropped; nothing to score")
     summary = summarise(rows)
     table = markdown(summary)
     print(table)
     if args.json_path:
-        Path(args.json_path).write_text(json.dumps({"summary": summary, "rows": rows}, indent=1))
+        Path(args.json_path).write_text(json.dumps({"summary": summary, "rows": rows, "worker": runner.info.as_dict()},
+                                                   indent=1))
     if args.markdown:
         Path(args.markdown).write_text(table + "\n")
     return 0

@@ -1,8 +1,8 @@
 """The `mimir` command line: one console script, subcommands imported lazily so `--help` stays fast.
 
 Each subcommand lives in its owner's module as `add_arguments(parser)` and `run(args) -> int`; this file
-only maps names to modules. A `CliError` (or ValueError/FileNotFoundError) becomes a one-line message and
-exit code 2, never a traceback.
+only maps names to modules. A `CliError` (or ValueError/FileNotFoundError, or a runtime.workers.JobError) becomes a
+one-line message and exit code 2, never a traceback.
 """
 
 from __future__ import annotations
@@ -92,12 +92,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     module = importlib.import_module(COMMANDS[args._command][0])
+    from runtime.workers import JobError  # a run that cannot go on (runtime/workers.py): one line too
+
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
         print("mimir: interrupted", file=sys.stderr)
         return 130
-    except (CliError, ValueError, FileNotFoundError) as exc:
+    except (CliError, ValueError, FileNotFoundError, JobError) as exc:
         print(f"mimir {args._command}: error: {exc}", file=sys.stderr)
         return 2
 

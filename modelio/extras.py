@@ -2,7 +2,8 @@
 missing stops with one line naming the extra, not an ImportError from deep inside.
 
 Extras (pyproject.toml): `onnx` (onnxruntime, onnx, onnxscript: `--runtime onnx`, `mimir onnx export`), `navsim`
-(pyyaml, pyproj: the OpenScene/NAVSIM reader), `train` (scikit-learn: the goal vocabulary's k-means).
+(pyyaml, pyproj: the OpenScene/NAVSIM reader), `train` (scikit-learn: the goal vocabulary's k-means), `ray` (ray:
+`--worker ray`; checked by runtime/workers.py itself, which sits below this package).
 """
 
 from __future__ import annotations

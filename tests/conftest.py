@@ -43,7 +43,7 @@ VOCAB = 32
 
 INTEGRATION = {
     "test_bench", "test_fuzz_live", "test_launcher_supervisor", "test_node", "test_overload", "test_recorder_node",
-    "test_recording_crash", "test_runtime_integration", "test_training_loop",
+    "test_recording_crash", "test_runtime_integration", "test_training_loop", "test_workers",
 }
 E2E = {"test_demo", "test_faults", "test_security"}
 

@@ -40,6 +40,7 @@ from typing import Any
 
 import torch
 
+from runtime.workers import add_worker_arguments, options_from_args
 from training.ablations import TABLES
 from training.ablations.horizon import HORIZONS
 from training.ablations.planners import ALL_PLANNERS
@@ -91,7 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache-dir", default="runs/ablate-cache", help="closed-loop episode results cache "
                         "('' to disable)")
     parser.add_argument("--device", default="cpu", help="torch device of the learned planners (cpu, cuda)")
-    parser.add_argument("--workers", type=int, default=1)
+    add_worker_arguments(parser, 1)
     parser.add_argument("--json", required=True)
     parser.add_argument("--markdown", default=None)
     parser.add_argument("--no-progress", action="store_true")
@@ -112,9 +113,18 @@ def plot_report(report: dict[str, Any], plot_dir: str | Path) -> list[str]:
     return module.plot(report, out)
 
 
+def run_summary(infos: list[Any], wall_s: float) -> dict[str, Any]:
+    """How a table's runs went: the worker, the most workers / nodes any run had, the wall time of the table."""
+    if not infos:
+        return {"worker": None, "workers": 0, "nodes": 0, "wall_s": wall_s, "runs": 0}
+    return {"worker": infos[0].worker, "workers": max(i.workers for i in infos), "nodes": max(i.nodes for i in infos),
+            "wall_s": wall_s, "runs": len(infos), "resubmitted": sum(i.resubmitted for i in infos),
+            "ray_address": infos[0].ray_address}
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.workers < 1:
-        raise ValueError("--workers must be >= 1")
+    options_from_args(args)  # a bad --worker / --workers / --ray-address fails here, before any table work
+    args.run_infos = []  # every run of the table's jobs (training/ablations/common.run) adds how it ran
     if args.samples_per_episode < 1:
         raise ValueError("--samples-per-episode must be >= 1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -122,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     report = TABLES[args.table].table(args)
     report["wall_s"] = time.perf_counter() - t0
+    report["worker"] = run_summary(args.run_infos, report["wall_s"])
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(jsonable(report), indent=1))

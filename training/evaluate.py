@@ -39,6 +39,7 @@ import numpy as np
 from fast_planner.goal_cache import GoalCache
 from fast_planner.step import plan_frame
 from runtime.stats import NodeStats
+from runtime.workers import add_worker_arguments, options_from_args
 from schemas.features import ego_motion
 from schemas.geometry import absolute_to_relative, relative_to_absolute
 from schemas.messages import SensorFrame
@@ -56,6 +57,7 @@ from training.jobs import (
     load_log,
     means,
     run_jobs,
+    run_jobs_info,
     spread,
 )
 from training.planners import (
@@ -315,7 +317,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(default checkpoints/tiny/)")
     parser.add_argument("--preset", default="tiny", help="sensor preset for rule-based planners (default tiny)")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    add_worker_arguments(parser, min(2, os.cpu_count() or 1))
     parser.add_argument("--duration", type=float, default=None,
                         help="seconds per episode (default: open 20, two-stage 20, closed 15)")
     parser.add_argument("--density", type=float, default=1.0, help="traffic density factor")
@@ -353,8 +355,7 @@ def build_jobs(args: argparse.Namespace, planner: str) -> list[EvalJob]:
 
 def run(args: argparse.Namespace) -> int:
     planner = canonical_name(args.planner)
-    if args.workers < 1:
-        raise ValueError("--workers must be >= 1")
+    options = options_from_args(args)
     if args.data:
         from datasources.openscene import is_navsim_dataset
 
@@ -365,13 +366,14 @@ def run(args: argparse.Namespace) -> int:
     jobs = build_jobs(args, planner)
     loaded = get_planner(planner, args.checkpoint_dir, args.device)  # fail fast, in one line, before spawning
     t0 = time.perf_counter()
-    results = run_jobs(JOBS[args.protocol], jobs, args.workers, progress=not args.no_progress,
-                       desc=f"{planner} {args.protocol}")
+    results, info = run_jobs_info(JOBS[args.protocol], jobs, options, progress=not args.no_progress,
+                                  desc=f"{planner} {args.protocol}")
     wall = time.perf_counter() - t0
     report = summarize(args.protocol, planner, results)
     report.update({"split": args.split, "seeds": args.seeds, "scenarios": sorted({j["scenario"] for j in jobs}),
                    "checkpoint_dir": args.checkpoint_dir, "preset": loaded.preset or args.preset,
-                   "data": args.data, "workers": args.workers, "wall_s": wall})
+                   "data": args.data, "workers": info.workers, "wall_s": wall,
+                   "worker": info.as_dict()})
     if args.protocol == "closed":
         report.update({"every_k": args.every_k, "extension": args.extension if loaded.guided else None})
     report["timings"]["wall_s_per_sample"] = wall / max(report["n"], 1)

@@ -1,8 +1,10 @@
 """The job layer that evaluation (`mimir eval`) and every ablation table share.
 
-A job is one episode's work: a typed dict (`EvalJob`, so it pickles to spawn workers and hashes into a cache
-key as it is), run by `run_jobs` inline or on a worker pool with a progress bar, and optionally cached on disk
-by `cached` under a key of the job, the checkpoints it uses and the scorer's and world's code. Episode sources
+A job is one episode's work: a typed dict (`EvalJob`, so it pickles to spawn workers and Ray tasks and hashes into a
+cache key as it is), run by `run_jobs` on the worker the command chose (runtime.workers: sequential, process or ray)
+with one progress bar over all episodes, and optionally cached on disk by `cached` under a key of the job, the
+checkpoints it uses and the scorer's and world's code. A cache entry is written to a temporary file and renamed,
+so a killed run leaves no truncated entry; one that cannot be read anyway is computed again. Episode sources
 (`episode_jobs`, `load_log`) and the small statistics every report uses (`means`, `ci95`, `paired`) live here
 too, so no table reaches into another module's private functions.
 """
@@ -12,14 +14,15 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
-from collections.abc import Callable, Iterator
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypedDict
 
 import numpy as np
 
+from runtime.workers import RunInfo, Runner, WorkerOptions
 from training.planners import checkpoint_paths
 from world import logs
 from world.dataset import SampleReader, plan_episodes
@@ -103,7 +106,9 @@ def load_log(job: EvalJob) -> tuple[Any, str | None]:
 
 
 # ------------------------------------------------------------------------------------------------ running
-def _worker_init() -> None:
+def worker_init() -> None:
+    """One thread per worker (and in the parent for the sequential worker, so every worker computes alike):
+    parallelism comes from processes, not from BLAS/cv2 threads."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
     import torch
@@ -112,37 +117,43 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def run_jobs(fn: Callable[[EvalJob], Result], jobs: list[EvalJob], workers: int, progress: bool = True,
-             desc: str = "eval") -> list[Result]:
-    """Run jobs inline (workers <= 1) or on a spawn pool; results in job order."""
+def job_label(job: EvalJob) -> str:
+    """How a failed job is named: its episode."""
+    where = f"data {job['data']} episode {job['episode']}" if job.get("data") else \
+        f"{job.get('scenario')} seed {job.get('seed')}"
+    return f"episode {job.get('index')} ({where}{', ' + job['planner'] if job.get('planner') else ''})"
+
+
+def run_jobs(fn: Callable[[EvalJob], Result], jobs: list[EvalJob], workers: WorkerOptions | int,
+             progress: bool = True, desc: str = "eval") -> list[Result]:
+    """`run_jobs_info` without the RunInfo."""
+    return run_jobs_info(fn, jobs, workers, progress, desc)[0]
+
+
+def run_jobs_info(fn: Callable[[EvalJob], Result], jobs: list[EvalJob], workers: WorkerOptions | int,
+                  progress: bool = True, desc: str = "eval") -> tuple[list[Result], RunInfo]:
+    """Run jobs on the chosen worker (an int: that many spawn processes) with one bar over all of them; results
+    in job order, whichever worker finished them, and how they were run."""
+    options = workers if isinstance(workers, WorkerOptions) else WorkerOptions(workers=max(int(workers), 1))
+    runner = Runner(options, initializer=worker_init, label=job_label)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(jobs), desc=desc, unit="ep", dynamic_ncols=True)
+        bar = tqdm(total=len(jobs), desc=f"{desc} [{options.worker}]", unit="ep", dynamic_ncols=True)
     results: list[Result] = []
-
-    def each() -> Iterator[Result]:
-        if workers <= 1 or len(jobs) <= 1:
-            for job in jobs:
-                yield fn(job)
-            return
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(processes=min(workers, len(jobs)), initializer=_worker_init) as pool:
-            yield from pool.imap_unordered(fn, jobs, chunksize=1)
-
     try:
-        for res in each():
+        for _, res in runner.map_unordered(fn, jobs):
             results.append(res)
             if bar is not None:
-                done = [r for r in results if r["records"]]
+                done = [r for r in results if r.get("records")]
                 if done:
                     bar.set_postfix(epdms=f"{np.mean([x['epdms'] for r in done for x in r['records']]):.3f}")
                 bar.update(1)
     finally:
         if bar is not None:
             bar.close()
-    return sorted(results, key=lambda r: r["index"])
+    return sorted(results, key=lambda r: r["index"]), runner.info
 
 
 # ------------------------------------------------------------------------------------------------ cache
@@ -152,17 +163,41 @@ def job_key(job: EvalJob) -> str:
 
 
 def cached(fn: Callable[[EvalJob], Result], job: EvalJob, prefix: str = "") -> Result:
-    """fn(job), read from / written to job["cache_dir"]/<prefix><key>.json when a cache dir is set."""
+    """fn(job), read from / written to job["cache_dir"]/<prefix><key>.json when a cache dir is set; an entry that
+    cannot be read (truncated, not JSON, not a result) counts as missing and is computed and written again."""
     path = Path(job["cache_dir"]) / f"{prefix}{job_key(job)}.json" if job.get("cache_dir") else None
-    if path is not None and path.is_file():
-        res = json.loads(path.read_text())
-        res["index"] = job["index"]
-        return res
+    if path is not None:
+        res = read_cache_entry(path)
+        if res is not None:
+            res["index"] = job["index"]
+            return res
     res = fn(job)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(jsonable(res)))
+        write_atomic(path, json.dumps(jsonable(res)))
     return res
+
+
+def read_cache_entry(path: Path) -> Result | None:
+    """The cached result at `path`, or None when there is none or it cannot be read."""
+    try:
+        res = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return res if isinstance(res, dict) else None
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write `text` to `path` through a temporary file in the same folder and a rename: readers (and a rerun after
+    a kill) see the old file or the whole new one, never part of it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def checkpoint_stamp(planner: str, checkpoint_dir: str | None) -> str:

@@ -32,6 +32,7 @@ from fast_planner.score_head import (
 )
 from modelio.checkpoint import checkpoint_info, checkpoint_payload, write_checkpoint_file
 from perception.encoder import prepare_inputs
+from runtime.workers import add_worker_arguments, options_from_args
 from scoring.pdms import score_many
 from scoring.scene import scene_from_log
 from training.planners import DiffusionPlanner, canonical_name, checkpoint_paths, load_planner_by_name
@@ -59,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "not only the expert's (one DAgger round, labelled by the scorer)")
     parser.add_argument("--closed-scenarios", default=",".join(TRAIN_SCENARIOS),
                         help="scenarios of the closed-loop rollouts, round-robin (default: the training scenarios)")
-    parser.add_argument("--workers", type=int, default=2, help="processes for the closed-loop rollouts")
+    add_worker_arguments(parser, 2, "processes for the closed-loop rollouts (process worker), CPUs of a local Ray")
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -186,7 +187,7 @@ def closed_states_job(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def closed_loop_states(name: str, checkpoint_dir: str | None, seeds: range, scenarios: tuple[str, ...],
-                       workers: int, show: bool) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+                       workers: Any, show: bool) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The head's training data from closed-loop rollouts of `name` on `seeds` (train split)."""
     from training.jobs import run_jobs
     from world.dataset import plan_episodes
@@ -292,7 +293,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--closed-seeds {args.closed_seeds} must lie in the train split "
                              f"{train.start}:{train.stop}")
         closed, closed_info = closed_loop_states(name, args.checkpoint_dir, seeds,
-                                                 parse_scenarios(args.closed_scenarios), args.workers, show)
+                                                 parse_scenarios(args.closed_scenarios), options_from_args(args), show)
         closed_info["states"] = int(len(closed.get("targets", [])))
         if closed:
             data = {k: np.concatenate([data[k], closed[k]]) for k in data}

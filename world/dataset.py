@@ -14,25 +14,25 @@ On disk:
     DIR/shards/NNNNN/<field>.npy       SHARD_SIZE samples per shard (the last one may be shorter)
     DIR/logs/<scenario>_<seed>.npz/.json   world.logs.save_log
 
-Workers each roll out whole episodes; the parent writes their results in episode order, so the files are
-identical for any `--workers` (the world and the sensors are deterministic).
+Workers (runtime.workers: `--worker sequential|process|ray`) each roll out whole episodes; the parent writes their
+results in episode order, so the files are identical for any worker and any `--workers` (the world and the
+sensors are deterministic).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import shutil
 import time
 from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from runtime.workers import Runner, WorkerOptions, add_worker_arguments, options_from_args
 from schemas.features import ego_motion, ego_status_of
 from schemas.geometry import absolute_to_relative
 from schemas.messages import SensorFrame
@@ -175,16 +175,8 @@ def _episode_job(job: dict[str, Any]) -> dict[str, Any]:
     return result
 
 
-def _run_jobs(jobs: list[dict[str, Any]], workers: int) -> Iterator[dict[str, Any]]:
-    """Results in job order; a spawn pool for workers > 1, inline otherwise."""
-    if workers <= 1:
-        _worker_init()
-        for job in jobs:
-            yield _episode_job(job)
-        return
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(processes=workers, initializer=_worker_init) as pool:
-        yield from pool.imap(_episode_job, jobs, chunksize=1)
+def _episode_label(job: dict[str, Any]) -> str:
+    return f"episode {job['index']} ({job['scenario']} seed {job['seed']})"
 
 
 # ------------------------------------------------------------------------------------------------- writer
@@ -259,21 +251,21 @@ def write_dataset(
     split: str,
     episodes: list[tuple[str, int]],
     preset_name: str = "tiny",
-    workers: int = 1,
+    workers: int | WorkerOptions = 1,
     duration_s: float = 20.0,
     density: float = 1.0,
     overwrite: bool = False,
     progress: bool = True,
     shard_size: int = SHARD_SIZE,
 ) -> dict[str, Any]:
-    """Generate the episodes (in parallel), write shards, logs and the manifest; returns the manifest."""
+    """Generate the episodes (in parallel: `workers` spawn processes, or the worker WorkerOptions name), write
+    shards, logs and the manifest; returns the manifest (with `_run`: how it ran, not written to disk)."""
     from tqdm import tqdm
 
     preset = get_preset(preset_name)
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
-    if workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
+    options = workers if isinstance(workers, WorkerOptions) else WorkerOptions(workers=int(workers))
     if not np.isfinite(duration_s) or duration_s <= 0:
         raise ValueError(f"--duration must be > 0 seconds, got {duration_s}")
     if shard_size < 1:
@@ -291,9 +283,11 @@ def write_dataset(
     kept: list[dict[str, Any]] = []
     dropped: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    bar = tqdm(total=len(jobs), unit="ep", desc=f"dataset {split}", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(jobs), unit="ep", desc=f"dataset {split} [{options.worker}]", disable=not progress,
+               dynamic_ncols=True)
+    runner = Runner(options, initializer=_worker_init, label=_episode_label)
     try:
-        for res in _run_jobs(jobs, min(workers, max(1, len(jobs)))):
+        for res in runner.map(_episode_job, jobs):
             if res["reason"] is not None:
                 dropped.append({k: res[k] for k in ("scenario", "seed", "reason")} | {"message": res.get("message")})
             else:
@@ -331,7 +325,8 @@ def write_dataset(
     tmp = root / (MANIFEST + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=1))
     os.replace(tmp, root / MANIFEST)
-    manifest["_elapsed_s"] = elapsed  # not on disk: the file must not depend on timing
+    manifest["_elapsed_s"] = elapsed  # not on disk: the file must not depend on timing (or on the worker)
+    manifest["_run"] = runner.info.as_dict()
     return manifest
 
 
@@ -408,7 +403,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", default=None, help="seed range A:B inside the split (default: its start)")
     parser.add_argument("--scenarios", default="all", help="comma list of scenarios, round-robin (default all)")
     parser.add_argument("--preset", default="tiny", help="sensor sizes: tiny or paper (default tiny)")
-    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    add_worker_arguments(parser, min(2, os.cpu_count() or 1))
     parser.add_argument("--duration", type=float, default=20.0, help="episode length in seconds (default 20)")
     parser.add_argument("--density", type=float, default=1.0, help="traffic density factor (default 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
@@ -419,15 +414,16 @@ def run(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds) if args.seeds else None
     episodes = plan_episodes(args.split, args.episodes, seeds, parse_scenarios(args.scenarios))
     manifest = write_dataset(
-        args.out, args.split, episodes, preset_name=args.preset, workers=args.workers, duration_s=args.duration,
-        density=args.density, overwrite=args.overwrite, progress=not args.no_progress,
+        args.out, args.split, episodes, preset_name=args.preset, workers=options_from_args(args),
+        duration_s=args.duration, density=args.density, overwrite=args.overwrite, progress=not args.no_progress,
     )  # fmt: skip
     elapsed = manifest["_elapsed_s"]
     n = manifest["n_samples"]
     drops = ", ".join(f"{k} {v}" for k, v in manifest["dropped"].items()) or "none"
     print(
         f"wrote {n} samples from {len(manifest['episodes'])}/{len(episodes)} episodes to {args.out} "
-        f"in {elapsed:.1f} s ({n / max(elapsed, 1e-9):.1f} samples/s); dropped: {drops}"
+        f"in {elapsed:.1f} s ({n / max(elapsed, 1e-9):.1f} samples/s, {manifest['_run']['worker']} worker, "
+        f"{manifest['_run']['workers']} workers on {manifest['_run']['nodes']} node(s)); dropped: {drops}"
     )
     if n == 0:
         print("warning: no samples were written (every episode was dropped or too short)")

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.workers import options_from_args
 from schemas.features import ego_status_of
 from schemas.messages import SensorFrame
 from scoring.scene import FUTURE_FRAMES, scene_from_log
@@ -22,7 +23,7 @@ from training.jobs import (
     closed_stats,
     episode_jobs,
     means,
-    run_jobs,
+    run_jobs_info,
 )
 from world.dataset import log_frame, plan_episodes, sample_steps
 from world.sensors import renderer_for
@@ -158,8 +159,13 @@ def closed_row(results: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run(fn: Callable, jobs: list[EvalJob], args: argparse.Namespace, desc: str) -> list[dict[str, Any]]:
-    """training.jobs.run_jobs with the table's --workers and --no-progress."""
-    return run_jobs(fn, jobs, args.workers, progress=not getattr(args, "no_progress", False), desc=desc)
+    """training.jobs.run_jobs with the table's --worker, --workers, --ray-address and --no-progress; how it ran is
+    added to args.run_infos when the command keeps that list (the report's `worker` block)."""
+    results, info = run_jobs_info(fn, jobs, options_from_args(args), progress=not getattr(args, "no_progress", False),
+                                  desc=desc)
+    if isinstance(getattr(args, "run_infos", None), list):
+        args.run_infos.append(info)
+    return results
 
 
 def open_common(args: argparse.Namespace) -> dict[str, Any]:

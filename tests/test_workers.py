@@ -1,0 +1,251 @@
+"""The one job layer (runtime/workers.py): the three workers agree bit for bit, a killed worker costs only its items
+(retried, bounded, then named), the result cache survives a kill, Ray stays on loopback."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mimir.cli import main as cli_main
+from runtime.workers import JobFailed, Runner, WorkerOptions, WorkerSetupError, import_ray
+from tests.worker_items import items, square
+from training import jobs
+
+HAS_RAY = importlib.util.find_spec("ray") is not None
+needs_ray = pytest.mark.skipif(not HAS_RAY, reason="ray is not installed (pip install -e '.[ray]')")
+# what may differ between workers: how long things took and how they were run
+RUN_FIELDS = {"wall_s", "workers", "worker", "timings"}
+
+
+# ------------------------------------------------------------------------------------------------ the layer
+@pytest.mark.parametrize("worker", ["sequential", "process"])
+def test_every_item_once_in_item_order(worker: str, tmp_path: Path) -> None:
+    runner = Runner(WorkerOptions(worker=worker, workers=2))
+    out = list(runner.map(square, items(5, tmp_path)))
+    assert [r["value"] for r in out] == [0, 1, 4, 9, 16]
+    assert runner.info.items == 5 and runner.info.resubmitted == 0 and runner.info.wall_s > 0
+    assert len({r["pid"] for r in out}) >= (2 if worker == "process" else 1)
+    if worker == "sequential":
+        assert {r["pid"] for r in out} == {os.getpid()}
+
+
+def test_killed_worker_costs_only_a_retry(tmp_path: Path) -> None:
+    """A worker SIGKILLed mid-item breaks the pool (BrokenProcessPool, not a hang); the lost items go to a fresh
+    pool and the run completes with every result."""
+    runner = Runner(WorkerOptions(worker="process", workers=2, retries=2))
+    out = list(runner.map(square, items(4, tmp_path, **{"1": {"kill": True}})))
+    assert [r["value"] for r in out] == [0, 1, 4, 9]
+    assert runner.info.resubmitted >= 1
+    assert any("SIGKILL" in d for d in runner.info.dead_workers), runner.info.dead_workers
+
+
+def test_item_that_always_kills_its_worker_is_named(tmp_path: Path) -> None:
+    runner = Runner(WorkerOptions(worker="process", workers=2, retries=1))
+    with pytest.raises(JobFailed) as err:
+        list(runner.map(square, items(3, tmp_path, **{"2": {"kill": True, "always": True}})))
+    text = str(err.value)
+    assert "seed 102" in text and "worker process died" in text and "SIGKILL" in text and "retries 1" in text
+    assert "\n" not in text
+
+
+@pytest.mark.parametrize("worker", ["sequential", "process"])
+def test_an_exception_is_not_retried_and_names_its_item(worker: str, tmp_path: Path) -> None:
+    runner = Runner(WorkerOptions(worker=worker, workers=2), label=lambda it: f"episode {it['index']}")
+    with pytest.raises(JobFailed, match=r"^episode 1 failed: ValueError: bad item 1$"):
+        list(runner.map(square, items(3, tmp_path, **{"1": {"raise": True}})))
+
+
+def test_bad_options_are_one_line() -> None:
+    with pytest.raises(ValueError, match="needs --worker ray"):
+        WorkerOptions(worker="process", ray_address="auto")
+    with pytest.raises(ValueError, match="--workers must be >= 1"):
+        WorkerOptions(workers=0)
+    with pytest.raises(ValueError, match="--worker must be one of"):
+        WorkerOptions(worker="threads")
+
+
+def test_missing_ray_names_the_fix(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    with pytest.raises(WorkerSetupError, match=r"pip install 'mimir-runtime\[ray\]'"):
+        import_ray()
+
+
+@needs_ray
+def test_bad_ray_address_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    rc = cli_main(["eval", "--planner", "cv", "--protocol", "open", "--seeds", "200000:200001", "--scenarios",
+                   "highway", "--duration", "7", "--worker", "ray", "--ray-address", "127.0.0.1:9",
+                   "--no-progress", "--json", str(tmp_path / "x.json")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "--ray-address 127.0.0.1:9" in err and "nothing answers" in err
+
+
+# ------------------------------------------------------------------------------------------------ the cache
+def test_cache_is_written_atomically_and_a_truncated_entry_is_recomputed(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[int] = []
+
+    def fn(job: dict[str, Any]) -> dict[str, Any]:
+        calls.append(job["index"])
+        return {"index": job["index"], "value": 7.5, "records": []}
+
+    job = {"index": 0, "scenario": "highway", "seed": 1, "cache_dir": str(tmp_path)}
+    assert jobs.cached(fn, job)["value"] == 7.5
+    (entry,) = tmp_path.glob("*.json")
+    assert jobs.cached(fn, job)["value"] == 7.5 and calls == [0]  # read back, not recomputed
+    entry.write_text(entry.read_text()[:5])  # what a kill during a write in place used to leave
+    assert jobs.cached(fn, job)["value"] == 7.5 and calls == [0, 0]  # unreadable = missing: recomputed
+    assert json.loads(entry.read_text())["value"] == 7.5  # and rewritten whole
+    entry.write_bytes(b"\xff\xfe not json")
+    assert jobs.cached(fn, job)["value"] == 7.5 and calls == [0, 0, 0]
+
+    def crash(src: Any, dst: Any) -> None:  # a kill between writing the temporary file and the rename
+        raise KeyboardInterrupt
+
+    before = entry.read_text()
+    monkeypatch.setattr(jobs.os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        jobs.write_atomic(entry, '{"index": 0, "value": 1.0}')
+    assert entry.read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [entry.name]  # no temporary file left behind
+
+
+# ------------------------------------------------------------------------------------------------ identical JSON
+def _eval(tmp_path: Path, worker: str, *extra: str) -> dict[str, Any]:
+    path = tmp_path / f"{worker}.json"
+    rc = cli_main(["eval", "--planner", "mimir", "--protocol", "open", "--seeds", "200000:200003", "--scenarios",
+                   "highway,exit,roundabout", "--duration", "7", "--max-samples-per-episode", "2", "--worker", worker,
+                   "--workers", "2", "--no-progress", "--json", str(path), *extra])
+    assert rc == 0
+    return json.loads(path.read_text())
+
+
+def _scores(report: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in report.items() if k not in RUN_FIELDS}
+
+
+def test_eval_json_is_identical_sequential_and_process(tmp_path: Path) -> None:
+    """The shipped planner (torch) on three episodes, one per worker process or all in this process: the same
+    bytes once the run fields (wall time, worker) are left out."""
+    seq, proc = _eval(tmp_path, "sequential"), _eval(tmp_path, "process")
+    assert seq["n"] == 6 and seq["worker"]["worker"] == "sequential" and proc["worker"]["worker"] == "process"
+    assert proc["worker"]["workers"] == 2 and proc["worker"]["nodes"] == 1 and proc["worker"]["wall_s"] > 0
+    assert json.dumps(_scores(seq), sort_keys=True) == json.dumps(_scores(proc), sort_keys=True)
+
+
+@needs_ray
+def test_eval_json_is_identical_on_a_local_ray(tmp_path: Path) -> None:
+    seq, ray_report = _eval(tmp_path, "sequential"), _eval(tmp_path, "ray")
+    assert ray_report["worker"]["worker"] == "ray" and ray_report["worker"]["nodes"] == 1
+    assert ray_report["worker"]["workers"] == 2
+    assert json.dumps(_scores(seq), sort_keys=True) == json.dumps(_scores(ray_report), sort_keys=True)
+
+
+# ------------------------------------------------------------------------------------------------ loopback only
+def listening_sockets(pids: set[int]) -> list[tuple[int, str, int]]:
+    """(pid, address, port) of every listening TCP socket and bound UDP socket of the processes, by inode."""
+    table: dict[str, tuple[str, int]] = {}
+    for name in ("tcp", "tcp6", "udp", "udp6"):
+        try:
+            lines = Path(f"/proc/net/{name}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if name.startswith("tcp") and f[3] != "0A":  # TCP_LISTEN
+                continue
+            hexip, hexport = f[1].split(":")
+            table[f[9]] = (_ip(hexip), int(hexport, 16))
+    out = []
+    for pid in pids:
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                link = os.readlink(f"/proc/{pid}/fd/{fd}")
+            except OSError:
+                continue
+            if link.startswith("socket:[") and link[8:-1] in table:
+                out.append((pid, *table[link[8:-1]]))
+    return out
+
+
+def _ip(hexip: str) -> str:
+    raw = bytes.fromhex(hexip)
+    if len(raw) == 4:
+        return ".".join(str(b) for b in raw[::-1])
+    words = [raw[i:i + 4][::-1] for i in range(0, 16, 4)]
+    six = b"".join(words)
+    if six[:12] == b"\x00" * 10 + b"\xff\xff":  # IPv4-mapped
+        return ".".join(str(b) for b in six[12:])
+    return ":".join(six[i:i + 2].hex() for i in range(0, 16, 2))
+
+
+def is_loopback(ip: str) -> bool:
+    return ip.startswith("127.") or ip == "0000:0000:0000:0000:0000:0000:0000:0001"
+
+
+def descendants(root: int) -> set[int]:
+    """root and every process below it (from /proc's parent links)."""
+    parent: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            parent[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out, frontier = {root}, [root]
+    while frontier:
+        p = frontier.pop()
+        kids = [c for c, pp in parent.items() if pp == p and c not in out]
+        out.update(kids)
+        frontier += kids
+    return out
+
+
+def test_socket_listing_sees_a_wildcard_bind() -> None:
+    """The checker below can fail: a socket bound to every interface shows up as non-loopback."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("0.0.0.0", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        mine = listening_sockets({os.getpid()})
+    assert (os.getpid(), "0.0.0.0", port) in mine and not is_loopback("0.0.0.0") and is_loopback("127.0.0.1")
+
+
+@needs_ray
+def test_local_ray_listens_on_loopback_only() -> None:
+    """Every socket of every process the local Ray start spawned (GCS, raylet, agents, workers) and of this
+    driver is on 127.0.0.1; the node address is 127.0.0.1; no dashboard."""
+    from runtime.workers import connect_ray
+
+    ray = import_ray()
+    assert connect_ray(ray, WorkerOptions(worker="ray", workers=2))
+    try:
+
+        @ray.remote
+        def pid() -> int:
+            return os.getpid()
+
+        worker_pids = set(ray.get([pid.remote() for _ in range(4)]))
+        assert {n["NodeManagerAddress"] for n in ray.nodes()} == {"127.0.0.1"}
+        pids = descendants(os.getpid()) | worker_pids
+        assert len(pids) >= 4  # this driver, the GCS, the raylet, a worker at least
+        socks = listening_sockets(pids)
+        assert socks, "no listening sockets found: the checker sees nothing"
+        bad = [s for s in socks if not is_loopback(s[1])]
+        assert not bad, f"Ray sockets on non-loopback addresses: {bad}"
+        assert all(port != 8265 for _, _, port in socks)  # no dashboard
+    finally:
+        ray.shutdown()
