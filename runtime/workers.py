@@ -45,8 +45,10 @@ DEFAULT_RETRIES = 2
 LOOPBACK = "127.0.0.1"
 # usage statistics off for every Ray this project starts or joins; the local start also gets LOCAL_ENV
 RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0"}
-# without it Ray turns a node address of 127.0.0.1 into this machine's routable address (and binds that)
-LOCAL_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+# the first: without it Ray turns a node address of 127.0.0.1 into this machine's routable address (and binds
+# that); the second: Ray runs its workers at nice 15 by default, which on a machine shared with other work leaves
+# them a fraction of the CPU that the process worker's children (the caller's priority) get
+LOCAL_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_worker_niceness": "0"}
 RAY_INSTALL_HINT = "pip install 'mimir-runtime[ray]' (or pip install 'ray>=2.40')"
 _POLL_S = 0.2
 
@@ -323,7 +325,7 @@ def _check_reachable(address: str) -> None:
         socket.create_connection((host, int(port)), timeout=5).close()
     except OSError as exc:
         raise WorkerSetupError(f"--ray-address {address}: nothing answers there ({exc.strerror or exc}); start the "
-                               "cluster (docs/performance.md, 'Ray') or pass its head's address") from None
+                               "cluster (docs/performance.md, 'Workers') or pass its head's address") from None
 
 
 def connect_ray(ray: Any, options: WorkerOptions) -> bool:

@@ -6,6 +6,9 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shutil
+import signal
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -17,6 +20,7 @@ from runtime.workers import JobFailed, Runner, WorkerOptions, WorkerSetupError, 
 from tests.worker_items import items, square
 from training import jobs
 
+ROOT = Path(__file__).resolve().parents[1]
 HAS_RAY = importlib.util.find_spec("ray") is not None
 needs_ray = pytest.mark.skipif(not HAS_RAY, reason="ray is not installed (pip install -e '.[ray]')")
 # what may differ between workers: how long things took and how they were run
@@ -249,3 +253,52 @@ def test_local_ray_listens_on_loopback_only() -> None:
         assert all(port != 8265 for _, _, port in socks)  # no dashboard
     finally:
         ray.shutdown()
+
+
+def _can_unshare() -> bool:
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return False
+    return subprocess.run(["unshare", "-n", "true"], capture_output=True, timeout=10).returncode == 0
+
+
+DRIVER = """
+import json, sys
+from pathlib import Path
+from runtime.workers import Runner, WorkerOptions
+from tests.worker_items import items, square
+runner = Runner(WorkerOptions(worker="ray", ray_address=sys.argv[1]))
+out = list(runner.map(square, items(6, Path(sys.argv[2]))))
+Path(sys.argv[2], "driver.json").write_text(json.dumps({"values": [r["value"] for r in out],
+    "pids": sorted({r["pid"] for r in out}), "info": runner.info.as_dict()}))
+"""
+
+
+@needs_ray
+@pytest.mark.slow
+def test_two_node_cluster_joined_by_address_is_loopback_only(tmp_path: Path) -> None:
+    """deploy/ray/loopback-cluster.sh: a head and a worker node (`ray start`, one CPU each) in a loopback-only
+    network namespace, joined with --ray-address; every item runs, on two nodes, and every socket listening in the
+    namespace while the driver ran was on loopback."""
+    if not _can_unshare():
+        pytest.skip("needs unshare -n (root) and ip")
+    port = "6397"
+    env = {**os.environ, "RAY": str(Path(sys.executable).with_name("ray")), "RAY_LOGS": str(tmp_path),
+           "RAY_PORT": port, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    cmd = ["unshare", "-n", str(ROOT / "deploy/ray/loopback-cluster.sh"), sys.executable, "-c", DRIVER,
+           f"127.0.0.1:{port}", str(tmp_path)]
+    proc = subprocess.Popen(cmd, env=env, cwd=tmp_path, start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        log, _ = proc.communicate(timeout=280)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    assert proc.returncode == 0, log[-2000:]
+    out = json.loads((tmp_path / "driver.json").read_text())
+    assert out["values"] == [0, 1, 4, 9, 16, 25]
+    assert out["info"]["nodes"] == 2 and out["info"]["workers"] == 2
+    listening = {line.strip() for line in (tmp_path / "listening.txt").read_text().splitlines() if line.strip()}
+    assert len(listening) >= 4, listening  # GCS, two raylets, workers at least
+    bad = [a for a in listening if not is_loopback(_ip(a.split(":")[0]))]
+    assert not bad, f"cluster sockets on non-loopback addresses: {bad}"
