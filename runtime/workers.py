@@ -259,7 +259,7 @@ class Runner:
                         except ray.exceptions.RayError as exc:  # worker or node lost beyond max_retries
                             raise self._fail(items[p], f"{type(exc).__name__} after {self.options.retries} "
                                              f"retries: {_first_line(exc)}") from None
-                        yield p, res
+                        yield p, _writable(res)
             finally:
                 for ref in refs:
                     ray.cancel(ref, force=True)
@@ -281,6 +281,19 @@ def _default_label(item: Any) -> str:
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return text[-1][:300] if text else type(exc).__name__
+
+
+def _writable(x: Any) -> Any:
+    """A Ray result as the other workers return it: numpy arrays that Ray maps read-only from its object store
+    are copied, so callers may write into them (the dataset writer numbers the samples of an episode in place)."""
+    if isinstance(x, dict):
+        return {k: _writable(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_writable(v) for v in x]
+    flags = getattr(x, "flags", None)
+    if flags is not None and not getattr(flags, "writeable", True):
+        return x.copy()
+    return x
 
 
 def _kill_pool(ex: ProcessPoolExecutor) -> None:

@@ -302,3 +302,35 @@ def test_two_node_cluster_joined_by_address_is_loopback_only(tmp_path: Path) -> 
     assert len(listening) >= 4, listening  # GCS, two raylets, workers at least
     bad = [a for a in listening if not is_loopback(_ip(a.split(":")[0]))]
     assert not bad, f"cluster sockets on non-loopback addresses: {bad}"
+
+
+def test_ray_results_come_back_writable() -> None:
+    """Ray maps numpy results read-only from its object store; the runner hands them back writable, as the other
+    workers do (the dataset writer numbers each episode's samples in place)."""
+    import numpy as np
+
+    from runtime.workers import _writable
+
+    frozen = np.zeros(3)
+    frozen.flags.writeable = False
+    out = _writable({"samples": {"episode": frozen}, "rows": [frozen], "n": 1})
+    out["samples"]["episode"][:] = 7
+    out["rows"][0][:] = 1
+    assert out["n"] == 1 and out["samples"]["episode"].tolist() == [7, 7, 7] and frozen.tolist() == [0, 0, 0]
+
+
+@needs_ray
+@pytest.mark.slow
+def test_world_dataset_files_identical_on_ray(tmp_path: Path) -> None:
+    from world.dataset import write_dataset
+
+    episodes = [("highway", 200000), ("exit", 200001)]
+    for worker in ("sequential", "ray"):
+        write_dataset(tmp_path / worker, "test", episodes, workers=WorkerOptions(worker=worker, workers=2),
+                      duration_s=6.0, progress=False)
+
+    def files(root: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    seq, ray_files = files(tmp_path / "sequential"), files(tmp_path / "ray")
+    assert len(seq) > 5 and seq == ray_files
