@@ -1,8 +1,8 @@
 """The `mimir` command line: one console script, subcommands imported lazily so `--help` stays fast.
 
 Each subcommand lives in its owner's module as `add_arguments(parser)` and `run(args) -> int`; this file
-only maps names to modules. A `CliError` (or ValueError/FileNotFoundError) becomes a one-line message and
-exit code 2, never a traceback.
+only maps names to modules. A `CliError` (or ValueError/FileNotFoundError, or a runtime.workers.JobError) becomes a
+one-line message and exit code 2, never a traceback.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "world expert": ("world.logs", "expert rollouts: dropped episodes and comfort (p99 lat acc, yaw rate, jerk)"),
     "world calibrate": ("mimir.calibrate", "PDMS/EPDMS of expert, reference, CV and stop per scenario"),
     "data navsim": ("datasources.openscene", "convert OpenScene/NAVSIM logs and sensor blobs into dataset shards"),
-    "navsim score": ("datasources.navsim_score", "score a planner on converted NAVSIM scenes: upstream NAVSIM's "
+    "navsim score": ("training.navsim_score", "score a planner on converted NAVSIM scenes: upstream NAVSIM's "
                      "pdm_score where installed, else the proxy; write the submission pickle"),
     "train": ("training.train", "train guidance, planner or a baseline for a preset"),
     "eval": ("training.evaluate", "score a planner on a protocol and split"),
@@ -94,12 +94,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     module = importlib.import_module(COMMANDS[args._command][0])
+    from runtime.workers import JobError  # a run that cannot go on (runtime/workers.py): one line too
+
     try:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
         print("mimir: interrupted", file=sys.stderr)
         return 130
-    except (CliError, ValueError, FileNotFoundError) as exc:
+    except (CliError, ValueError, FileNotFoundError, JobError) as exc:
         print(f"mimir {args._command}: error: {exc}", file=sys.stderr)
         return 2
 

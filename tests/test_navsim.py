@@ -780,7 +780,7 @@ def test_navsim_score_without_upstream_is_the_proxy_and_names_a_wrong_navsim(
     import importlib.machinery
     import types
 
-    from datasources import navsim_score
+    from training import navsim_score
 
     api, why = navsim_score.upstream_api()
     assert api is None and "not installed" in why  # this machine has no NAVSIM
