@@ -5,7 +5,7 @@ from __future__ import annotations
 import resource
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import Protocol
@@ -38,11 +38,53 @@ class Instrument(Protocol):
     def count(self, name: str, n: int = 1) -> None: ...
 
 
+class SampleRing:
+    """The newest `size` (time, value) pairs in two preallocated float64 arrays.
+
+    A deque of tuples grew by ~110 bytes per sample until it held `size` of them: at 2 Hz the planner's
+    windows took over half an hour to fill, which the 30-minute soak saw as a steady RSS climb (issue 26).
+    Here the memory is taken once, when the module first reports, and recording a sample allocates nothing
+    that outlives the call."""
+
+    __slots__ = ("_t", "_v", "_next", "_n")
+
+    def __init__(self, size: int) -> None:
+        self._t = np.empty(size, dtype=np.float64)
+        self._v = np.empty(size, dtype=np.float64)
+        self._next = 0
+        self._n = 0
+
+    def append(self, t: float, value: float) -> None:
+        i = self._next
+        self._t[i] = t
+        self._v[i] = value
+        self._next = (i + 1) % self._t.shape[0]
+        self._n = min(self._n + 1, self._t.shape[0])
+
+    def __len__(self) -> int:
+        return self._n
+
+    def values(self) -> np.ndarray:
+        """The values held (unordered: percentiles and counts do not need the order)."""
+        return self._v[: self._n]
+
+    def count_since(self, t: float) -> int:
+        return int(np.count_nonzero(self._t[: self._n] >= t))
+
+    def times_since(self, t: float) -> np.ndarray:
+        """The times >= t, oldest first."""
+        times = self._t[: self._n]
+        if self._n == self._t.shape[0]:
+            times = np.roll(times, -self._next)
+        return times[times >= t]
+
+
 class NodeStats:
     """Thread-safe recorder of latencies (ms) per module, frame counters and reject reasons.
 
     Latency percentiles are over the last `max_samples` samples of each module (not a time window, so a node
     that pauses between episodes still reports its cost); FPS is the processing rate over the last `window_s`.
+    Samples live in fixed-size SampleRings, so a node's memory does not grow with the number of frames.
     """
 
     def __init__(
@@ -51,12 +93,12 @@ class NodeStats:
         self.node = node
         # declared rates of the topics this node subscribes to (default: its row of the process table)
         self.expected_hz = dict(expected_rates(node) if expected_hz is None else expected_hz)
-        self._received: dict[str, deque[float]] = {}
+        self._received: dict[str, SampleRing] = {}
         self._first_received: dict[str, float] = {}
         self.window_s = window_s
         self._lock = threading.Lock()
-        self._lat: dict[str, deque[tuple[float, float]]] = {}
-        self._frames: deque[float] = deque(maxlen=max_samples)
+        self._lat: dict[str, SampleRing] = {}
+        self._frames = SampleRing(max_samples)
         self._max = max_samples
         self.frames_in = 0
         self.frames_processed = 0
@@ -68,7 +110,10 @@ class NodeStats:
     def record(self, module: str, ms: float) -> None:
         now = time.monotonic()
         with self._lock:
-            self._lat.setdefault(module, deque(maxlen=self._max)).append((now, float(ms)))
+            ring = self._lat.get(module)
+            if ring is None:
+                ring = self._lat[module] = SampleRing(self._max)
+            ring.append(now, ms)
 
     def record_many(self, timings: Mapping[str, float]) -> None:
         for module, ms in timings.items():
@@ -85,7 +130,7 @@ class NodeStats:
     def frame_processed(self) -> None:
         with self._lock:
             self.frames_processed += 1
-            self._frames.append(time.monotonic())
+            self._frames.append(time.monotonic(), 0.0)
 
     def received(self, topic: str) -> None:
         """A message of `topic` arrived (the live frequency check compares its rate with the table's)."""
@@ -93,8 +138,11 @@ class NodeStats:
             return
         now = time.monotonic()
         with self._lock:
-            self._first_received.setdefault(topic, now)
-            self._received.setdefault(topic, deque(maxlen=self._max)).append(now)
+            ring = self._received.get(topic)
+            if ring is None:
+                self._first_received[topic] = now
+                ring = self._received[topic] = SampleRing(self._max)
+            ring.append(now, 0.0)
 
     def topic_rates(self, now: float) -> tuple[dict[str, float], list[str]]:
         """(Hz per received topic over the window, topics below MIN_RATE_RATIO of their declared rate). A topic
@@ -102,7 +150,7 @@ class NodeStats:
         lo = now - self.window_s
         hz, slow = {}, []
         for topic, times in self._received.items():
-            hz[topic] = sum(1 for t in times if t >= lo) / self.window_s
+            hz[topic] = times.count_since(lo) / self.window_s
             if (
                 now - self._first_received[topic] >= self.window_s
                 and hz[topic] < MIN_RATE_RATIO * self.expected_hz[topic]
@@ -129,13 +177,13 @@ class NodeStats:
         with self._lock:
             lat = {}
             for module, samples in self._lat.items():
-                values = [ms for _, ms in samples]
-                if values:
+                values = samples.values()
+                if len(values):
                     p50, p95, p99 = np.percentile(values, [50, 95, 99])
                     lat[module] = LatencyStats(
                         p50_ms=float(p50), p95_ms=float(p95), p99_ms=float(p99), count=len(values)
                     )
-            recent = [t for t in self._frames if t >= lo]
+            recent = self._frames.times_since(lo)
             span = min(self.window_s, now - recent[0]) if len(recent) > 1 else self.window_s
             fps = (len(recent) - 1) / span if len(recent) > 1 and span > 0 else 0.0
             topic_hz, slow = self.topic_rates(now)
