@@ -17,8 +17,10 @@ target again (SIGUSR1 to `mimir launch`, which starts every unit not running). I
   - every recording file, including those of killed recorders, reads or recovers;
   - the run ends cleanly: SIGTERM to the launcher, exit code 0, no unit process left.
 
-`mimir soak --minutes 30`: no faults; RSS growth per process after a warm-up, FPS of the world's frames in
-the first vs the last window, restarts, and a plan for every frame.
+`mimir soak --minutes 60 [--runtime onnx]`: no faults; RSS of every process sampled every 10 s and its
+least-squares slope after the warm-up (MiB/min with a 95 % interval), FPS of the world's frames in the first vs
+the last window, restarts, and a plan for every frame. Soak and chaos reports carry the machine block of
+`mimir bench` JSON and the load average sampled through the run (others' work on the same cores shows there).
 """
 
 from __future__ import annotations
@@ -40,9 +42,12 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 
 from mimir import soak as standin_soak
+from mimir.bench.machine import machine_block
 from mimir.soak import vm_rss_kb
+from modelio.runtime_options import RUNTIME_ENV, RUNTIMES, check_runtime
 from runtime.node import Node
 from runtime.recording import MCAP_MAGIC
 from runtime.recording_read import iter_messages, recover
@@ -54,6 +59,8 @@ PLANNER = UNITS["fast_planner"]
 MAX_AGE_FRAMES, MAX_AGE_S = 3, 1.6  # the planner's goal cache defaults (fast_planner/service.py)
 PLAN_HORIZON_FRAMES = 8  # a plan's 8 poses at 0.5 s: the world follows the last plan for 8 of its 0.5 s frames
 GARBAGE_TOPICS = ("sensors/frame", "guidance", "plan", "truth")
+RSS_EVERY_S = 10.0  # soak: RSS and load-average sampling period
+SLOPE_TARGET_MIB_PER_MIN = 0.01  # issue 26: 0.6 MiB an hour, 60 MiB in a 100-hour week
 FAULTS = ("sigkill", "sigstop", "sigterm", "garbage")
 
 
@@ -199,13 +206,15 @@ def episodes_for(minutes: float, duration: float) -> int:
     return min(1000, max(100, int(minutes * 60 / duration * 1.2) + 10))
 
 
-def write_profile(run_dir: Path, rate: float, episodes: int, duration: float) -> Path:
-    """The sim units with the shipped checkpoints, a realtime world that drives `episodes` and lingers."""
+def write_profile(run_dir: Path, rate: float, episodes: int, duration: float, runtime: str = "eager") -> Path:
+    """The sim units with the shipped checkpoints on `runtime` (the services' MIMIR_RUNTIME), a realtime world
+    that drives `episodes` and lingers."""
     quiet = ["--log-level", "WARNING"]
     world = ["--rate", str(rate), "--episodes", str(episodes), "--duration", str(duration), "--seeds",
              f"900000:{900000 + episodes}", "--no-score", "--linger", "--results", str(run_dir / "episodes.jsonl"),
              *quiet]
     lines = ['name = "longrun"', 'units = ["mimir.target"]', "[env]", 'OMP_NUM_THREADS = "1"',
+             f"{RUNTIME_ENV} = {json.dumps(check_runtime(runtime))}",
              f'[unit."{UNITS["world"]}"]', f"args = {json.dumps(world)}"]
     for unit in (UNITS["slow_guidance"], UNITS["fast_planner"], UNITS["recorder"]):
         lines += [f'[unit."{unit}"]', f"args = {json.dumps(quiet)}"]
@@ -397,11 +406,11 @@ def rss_of(pids: dict[str, int | None]) -> dict[str, int | None]:
 
 
 # -- the two runs ------------------------------------------------------------------------------------------
-def _start(run_dir: Path | None, rate: float, minutes: float) -> tuple[Path, Launch, Watcher]:
+def _start(run_dir: Path | None, rate: float, minutes: float, runtime: str = "eager") -> tuple[Path, Launch, Watcher]:
     # absolute: the launcher child runs in the repository root, not where this was started
     run_dir = Path(run_dir or tempfile.mkdtemp(prefix="mimir-longrun-")).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
-    launch = Launch(run_dir, write_profile(run_dir, rate, episodes_for(minutes, 15.0), 15.0))
+    launch = Launch(run_dir, write_profile(run_dir, rate, episodes_for(minutes, 15.0), 15.0, runtime))
     try:
         launch.wait_ready(300)
         watcher = Watcher(launch.unix_dir())
@@ -412,9 +421,10 @@ def _start(run_dir: Path | None, rate: float, minutes: float) -> tuple[Path, Lau
 
 
 def chaos(minutes: float, seed: int, rate: float = 2.0, run_dir: Path | None = None,
-          progress: bool = True) -> dict[str, Any]:
+          progress: bool = True, runtime: str = "eager") -> dict[str, Any]:
     rng = random.Random(seed)
-    run_dir, launch, watcher = _start(run_dir, rate, minutes)
+    machine = machine_block()
+    run_dir, launch, watcher = _start(run_dir, rate, minutes, runtime)
     faults: list[dict[str, Any]] = []
     stops: list[tuple[float, float]] = []
     launcher_deaths = 0
@@ -472,8 +482,8 @@ def chaos(minutes: float, seed: int, rate: float = 2.0, run_dir: Path | None = N
     first_up = min((a for a, _b in up), default=end_wall)
     down = down_windows(up, first_up, end_wall)
     result = {
-        "command": f"mimir chaos --minutes {minutes:g} --seed {seed} --rate {rate:g}",
-        "minutes": minutes, "seed": seed, "rate_hz": rate, "faults": faults,
+        "command": f"mimir chaos --minutes {minutes:g} --seed {seed} --rate {rate:g} --runtime {runtime}",
+        "minutes": minutes, "seed": seed, "rate_hz": rate, "runtime": runtime, "faults": faults,
         "faults_by_kind": dict(Counter(f["kind"] for f in faults)),
         "restarts": dict(Counter(e["unit"] for e in launch.events if e["kind"] == "restart")),
         "launcher_deaths": launcher_deaths,
@@ -486,17 +496,48 @@ def chaos(minutes: float, seed: int, rate: float = 2.0, run_dir: Path | None = N
     confirm_missing(result, run_dir / "launch" / "state" / "mimir" / "recordings")
     result["clean_end"] = (result["launcher_exit_code"] == 0 and not result["processes_left"]
                            and launcher_deaths == 0)
+    result["machine"] = {**machine, "load_avg_end": list(os.getloadavg())}
     return result
 
 
-def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: float = 300.0,
-         run_dir: Path | None = None, progress: bool = True) -> dict[str, Any]:
-    run_dir, launch, watcher = _start(run_dir, rate, minutes)
+def rss_slope(samples: list[tuple[float, dict[str, int | None]]], since_s: float) -> dict[str, dict[str, Any]]:
+    """Per unit: the least-squares slope of its RSS (MiB/min) over the samples at t >= since_s, with the 95 %
+    interval of the slope (Student t on n - 2 degrees of freedom), the number of samples and the span.
+
+    A slope, not first-versus-last: one allocation burst at either end moves a difference by its whole size
+    but a fit over hundreds of samples only by its share, and the interval says whether the rest is flat."""
+    from scipy import stats as sps
+
+    out: dict[str, dict[str, Any]] = {}
+    units = sorted({u for _t, rss in samples for u in rss})
+    for unit in units:
+        pts = [(t / 60.0, rss[unit] / 1024.0) for t, rss in samples if t >= since_s and rss.get(unit)]
+        if len(pts) < 3:
+            out[unit] = {"samples": len(pts), "slope_mib_per_min": None}
+            continue
+        x, y = np.array(pts).T
+        fit = sps.linregress(x, y)
+        half = float(sps.t.ppf(0.975, len(pts) - 2) * fit.stderr)
+        out[unit] = {
+            "slope_mib_per_min": round(float(fit.slope), 5),
+            "ci95_mib_per_min": [round(float(fit.slope) - half, 5), round(float(fit.slope) + half, 5)],
+            "samples": len(pts), "span_min": round(float(x[-1] - x[0]), 2),
+            "rss_mib_first": round(float(y[0]), 2), "rss_mib_last": round(float(y[-1]), 2),
+        }
+    return out
+
+
+def soak(minutes: float, rate: float = 2.0, warmup_s: float = 300.0, window_s: float = 300.0,
+         run_dir: Path | None = None, progress: bool = True, runtime: str = "eager",
+         slope_target: float = SLOPE_TARGET_MIB_PER_MIN) -> dict[str, Any]:
+    machine = machine_block()
+    run_dir, launch, watcher = _start(run_dir, rate, minutes, runtime)
     t0 = time.monotonic()
     t_end = t0 + minutes * 60
     rss_warm: dict[str, int | None] = {}
     pids_warm: dict[str, int | None] = {}
     samples: list[tuple[float, dict[str, int | None]]] = []
+    load: list[tuple[float, list[float]]] = []
     try:
         next_sample = t0
         while time.monotonic() < t_end:
@@ -507,11 +548,12 @@ def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: f
                 rss_warm = rss_of(pids_warm)
             if now >= next_sample:
                 samples.append((round(now - t0, 1), rss_of(launch.pid)))
-                next_sample = now + 30
-                if progress:
+                load.append((round(now - t0, 1), [round(v, 2) for v in os.getloadavg()]))
+                next_sample = now + RSS_EVERY_S
+                if progress and len(samples) % 3 == 1:
                     with watcher.obs.lock:
                         n = len(watcher.obs.truth)
-                    print(f"soak: {now - t0:.0f}s frames {n}", file=sys.stderr, flush=True)
+                    print(f"soak: {now - t0:.0f}s frames {n} load {load[-1][1]}", file=sys.stderr, flush=True)
             time.sleep(0.5)
         launch.poll_events()
         pids_end = dict(launch.pid)
@@ -533,9 +575,15 @@ def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: f
     up = planner_up_windows(launch.events, [], end_wall)
     inv = check_invariants(watcher.obs, up)
     growth = {u: (rss_end.get(u) or 0) - (v or 0) for u, v in rss_warm.items() if v}
+    slopes = rss_slope(samples, warmup_s)
+    worst = max((v["slope_mib_per_min"] for v in slopes.values() if v["slope_mib_per_min"] is not None),
+                default=None)
+    loads = [v[0] for _t, v in load]
     result = {
-        "command": f"mimir soak --minutes {minutes:g} --rate {rate:g} --warmup {warmup_s:g} --window {window_s:g}",
-        "minutes": minutes, "rate_hz": rate, "warmup_s": warmup_s, "window_s": round(win, 1),
+        "command": f"mimir soak --minutes {minutes:g} --rate {rate:g} --warmup {warmup_s:g} --window {window_s:g} "
+                   f"--runtime {runtime}",
+        "minutes": minutes, "rate_hz": rate, "runtime": runtime, "warmup_s": warmup_s, "window_s": round(win, 1),
+        "rss_slope": slopes, "rss_slope_max_mib_per_min": worst, "rss_slope_target_mib_per_min": slope_target,
         "rss_kb_after_warmup": rss_warm, "rss_kb_end": rss_end, "rss_growth_kb": growth,
         "rss_growth_max_mib": round(max(growth.values(), default=0) / 1024, 2),
         "fps_first_window": round(first, 3), "fps_last_window": round(last, 3),
@@ -546,13 +594,18 @@ def soak(minutes: float, rate: float = 2.0, warmup_s: float = 120.0, window_s: f
         "same_pids": pids_warm == pids_end,
         **inv,
         "recordings": check_recordings(run_dir / "launch" / "state" / "mimir" / "recordings"),
+        "load_avg_1min": {"min": min(loads, default=None), "median": float(np.median(loads)) if loads else None,
+                          "max": max(loads, default=None)},
+        "machine": machine,
         "rss_samples": samples,
+        "load_avg_samples": load,
         **stopped,
         "run_dir": str(run_dir),
     }
     confirm_missing(result, run_dir / "launch" / "state" / "mimir" / "recordings")
     result["pass"] = bool(
-        result["rss_growth_max_mib"] < 20 and result["fps_in_episode_change"] is not None
+        worst is not None and worst <= slope_target
+        and result["rss_growth_max_mib"] < 20 and result["fps_in_episode_change"] is not None
         and abs(result["fps_in_episode_change"]) <= 0.05
         and not result["restarts"] and result["frames_missing_plan_confirmed"] == 0  # the recording is the
         and result["launcher_exit_code"] == 0)  # witness: a plan the tool session missed but the recorder has counts
@@ -567,10 +620,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="world frames per wall-clock second (default 2; soak --standins 8)")
     parser.add_argument("--run-dir", type=Path, default=None, help="where the launch and recordings go")
     parser.add_argument("--json", type=Path, default=None, help="also write the report here")
+    parser.add_argument("--runtime", choices=RUNTIMES, default="eager",
+                        help="the networks' inference runtime in the guidance and planner units (default eager; "
+                             "not for soak --standins)")
     if chaos_run:
         parser.add_argument("--seed", type=int, default=0, help="seeds the fault schedule")
     else:
-        parser.add_argument("--warmup", type=float, default=120.0, help="seconds before the RSS baseline")
+        parser.add_argument("--warmup", type=float, default=300.0,
+                            help="seconds before the RSS baseline and the slope fit (default 300)")
+        parser.add_argument("--slope-target", type=float, default=SLOPE_TARGET_MIB_PER_MIN,
+                            help="pass: every process's fitted RSS slope after the warm-up at most this "
+                                 f"(MiB/min, default {SLOPE_TARGET_MIB_PER_MIN})")
         parser.add_argument("--window", type=float, default=300.0, help="seconds of the first/last FPS windows")
         parser.add_argument("--standins", action="store_true",
                             help="the lighter soak: recorder, guidance and planner under the Supervisor with "
@@ -586,14 +646,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.minutes > 0 or not args.rate > 0:
         raise ValueError("--minutes and --rate must be > 0")
     if standins:
+        if args.runtime != "eager":
+            raise ValueError("--runtime does not apply to soak --standins (stand-in models, no networks)")
         return standin_soak.run(args)
     if args._command == "chaos":
-        result = chaos(args.minutes, args.seed, args.rate, args.run_dir)
+        result = chaos(args.minutes, args.seed, args.rate, args.run_dir, runtime=args.runtime)
         ok = result["clean_end"] and not result["recordings"]["failed"]
     else:
         if args.warmup < 0 or args.window <= 0:
             raise ValueError("--warmup must be >= 0 and --window > 0")
-        result = soak(args.minutes, args.rate, args.warmup, args.window, args.run_dir)
+        result = soak(args.minutes, args.rate, args.warmup, args.window, args.run_dir, runtime=args.runtime,
+                      slope_target=args.slope_target)
         ok = result["pass"]
     text = json.dumps(result, indent=2)
     print(text)

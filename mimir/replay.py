@@ -213,7 +213,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         model = load_guidance(args.checkpoint or shipped_checkpoint("guidance", args.preset), preset=args.preset)
         report = replay_guidance(args.file, model)
-    result = report.as_dict()
+    from mimir.bench.machine import machine_block
+
+    result = {**report.as_dict(), "machine": machine_block()}
     text = json.dumps(result, indent=2)
     print(text)
     if args.json_path:

@@ -129,6 +129,9 @@ def run(args: argparse.Namespace) -> int:
         result = soak(args.minutes, args.rate, Path(args.run_dir) if args.run_dir else None)
     except RuntimeError as exc:
         raise ValueError(str(exc)) from None  # the CLI prints it as one line
+    from mimir.bench.machine import machine_block
+
+    result["machine"] = machine_block()
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:

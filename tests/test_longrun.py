@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from mimir.longrun import (
     PLANNER,
     Observation,
@@ -94,3 +96,28 @@ def test_long_runs_get_enough_episodes_to_keep_the_world_driving() -> None:
     assert episodes_for(3, 15.0) == 100
     assert episodes_for(30, 15.0) * 15.0 > 30 * 60  # the 30-minute soak never idles in its last window
     assert episodes_for(10_000, 15.0) == 1000  # never past the holdout seeds
+
+
+def test_rss_slope_fits_after_the_warmup_with_an_interval() -> None:
+    from mimir.longrun import rss_slope
+
+    # 1 MiB/min after a 60 s warm-up that jumped 50 MiB; a sample of a unit that is gone is skipped
+    samples = [(t, {"a": int((100 + (50 if t >= 60 else 0) + t / 60.0) * 1024), "b": 2048 if t < 200 else None})
+               for t in range(0, 600, 10)]
+    fit = rss_slope(samples, since_s=60)
+    assert abs(fit["a"]["slope_mib_per_min"] - 1.0) < 1e-3
+    lo, hi = fit["a"]["ci95_mib_per_min"]
+    assert lo <= 1.0 <= hi and hi - lo < 1e-2
+    assert fit["a"]["samples"] == 54
+    assert fit["b"]["slope_mib_per_min"] == 0.0 and fit["b"]["samples"] == 14
+
+
+def test_soak_profile_sets_the_runtime(tmp_path) -> None:
+    import tomllib
+
+    from mimir.longrun import write_profile
+
+    text = write_profile(tmp_path, 2.0, 10, 15.0, runtime="onnx").read_text()
+    assert tomllib.loads(text)["env"]["MIMIR_RUNTIME"] == "onnx"
+    with pytest.raises(ValueError, match="unknown runtime"):
+        write_profile(tmp_path, 2.0, 10, 15.0, runtime="tensorrt")
