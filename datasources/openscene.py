@@ -44,6 +44,7 @@ import numpy as np
 
 from datasources import navsim_agent
 from datasources.pcd import PcdError, read_pcd
+from datasources.safe_pickle import RefusedGlobal, restricted_load
 from modelio.extras import require
 from schemas.geometry import absolute_to_relative
 from schemas.messages import SensorFrame
@@ -128,12 +129,18 @@ def load_filter(path: str | Path | None) -> SceneFilter:
 
 
 # ------------------------------------------------------------------------------------------------- logs
-def load_log(path: Path) -> list[dict[str, Any]]:
-    """One log pickle -> its frames, checked for every key NAVSIM uses (one-line LayoutError otherwise)."""
+def load_log(path: Path, trust_pickle: bool = False) -> list[dict[str, Any]]:
+    """One log pickle -> its frames, checked for every key NAVSIM uses (one-line LayoutError otherwise).
+
+    Unpickled with datasources.safe_pickle (builtins and numpy arrays only: a log from elsewhere cannot run
+    code here) unless `trust_pickle` (--trust-pickle), which runs the full unpickler."""
     try:
         with open(path, "rb") as fh, warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # numpy 1.x pickles (all real logs) name numpy.core
-            frames = pickle.load(fh)
+            frames = pickle.load(fh) if trust_pickle else restricted_load(fh)
+    except RefusedGlobal as exc:
+        raise LayoutError(f"{path}: refused to unpickle global {exc.name} (a log holds only builtins and numpy "
+                          "arrays; --trust-pickle loads it anyway, only for a file you trust)") from None
     except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ModuleNotFoundError, ValueError) as exc:
         raise LayoutError(f"{path}: not a readable log pickle ({type(exc).__name__}: {str(exc)[:120]})") from None
     if not isinstance(frames, list) or not all(isinstance(fr, dict) for fr in frames):
@@ -320,7 +327,7 @@ def _log_job(job: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {"index": job["index"], "log": path.stem, "drops": Counter(), "tokens": [], "steps": [],
                            "samples": [], "no_anns": 0, "error": None, "missing": []}
     try:
-        frames = load_log(path)
+        frames = load_log(path, job.get("trust_pickle", False))
         starts, why = cut_scenes(frames, flt)
         out["drops"].update(why)
         out["n_frames"] = len(frames)
@@ -386,8 +393,9 @@ def find_maps(maps_root: str | None) -> Path | None:
 
 def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, preset_name: str = "tiny",
             maps_root: str | None = None, workers: int = 1, overwrite: bool = False, strict: bool = False,
-            progress: bool = True, shard_size: int = SHARD_SIZE) -> dict[str, Any]:
-    """Convert one split; returns the manifest (plus `_elapsed_s` and `_notes`, not written to disk)."""
+            progress: bool = True, shard_size: int = SHARD_SIZE, trust_pickle: bool = False) -> dict[str, Any]:
+    """Convert one split; returns the manifest (plus `_elapsed_s` and `_notes`, not written to disk).
+    `trust_pickle` reads the logs with the full unpickler (load_log)."""
     from tqdm import tqdm
 
     preset = get_preset(preset_name)
@@ -424,7 +432,7 @@ def convert(root: str | Path, split: str, out: str | Path, flt: SceneFilter, pre
 
         MapSet(maps)  # a broken map set is one line now, not one per worker
     jobs = [{"index": i, "path": str(p), "blobs": str(blobs), "filter": flt, "preset": preset.name, "strict": strict,
-             "maps": str(maps) if maps else None} for i, p in enumerate(paths)]
+             "maps": str(maps) if maps else None, "trust_pickle": trust_pickle} for i, p in enumerate(paths)]
     writer = _ShardWriter(out, fields, shard_size)
     episodes: list[dict[str, Any]] = []
     drops: Counter = Counter()
@@ -539,6 +547,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strict", action="store_true", help="a missing sensor blob is an error, not a drop")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--trust-pickle", action="store_true",
+                        help="unpickle the logs with the full unpickler (it can run code a file names); by default "
+                             "only builtins and numpy arrays are allowed and anything else is refused")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -550,7 +561,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--max-scenes must be >= 1")
         flt.max_scenes = args.max_scenes
     man = convert(args.root, args.split, args.out, flt, args.preset, args.maps, args.workers, args.overwrite,
-                  args.strict, not args.no_progress)
+                  args.strict, not args.no_progress, trust_pickle=args.trust_pickle)
     src, n = man["source"], man["n_samples"]
     drops = ", ".join(f"{k} {v}" for k, v in man["dropped"].items()) or "none"
     print(f"read {src['logs']} logs ({src['frames']} frames) of {args.split} with filter {src['filter']}; wrote {n} "
