@@ -75,7 +75,7 @@ class Recorder:
                 raise ValueError(f"cannot create recording directory {out}: {exc.strerror or exc}") from None
             if not os.access(out, os.W_OK | os.X_OK):
                 raise ValueError(f"recording directory {out} is not writable")
-            if (out / "session.mcap").exists():  # left by a killed predecessor: keep it, start a new file
+            if any(out.glob("session*.mcap")):  # left by a killed predecessor (split or not): keep, start anew
                 out = out / time.strftime(f"session-%Y%m%d-%H%M%S-{os.getpid()}.mcap")
         meta = {"commit": git_commit(), "namespace": node.namespace, **(metadata or {})}
         self.mcap = McapRecorder(

@@ -5,8 +5,8 @@ runs the planner service's frame step (guidance in, frame in, plan out through a
 node's stats) N times in process and bounds tracemalloc's growth per step after a warm-up. The cause found was
 NodeStats keeping its sliding windows as deques of (time, value) tuples: ~110 bytes per sample until a window
 held its 4096 samples, about 1.1 kB per frame over the planner's modules (measured here with the stand-ins),
-which at 2 Hz kept growing for over half an hour. BOUND_B_PER_STEP is ~5x what the fixed code shows (30-50 B
-per step, one-time allocations amortised) and ~1/5 of what the deques cost.
+which at 2 Hz kept growing for over half an hour. BOUND_B_PER_STEP is ~1/5 of what the deques cost and well
+above what the fixed code shows.
 """
 
 from __future__ import annotations
@@ -52,14 +52,18 @@ def planner_step(planner: object, guidance: object, unix_dir: str,
 
 
 def growth_per_step(step: Callable[[int], None], warmup: int, n: int) -> tuple[float, str]:
-    """tracemalloc's net growth per step over `n` steps after `warmup`, and the top growing lines."""
+    """tracemalloc's net growth per step over the second of two runs of `n` steps after `warmup`, and the top
+    growing lines. The first traced run lets what is bounded but traced late settle (free lists, the last
+    messages in flight), so what the second one adds grows with the number of steps."""
     for i in range(warmup):
         step(i)
-    gc.collect()
     tracemalloc.start(1)
     try:
-        before = tracemalloc.take_snapshot()
         for i in range(warmup, warmup + n):
+            step(i)
+        gc.collect()
+        before = tracemalloc.take_snapshot()
+        for i in range(warmup + n, warmup + 2 * n):
             step(i)
         gc.collect()
         after = tracemalloc.take_snapshot()
@@ -73,7 +77,7 @@ def growth_per_step(step: Callable[[int], None], warmup: int, n: int) -> tuple[f
 def test_planner_step_heap_is_flat(tmp_path) -> None:
     step, node = planner_step(make_planner(), make_guidance(), str(tmp_path))
     try:
-        per_step, top = growth_per_step(step, warmup=300, n=1500)
+        per_step, top = growth_per_step(step, warmup=300, n=750)
     finally:
         node.close()
     assert per_step < BOUND_B_PER_STEP, f"{per_step:.0f} B/step:\n{top}"
@@ -94,11 +98,10 @@ def test_planner_step_heap_is_flat_shipped_networks(tmp_path, runtime: str) -> N
     sensors = random_sensors("tiny", np.random.default_rng(0))
     step, node = planner_step(build(PLANNER), build(GUIDANCE), str(tmp_path), sensors)
     try:
-        per_step, top = growth_per_step(step, warmup=60, n=150)
+        per_step, top = growth_per_step(step, warmup=60, n=80)
     finally:
         node.close()
-    # fewer steps amortise the one-time allocations less: a looser bound, still 1/2 of the deques' cost
-    assert per_step < 2.5 * BOUND_B_PER_STEP, f"{per_step:.0f} B/step:\n{top}"
+    assert per_step < BOUND_B_PER_STEP, f"{per_step:.0f} B/step:\n{top}"
 
 
 def test_sample_ring_keeps_the_newest() -> None:
@@ -110,3 +113,47 @@ def test_sample_ring_keeps_the_newest() -> None:
     assert ring.times_since(3.0).tolist() == [3.0, 4.0, 5.0]
     assert ring.count_since(4.5) == 1
     assert SampleRing(3).times_since(0.0).size == 0
+
+
+def _recorder_growth(tmp_path, split_seconds: float | None) -> float:
+    """tracemalloc growth (bytes per chunk) of an McapRecorder over its second 6,000 messages (4 kB chunks,
+    log time 20 ms apart)."""
+    from runtime.recording import McapRecorder
+
+    rec = McapRecorder(tmp_path / f"s{split_seconds}.mcap", {}, chunk_size=4096, split_seconds=split_seconds,
+                       wal=False)
+    topics = [f"mimir/default/t{i}" for i in range(12)]
+    for t in topics:
+        rec.channel(t, "mimir.X", {"type": "object"})
+    payload = bytes(900)
+    t_ns = [0]
+
+    def write(n: int) -> None:
+        for i in range(n):
+            t_ns[0] += 20_000_000
+            rec.write(topics[i % len(topics)], payload, t_ns[0], t_ns[0])
+
+    try:
+        write(6000)  # a split recorder has rolled over several files by now
+        gc.collect()
+        tracemalloc.start(1)
+        try:
+            before, chunks = tracemalloc.take_snapshot(), rec.chunks_flushed
+            write(6000)
+            gc.collect()
+            after = tracemalloc.take_snapshot()
+        finally:
+            tracemalloc.stop()
+        grown = sum(d.size_diff for d in after.compare_to(before, "lineno"))
+        return grown / max(1, rec.chunks_flushed - chunks)
+    finally:
+        rec.close()
+
+
+def test_split_recording_bounds_the_writer_index(tmp_path) -> None:
+    """An MCAP writer keeps every chunk's index until its file is finished (~1.4 kB a chunk here): one file for a
+    shift grows without end, a file per --split-s (the recorder unit's 300 s) does not."""
+    whole = _recorder_growth(tmp_path, None)
+    split = _recorder_growth(tmp_path, 20.0)  # 1,000 messages a file
+    assert whole > 500, whole  # the cost the split removes is there (else this test proves nothing)
+    assert split < 0.3 * whole, (split, whole)  # what is left: the open file's own index

@@ -49,3 +49,25 @@ def test_recorder_captures_a_live_stack(tmp_path: Path) -> None:
         assert ids == list(range(16)), (topic, ids)
     plans = json.loads((tmp_path / "plans.json").read_text())
     assert len(plans) == 16
+
+
+def test_a_restarted_split_recorder_keeps_the_old_files(tmp_path: Path) -> None:
+    """The unit records with --split-s: a recorder restarted into that directory finds session_000.mcap there and
+    starts a new, named series instead of refusing to overwrite it (a crash loop) or overwriting it."""
+    from runtime.node import Node
+    from runtime.recorder import Recorder
+    from runtime.transport import LocalNetwork
+
+    out = tmp_path / "rec"
+    out.mkdir()
+    (out / "session_000.mcap").write_bytes(b"left by a killed recorder")
+    node = Node("recorder", network=LocalNetwork(unix_dir=str(tmp_path / "sock")), stats_period_s=0)
+    try:
+        rec = Recorder(node, out, split_seconds=300, viz=False, wal=False)
+        rec.close()
+    finally:
+        node.close()
+    assert (out / "session_000.mcap").read_bytes() == b"left by a killed recorder"
+    new = sorted(p.name for p in out.glob("session-*_000.mcap"))
+    assert len(new) == 1, sorted(p.name for p in out.iterdir())
+    assert isinstance(summary(out / new[0]), dict)  # finished and readable
