@@ -17,6 +17,7 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
+from runtime import sdnotify
 from runtime.stats import NodeStats
 from runtime.transport import LocalNetwork, open_session
 from schemas.arrays import MessageError
@@ -33,6 +34,7 @@ from schemas.service_table import (
 
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("mimir.node")
+HANDLER_STUCK_AFTER_S = 10.0  # one handler call longer than this stops the watchdog pings
 
 
 class TypedPublisher(Generic[M]):
@@ -100,6 +102,7 @@ class Node:
         self.shutdown = threading.Event()
         self._threads: list[threading.Thread] = []
         self._subscribers: list[Any] = []  # callback subscribers live as long as the node
+        self.loops: list[sdnotify.Progress] = []  # the subscription workers' progress (the watchdog's health)
         self._closed = False
         self._last_log: dict[str, float] = {}
         self._token = self.session.liveliness().declare_token(alive_key(self.namespace, name)) if listen else None
@@ -142,7 +145,9 @@ class Node:
                 self.stats.count(f"superseded:{topic}")
 
         self._subscribers.append(self.session.declare_subscriber(ke, on_sample))
-        self._spawn(self._pump_ring, ring, handler, name=f"sub:{topic}")
+        progress = sdnotify.Progress(f"sub:{topic}")
+        self.loops.append(progress)
+        self._spawn(self._pump_ring, ring, handler, progress, name=f"sub:{topic}")
 
     def watch_peers(self, handler: Callable[[str, bool], None]) -> None:
         """handler(node_name, alive) on every liveliness PUT/DELETE under mimir/<ns>/alive/*."""
@@ -163,13 +168,19 @@ class Node:
 
     # --- lifecycle ---------------------------------------------------------------------------------------------
     def install_signal_handlers(self) -> None:
-        """SIGTERM/SIGINT set `shutdown`; the main loop returns and close() runs (no hang in zenoh finalizers)."""
+        """SIGTERM/SIGINT set `shutdown`; the main loop returns and close() runs (no hang in zenoh finalizers).
+        With $MIMIR_FAULT_HOOKS=1 also the test hook that freezes the loops (sdnotify.install_fault_hooks)."""
 
         def on_signal(signum: int, frame: Any) -> None:
             self.shutdown.set()
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
+        sdnotify.install_fault_hooks()
+
+    def loops_moved(self) -> bool:
+        """Every subscription worker made progress since the last check (what the watchdog ping depends on)."""
+        return sdnotify.all_moved(self.loops)
 
     def wait(self, timeout_s: float | None = None) -> bool:
         return self.shutdown.wait(timeout_s)
@@ -213,12 +224,15 @@ class Node:
                 return
             fn(sample)
 
-    def _pump_ring(self, ring: LatestRing, handler: Callable[[Any], None]) -> None:
-        """Worker loop of one subscription: hand each decoded message to the handler until shutdown."""
+    def _pump_ring(self, ring: LatestRing, handler: Callable[[Any], None], progress: sdnotify.Progress) -> None:
+        """Worker loop of one subscription: hand each decoded message to the handler until shutdown; beats its
+        progress every turn (at least every 0.2 s when idle), a handler call may take HANDLER_STUCK_AFTER_S."""
         while not self.shutdown.is_set():
+            progress.beat()
             msg = ring.get(timeout_s=0.2)
             if msg is not None:
-                self._call(handler, msg)
+                with progress.busy(HANDLER_STUCK_AFTER_S):
+                    self._call(handler, msg)
 
     def _decode(self, sample: zenoh.Sample, msg_type: type[Message], topic: str = "") -> Any | None:
         """The sample's message, or None after counting the reason it was dropped."""

@@ -23,7 +23,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-from runtime import foxglove
+from runtime import foxglove, sdnotify
 from runtime.live import DEFAULT_LIVE_PORT, LiveView, check_port, port_from_env
 from runtime.node import Node
 from runtime.recording import DiskFullError, McapRecorder
@@ -93,6 +93,7 @@ class Recorder:
         self.live = live
         self._viz_prefix = prefix(node.namespace)
         self.written = 0
+        self.progress = sdnotify.Progress("writer")
         self._writer = threading.Thread(target=self._write_loop, name="recorder:writer", daemon=True)
         self._writer.start()
         self._sub = node.session.declare_subscriber(all_key(node.namespace), self._on_sample)
@@ -105,9 +106,18 @@ class Recorder:
             self.node.stats.frames_dropped += 1
             self.node.reject("queue_full", str(sample.key_expr))
 
+    def healthy(self) -> bool:
+        """The watchdog's question before each ping: did the writer loop move since the last one? (It turns at
+        least once a second while the queue is empty, so an idle recorder is healthy and a stuck write is not.)"""
+        return self.progress.moved()
+
     def _write_loop(self) -> None:
         while True:
-            item = self._queue.get()
+            self.progress.beat()
+            try:
+                item = self._queue.get(timeout=1.0)
+            except queue.Empty:
+                continue
             if item is None:
                 return
             key_expr, payload, log_ns = item
@@ -228,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
         node.close()  # an open zenoh session must not be left to the interpreter's finalizers
         raise
     try:
-        serve(node, f"recording {all_key(args.namespace)} to {args.out}")
+        serve(node, f"recording {all_key(args.namespace)} to {args.out}", recorder.healthy)
     finally:
         recorder.close()
     if recorder.failure:

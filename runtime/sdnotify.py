@@ -9,13 +9,18 @@ Without $NOTIFY_SOCKET every call is a no-op returning False, so a service start
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from types import TracebackType
 
-__all__ = ["Watchdog", "notify", "ready", "status", "stopping", "watchdog_interval_s", "watchdog_ping"]
+__all__ = [
+    "Progress", "Watchdog", "all_moved", "install_fault_hooks", "notify", "ready", "status", "stopping",
+    "watchdog_interval_s", "watchdog_ping",
+]
 
 
 def _socket_address() -> str | None:
@@ -178,3 +183,57 @@ class Watchdog:
         tb: TracebackType | None,
     ) -> None:
         self.stop()
+
+
+FAULT_HOOKS_ENV = "MIMIR_FAULT_HOOKS"  # "1": SIGUSR2 freezes every loop at its next beat (tests only)
+_frozen = threading.Event()
+
+
+class Progress:
+    """How far one loop of a service got, for a watchdog that watches the loop rather than the process.
+
+    The loop calls `beat()` once per iteration, and at least every second while it waits; work that may
+    legitimately take longer (a frame through a network, scoring an episode) runs inside `busy(limit_s)`.
+    The watchdog thread asks `moved()` before each ping: true when the loop beat since the previous question,
+    or is inside `busy` for less than its limit. A loop that stops (a deadlock, a call that never returns)
+    stops the pings although the process and its watchdog thread live on."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._count = 0
+        self._seen = 0
+        self._busy_until: float | None = None
+
+    def beat(self) -> None:
+        if _frozen.is_set():  # the fault hook: this loop stops here, the rest of the process runs on
+            threading.Event().wait()
+        self._count += 1
+
+    @contextmanager
+    def busy(self, limit_s: float) -> Iterator[None]:
+        self._busy_until = time.monotonic() + limit_s
+        try:
+            yield
+        finally:
+            self._busy_until = None
+            self.beat()
+
+    def moved(self) -> bool:
+        count, busy_until = self._count, self._busy_until
+        moved = count != self._seen or (busy_until is not None and time.monotonic() < busy_until)
+        self._seen = count
+        return moved
+
+
+def all_moved(loops: Iterable[Progress]) -> bool:
+    """Whether every loop moved since the last check (each one is asked, so each one's mark advances)."""
+    return all([p.moved() for p in loops])
+
+
+def install_fault_hooks() -> bool:
+    """With $MIMIR_FAULT_HOOKS=1: SIGUSR2 freezes every Progress loop at its next beat (how a test stops a
+    service's loops without stopping the process). Off by default; True when installed."""
+    if os.environ.get(FAULT_HOOKS_ENV) != "1":
+        return False
+    signal.signal(signal.SIGUSR2, lambda *_: _frozen.set())
+    return True

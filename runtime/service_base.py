@@ -14,14 +14,14 @@ from contextlib import contextmanager
 from typing import Any
 
 from runtime import sdnotify
-from runtime.node import Node
+from runtime.node import HANDLER_STUCK_AFTER_S, Node
 from runtime.transport import LocalNetwork
 from schemas.messages import SensorFrame
 
 log = logging.getLogger("mimir.service")
 
 MODES = ("lockstep", "realtime")
-STUCK_AFTER_S = 10.0  # one frame's work longer than this stops the watchdog pings
+STUCK_AFTER_S = HANDLER_STUCK_AFTER_S  # one frame's work longer than this stops the watchdog pings
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,9 +74,10 @@ def load_factory(spec: str) -> Callable[..., Any]:
 
 
 def serve(node: Node, ready_status: str, healthy: Callable[[], bool] | None = None) -> None:
-    """Tell the supervisor we are ready, ping its watchdog while healthy, and block until SIGTERM/SIGINT."""
+    """Tell the supervisor we are ready, ping its watchdog while healthy (default: the node's subscription
+    workers made progress since the last ping), and block until SIGTERM/SIGINT."""
     node.install_signal_handlers()
-    watchdog = sdnotify.Watchdog(healthy or (lambda: True))
+    watchdog = sdnotify.Watchdog(healthy or node.loops_moved)
     watchdog.start()
     sdnotify.ready(ready_status)
     log.info("%s ready: %s", node.name, ready_status)
@@ -94,7 +95,8 @@ class FrameService:
 
     A frame not newer than the last one is rejected as stale, unless it starts a new episode (another episode
     number, or frame 0 again after a world restart); frames skipped within an episode count as dropped.
-    `healthy` turns false while one frame's work (inside `busy()`) has run longer than STUCK_AFTER_S.
+    `healthy` (the watchdog's question, once per ping) is false when a subscription worker made no progress
+    since the last ping, or while one frame's work (inside `busy()`) has run longer than STUCK_AFTER_S.
     """
 
     def __init__(self, node: Node) -> None:
@@ -104,8 +106,9 @@ class FrameService:
         self._last_episode: int | None = None
 
     def healthy(self) -> bool:
+        loops = self.node.loops_moved()
         busy = self._busy_since
-        return busy is None or time.monotonic() - busy < STUCK_AFTER_S
+        return loops and (busy is None or time.monotonic() - busy < STUCK_AFTER_S)
 
     @contextmanager
     def busy(self) -> Iterator[None]:

@@ -19,6 +19,10 @@ class _Node:
     def __init__(self) -> None:
         self.stats = NodeStats("test")
         self.rejects: list[str] = []
+        self.moved = True
+
+    def loops_moved(self) -> bool:
+        return self.moved
 
     def reject(self, reason: str, where: str, detail: str = "") -> None:
         self.rejects.append(reason)
@@ -52,3 +56,5 @@ def test_frame_bookkeeping_rejects_stale_counts_drops_and_resets_on_a_new_episod
     assert svc.healthy()
     with svc.busy():
         assert svc.healthy()
+    node.moved = False  # a subscription worker that made no progress since the last ping
+    assert not svc.healthy()

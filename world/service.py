@@ -27,6 +27,7 @@ from world.vehicle import PLAN_DT_S
 
 log = logging.getLogger("mimir.world")
 TICKS_PER_FRAME = int(round(PLAN_DT_S / DT_S))
+WORK_LIMIT_S = 60.0  # setting an episode up or scoring it may take this long before the watchdog pings stop
 
 
 def episode_plan(scenarios: list[str], seeds: list[int], episodes: int) -> list[tuple[str, int]]:
@@ -81,6 +82,8 @@ class WorldService:
         self._plans: dict[int, Plan] = {}
         self._cond = threading.Condition()
         self._episode = -1
+        # the episode loop's progress: a frame, a slice of a wait, or setup/scoring within WORK_LIMIT_S
+        self.loop = sdnotify.Progress("episodes")
         self._frame_pub = node.publisher("sensors/frame")
         self._truth_pub = node.publisher("truth")
         self._episode_pub = node.publisher("episode")
@@ -93,18 +96,38 @@ class WorldService:
                 self._plans.pop(min(self._plans))
             self._cond.notify_all()
 
+    def healthy(self) -> bool:
+        """The watchdog's question before each ping: did the episode loop and the plan worker move since?"""
+        loop = self.loop.moved()
+        return self.node.loops_moved() and loop
+
+    def _wait_for_plan(self, n: int, timeout_s: float) -> None:
+        """Wait up to `timeout_s` for plan `n` (or shutdown), in slices of at most a second with a beat between
+        them, outside the lock: a lockstep wait of --plan-timeout is progress, a stuck loop is not."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._cond:
+                left = deadline - time.monotonic()
+                got = self._cond.wait_for(lambda: n in self._plans or self.node.shutdown.is_set(),
+                                          timeout=max(0.0, min(1.0, left)))
+            if got or left <= 1.0:
+                return
+            self.loop.beat()
+
     def wait_for_peers(self, names: set[str], timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while names - self.node.alive_peers(0.5):
             if time.monotonic() > deadline or self.node.shutdown.is_set():
                 return False
+            self.loop.beat()
             time.sleep(0.2)
         time.sleep(0.5)  # let declarations propagate both ways
         return True
 
     def run_episode(self, index: int, scenario: str, seed: int, duration_s: float, density: float,
                     score: bool = True) -> EpisodeResult:
-        ep = ClosedLoopEpisode(scenario, seed, self.spec, duration_s, density, episode=index)
+        with self.loop.busy(WORK_LIMIT_S):
+            ep = ClosedLoopEpisode(scenario, seed, self.spec, duration_s, density, episode=index)
         with self._cond:
             self._plans.clear()
             self._episode = index
@@ -112,20 +135,19 @@ class WorldService:
         pacer = RealtimePacer(self.period_s)
         last_used = -1
         while not ep.done and not self.node.shutdown.is_set():
+            self.loop.beat()
             t0 = time.perf_counter()
             frame, truth = ep.frame_messages()
             self.node.stats.record("sensors", (time.perf_counter() - t0) * 1e3)
             self._truth_pub.put(truth)
             self._frame_pub.put(frame)
             n = frame.frame_id
+            if self.mode == "lockstep":
+                self._wait_for_plan(n, self.plan_timeout_s)
+            else:
+                due = pacer.advance()
+                self._wait_for_plan(n, max(0.0, due - time.monotonic()))
             with self._cond:
-                if self.mode == "lockstep":
-                    self._cond.wait_for(lambda n=n: n in self._plans or self.node.shutdown.is_set(),
-                                        timeout=self.plan_timeout_s)
-                else:
-                    due = pacer.advance()
-                    self._cond.wait_for(lambda n=n: n in self._plans or self.node.shutdown.is_set(),
-                                        timeout=max(0.0, due - time.monotonic()))
                 newest = max((k for k in self._plans if k <= n), default=-1)
                 plan = self._plans.get(newest) if newest > last_used else None
             if plan is not None:
@@ -140,7 +162,8 @@ class WorldService:
                 time.sleep(pacer.wait_s())
                 if pacer.resyncs > resyncs:
                     self.node.stats.count("realtime_resyncs")
-        result = ep.result(score=score)
+        with self.loop.busy(WORK_LIMIT_S):
+            result = ep.result(score=score)
         scores = {"driving_score": result.driving_score, "route_completion": result.route_completion,
                   "crashed": float(result.crashed), "off_road": float(result.off_road),
                   "off_road_time_s": result.off_road_time_s, "max_off_road_m": result.max_off_road_m}
@@ -188,8 +211,8 @@ def run(args: argparse.Namespace) -> int:
     plan = episode_plan(scenarios, seeds, args.episodes)
     node = Node("world", args.namespace, network_from_args(args))
     node.install_signal_handlers()
-    watchdog = sdnotify.Watchdog(lambda: True).start()
     service = WorldService(node, spec, args.mode, args.rate)
+    watchdog = sdnotify.Watchdog(service.healthy).start()
     sdnotify.ready(f"{args.mode}: {len(plan)} episodes")
     results_path = Path(args.results) if args.results else None
     done = finished_episodes(results_path)
@@ -211,7 +234,8 @@ def run(args: argparse.Namespace) -> int:
                 with results_path.open("a") as f:
                     f.write(json.dumps(res.as_dict()) + "\n")
         if args.linger:
-            node.wait()
+            while not node.wait(1.0):
+                service.loop.beat()
     finally:
         sdnotify.notify("STOPPING=1")
         watchdog.stop()
