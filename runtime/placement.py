@@ -10,14 +10,22 @@ service starts later inherits them) and execs ARGV in place (same pid, same proc
 Invalid values are refused when the unit is parsed, with one line. Settings the machine does not allow (a
 negative Nice= or a real-time policy without CAP_SYS_NICE, CPUs this machine does not have) give one warning
 line on stderr and the service starts with what it inherited, as a service must still run on a laptop.
+
+Pinning and the real-time policy go together (issue 26): pinned to one core at nice 0 a service cannot move
+away from a busy loop on that core, so pinning without SCHED_RR made the guidance transport tail worse than no
+placement at all. `without_unpermitted_realtime` therefore checks once, at launch, whether the real-time policy
+is permitted (tried on a short-lived thread of the launcher itself) and, when it is not, drops both from every
+placement that asks for it, with one warning line naming what to grant.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 POLICIES = {
@@ -190,6 +198,55 @@ def apply_to_process(placement: Placement, pid: int) -> list[str]:
         except ProcessLookupError:
             continue  # the thread ended meanwhile
     return sorted(set(warnings))
+
+
+GRANT = ("grant CAP_SYS_NICE (AmbientCapabilities=CAP_SYS_NICE, or `setcap cap_sys_nice+ep` on the "
+         "interpreter) or an RLIMIT_RTPRIO of at least {priority} (LimitRTPRIO=), or let systemd run the units as root")
+
+
+def realtime_permitted(priority: int = 1) -> bool:
+    """Whether this process may take SCHED_RR at `priority`: tried on a short-lived thread of its own (the
+    policy is per thread, so the caller keeps its own), which answers for root, CAP_SYS_NICE, RLIMIT_RTPRIO
+    and a container or cgroup that forbids real-time scheduling alike."""
+    answer: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+            answer.append(True)
+        except OSError:
+            answer.append(False)
+
+    thread = threading.Thread(target=probe, name="rt-probe", daemon=True)
+    thread.start()
+    thread.join(timeout=5.0)
+    return bool(answer and answer[0])
+
+
+def without_unpermitted_realtime(
+    placements: Mapping[str, Placement], permitted: bool | None = None
+) -> tuple[dict[str, Placement], str | None]:
+    """The placements to apply, and the warning line when they differ from those asked for.
+
+    When a placement asks for a real-time policy and this process may not take it (`permitted`: the answer of
+    realtime_permitted at the highest priority asked, unless given), neither that policy nor its CPU pinning
+    is applied (Nice= still is): pinned without the policy a service is worse off than unplaced."""
+    asking = {name: p for name, p in placements.items() if p.policy in REALTIME_POLICIES}
+    if not asking:
+        return dict(placements), None
+    priority = max(p.priority or 1 for p in asking.values())
+    if permitted is None:
+        permitted = realtime_permitted(priority)
+    if permitted:
+        return dict(placements), None
+    out = dict(placements)
+    for name, p in asking.items():
+        out[name] = dataclasses.replace(p, cpus=None, policy=None, priority=None)
+    policies = "/".join(sorted({str(p.policy) for p in asking.values()}))
+    warning = (f"mimir placement: warning: CPUSchedulingPolicy={policies} (priority {priority}) is not permitted "
+               f"for this user, so neither it nor the CPU pinning of {', '.join(sorted(asking))} is applied "
+               f"(pinning alone makes the latency tail worse); to get both, {GRANT.format(priority=priority)}")
+    return out, warning
 
 
 def current(pid: int = 0) -> Placement:

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
+from runtime.placement import without_unpermitted_realtime
 from runtime.units import REPO_ROOT, Unit, start_order
 
 # Exit by one of these signals counts as a clean exit (systemd.service(5), "Restart=").
@@ -132,6 +133,15 @@ class _Run:
 
 
 _SETPRIV = shutil.which("setpriv")  # util-linux; optional
+def _placement_fallback(units: list[Unit]) -> tuple[list[Unit], str | None]:
+    """The units with the placement this user may apply (runtime.placement.without_unpermitted_realtime),
+    checked once per launch; the warning line, printed here, when something was dropped."""
+    placements, warning = without_unpermitted_realtime({u.name: u.placement for u in units})
+    if warning is not None:
+        print(warning, file=sys.stderr, flush=True)
+    return [dataclasses.replace(u, placement=placements[u.name]) for u in units], warning
+
+
 def _runtime_root(run_dir: Path) -> tuple[Path, bool]:
     """The runtime root (%t) of a run: run_dir/runtime, or, when that is too long for unix socket paths
     (sun_path is 108 bytes), a fresh 0700 directory in the temp dir that run_dir/runtime links to.
@@ -186,6 +196,7 @@ class Supervisor:
                 if dep not in known and not dep.endswith(".target"):
                     raise ValueError(f"{u.name} requires {dep}, which is not among the units to launch")
         self.order = start_order(services)
+        services, self.placement_warning = _placement_fallback(services)
         self.run_dir = Path(run_dir)
         self.default_cwd = Path(default_cwd)
         self.env_overrides = dict(env_overrides or {})

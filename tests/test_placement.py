@@ -155,3 +155,91 @@ def test_placement_wrapper_refuses_bad_arguments(tmp_path: Path) -> None:
     )
     assert out.returncode == 2
     assert out.stderr.strip() == "mimir placement: Nice='42' is not an integer between -20 and 19"
+
+
+# -- the fallback when the real-time policy is not permitted (issue 26) ---------------------------------------
+def test_without_permission_neither_pinning_nor_policy_is_applied() -> None:
+    asked = {"planner": Placement(cpus=(1,), policy="rr", priority=10),
+             "guidance": Placement(cpus=(0,), nice=-2, policy="fifo", priority=5),
+             "recorder": Placement(nice=10), "pinned": Placement(cpus=(0,))}
+    out, warning = pl.without_unpermitted_realtime(asked, permitted=False)
+    assert out["planner"] == Placement()
+    assert out["guidance"] == Placement(nice=-2)  # Nice= still applies (and warns on its own if refused)
+    assert out["recorder"] == asked["recorder"] and out["pinned"] == asked["pinned"]  # asked for no RT policy
+    assert warning is not None and "\n" not in warning
+    assert "guidance, planner" in warning and "CAP_SYS_NICE" in warning and "as root" in warning
+    assert "priority 10" in warning and "LimitRTPRIO" in warning
+    assert pl.without_unpermitted_realtime(asked, permitted=True) == (asked, None)
+    no_rt = {"recorder": Placement(nice=10)}
+    assert pl.without_unpermitted_realtime(no_rt) == (no_rt, None)  # nothing asked: nothing probed
+
+
+def test_realtime_probe_leaves_the_caller_alone() -> None:
+    before = os.sched_getscheduler(0)
+    assert isinstance(pl.realtime_permitted(10), bool)
+    assert os.sched_getscheduler(0) == before
+
+
+UNPRIVILEGED = textwrap.dedent(
+    """
+    import json, os, sys, time
+    from pathlib import Path
+    from runtime import placement as pl
+    from runtime.supervisor import Supervisor
+    from runtime.units import load_units
+    units_dir, run_dir = sys.argv[1], sys.argv[2]
+    os.setgroups([]); os.setgid(65534); os.setuid(65534)  # from here on: user nobody, no capabilities
+    units = load_units(Path(units_dir), ["placed.service"])
+    sup = Supervisor(units, Path(run_dir) / "run", tick_s=0.01)
+    try:
+        ok = sup.start(timeout=30)
+        if not ok:
+            log = Path(run_dir) / "run" / "logs" / "placed.service.log"
+            sys.exit(" | ".join(sup.status_lines()) + " | " + (log.read_text() if log.exists() else "no log"))
+        pid = sup.pids()["placed.service"]
+        cpus = sorted(os.sched_getaffinity(pid))
+        print(json.dumps({"uid": os.getuid(), "ok": ok, "permitted": pl.realtime_permitted(10),
+                          "policy": os.sched_getscheduler(pid), "cpus": cpus,
+                          "all_cpus": sorted(os.sched_getaffinity(0)),
+                          "warning": sup.placement_warning,
+                          "events": [e.detail for e in sup.events(kind="placement")]}))
+    finally:
+        sup.close(timeout=10)
+    """
+)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop to an unprivileged uid")
+def test_an_unprivileged_launch_gets_the_unpinned_behaviour(tmp_path: Path) -> None:
+    """As user nobody: the unit asks CPUAffinity= and CPUSchedulingPolicy=rr; the supervisor applies neither
+    (not the pinning alone) and says so in one line; as root both would apply."""
+    import json
+    import shutil
+    import subprocess
+    import tempfile
+
+    shared = Path(tempfile.mkdtemp(prefix="mimir-unpriv-", dir="/tmp"))  # tmp_path's parents are root-only
+    try:
+        os.chmod(shared, 0o777)
+        (shared / "units").mkdir()
+        os.chmod(shared / "units", 0o755)
+        cpu = max(os.sched_getaffinity(0))
+        # /bin/sleep: user nobody cannot exec this venv's interpreter (it lives under root's 0700 home), and with
+        # the fallback there is no placement wrapper to run either
+        (shared / "units" / "placed.service").write_text(
+            "[Service]\nType=simple\nExecStart=/bin/sleep 60\nTimeoutStopSec=3\n"
+            f"CPUAffinity={cpu}\nCPUSchedulingPolicy=rr\nCPUSchedulingPriority=10\n")
+        repo = Path(__file__).resolve().parents[1]
+        out = subprocess.run([sys.executable, "-c", UNPRIVILEGED, str(shared / "units"), str(shared)],
+                             capture_output=True, text=True, timeout=90, cwd=repo,
+                             env={**os.environ, "PYTHONPATH": str(repo), "HOME": str(shared)})
+        assert out.returncode == 0, out.stderr[-3000:]
+        report = json.loads(out.stdout.strip().splitlines()[-1])
+        assert report["uid"] == 65534 and report["ok"] and report["permitted"] is False
+        assert report["policy"] == os.SCHED_OTHER
+        assert report["cpus"] == report["all_cpus"]  # not pinned
+        assert report["events"] == []  # nothing left to apply
+        lines = [ln for ln in out.stderr.splitlines() if "not permitted" in ln]
+        assert len(lines) == 1 and lines[0] == report["warning"] and "CAP_SYS_NICE" in lines[0]
+    finally:
+        shutil.rmtree(shared, ignore_errors=True)

@@ -259,7 +259,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="runtimes section: comma list of variants compared with eager")
     parser.add_argument("--onnx-dir", default=None, help="ONNX export directory (default: the cache)")
     parser.add_argument("--placement-variants", default="none,units",
-                        help="placement: comma list of none, units, affinity, nice-10, affinity_nice-10, affinity_rr")
+                        help="placement: comma list of none, units, launcher, affinity, nice-10, affinity_nice-10, "
+                        "affinity_rr")
     parser.add_argument("--multirate-placement", default="units", choices=("units", "none"),
                         help="multirate: start guidance and planner with the units' CPU placement (default) or none")
     parser.add_argument("--schedules", default=None,
@@ -270,6 +271,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget-seconds", type=float, default=None,
                         help="guidance_budget: measured seconds per rate (default 60, --quick 15)")
     parser.add_argument("--rounds", type=int, default=2, help="placement: interleaved rounds of all variants")
+    parser.add_argument("--placement-loads", default="2",
+                        help="placement: comma list of busy-loop counts to run every variant under (e.g. 2,0: "
+                             "loaded and quiet in the same run; default 2)")
 
 
 
@@ -355,8 +359,16 @@ def run(args: argparse.Namespace) -> int:
         placements = tuple(v.strip() for v in args.placement_variants.split(",") if v.strip())
         if args.rounds < 1:
             raise ValueError(f"--rounds must be >= 1, got {args.rounds}")
+        try:
+            loads = tuple(int(n) for n in args.placement_loads.split(",") if n.strip())
+        except ValueError:
+            raise ValueError(f"--placement-loads must be a comma list of counts, got {args.placement_loads!r}") \
+                from None
+        if not loads or min(loads) < 0:
+            raise ValueError(f"--placement-loads must be counts >= 0, got {args.placement_loads!r}")
         result["placement"] = bench_placement(
-            placements, rounds=args.rounds, n_transport=100 if quick else 500, e2e_seconds=4.0 if quick else 10.0,
+            placements, rounds=args.rounds, loads=loads, n_transport=100 if quick else 500,
+            e2e_seconds=4.0 if quick else 10.0,
             standins=args.standins, checkpoint_dir=resolve_checkpoint_dir(preset, args.checkpoint_dir),
             progress=_progress)
     if "guidance_budget" in sections:

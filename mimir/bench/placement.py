@@ -11,8 +11,12 @@ For each variant, interleaved over `rounds` so a change of the machine's other l
    placements, the bench plays the world at `rate_hz`, and each Plan's `e2e_latency_ms` (frame creation to
    plan) is collected, with the fresh fraction of the scheduled frames.
 
-Variants: `none` (no placement: what the stack did before), `units` (what deploy/systemd declares), and any of
-PLACEMENT_VARIANTS given by name (to compare a stronger or weaker placement in the same run).
+Variants: `none` (no placement: what the stack did before), `units` (what deploy/systemd declares, as far as
+this user may apply it: without CAP_SYS_NICE only the pinning), `launcher` (what `mimir launch` applies of the
+units for this user: everything as root, nothing without a permitted real-time policy), and any of
+PLACEMENT_VARIANTS given by name (to compare a stronger or weaker placement in the same run). `loads` runs every
+variant under each number of busy loops (e.g. 2 and 0: loaded and quiet in the same run). Each stack run
+reports the plans per frame, the guidance modes and the oldest guidance an extended plan used.
 """
 
 from __future__ import annotations
@@ -22,15 +26,16 @@ import os
 import tempfile
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 from mimir.bench import multirate as mr
 from mimir.bench.budget import latency_summary
-from mimir.bench.placement_variants import placed_self, variant_placements, wrapper
+from mimir.bench.placement_variants import placed_self, unit_placements, variant_placements, wrapper
 from mimir.bench.transport import _one_config, transport_messages
 from runtime.node import Node
-from runtime.placement import Placement
+from runtime.placement import Placement, realtime_permitted, without_unpermitted_realtime
 from runtime.supervisor import start_process, stop_process_groups
 from runtime.transport import LocalNetwork, free_base_port
 from schemas.messages import Plan
@@ -73,12 +78,12 @@ def e2e_under(
     if checkpoint_dir:
         env[mr.CKPT_ENV] = checkpoint_dir
     source = mr.FrameSource("tiny")
-    plans: dict[int, tuple[float, str]] = {}
+    plans: dict[int, tuple[float, str, float]] = {}
     lock = threading.Lock()
 
     def on_plan(msg: Plan) -> None:
         with lock:
-            plans[msg.frame_id] = (float(msg.e2e_latency_ms), msg.guidance_mode)
+            plans[msg.frame_id] = (float(msg.e2e_latency_ms), msg.guidance_mode, float(msg.guidance_age_s))
 
     with mr.Stack(base, log_dir, env) as stack:
         stack.start(
@@ -120,13 +125,16 @@ def e2e_under(
     with lock:
         measured = {f: v for f, v in plans.items() if f >= warmup}
     scheduled = [v for f, v in measured.items() if f % 2 == 0]
-    fresh = sum(1 for _, mode in scheduled if mode == "fresh")
+    fresh = sum(1 for _, mode, _age in scheduled if mode == "fresh")
+    extended = [age for _, mode, age in measured.values() if mode not in ("fresh", "none")]
     return {
         "rate_hz": rate_hz,
         "frames": total - warmup,
         "plans": len(measured),
-        "e2e_ms": latency_summary([e for e, _ in measured.values()]),
+        "e2e_ms": latency_summary([e for e, _m, _a in measured.values()]),
         "fresh_fraction_scheduled": fresh / len(scheduled) if scheduled else None,
+        "modes": dict(Counter(mode for _, mode, _age in measured.values())),
+        "extended_age_s_max": max(extended, default=None),
         "period_ms": 1e3 / rate_hz,
     }
 
@@ -139,14 +147,21 @@ def bench_placement(
     e2e_seconds: float = 10.0,
     rate_hz: float = 10.0,
     *,
+    loads: tuple[int, ...] | None = None,
     standins: bool = False,
     checkpoint_dir: str | None = None,
     progress: Any = None,
 ) -> dict[str, Any]:
-    """Every variant under the same background load, interleaved over `rounds`; see the module docstring."""
+    """Every variant under each background load (`loads`, default just `load_procs`), interleaved over `rounds`;
+    see the module docstring."""
+    loads = loads if loads is not None else (load_procs,)
     placements = {v: variant_placements(v) for v in variants}
     result: dict[str, Any] = {
-        "load": f"{load_procs} busy-loop processes at nice 0, unpinned, during each measurement",
+        "load": f"{'/'.join(map(str, loads))} busy-loop processes at nice 0, unpinned, during each measurement",
+        "loads": list(loads),
+        "uid": os.getuid(),
+        "realtime_permitted": realtime_permitted(10),
+        "launcher_warning": without_unpermitted_realtime(unit_placements())[1],
         "rounds": rounds,
         "cpus": sorted(os.sched_getaffinity(0)),
         "load_avg_start": list(os.getloadavg()),
@@ -156,12 +171,12 @@ def bench_placement(
     }
     with tempfile.TemporaryDirectory(prefix="mimir-bench-placement-") as tmp:
         for r in range(rounds):
-            for v in variants:
+            for v, n_load in ((v, n) for n in loads for v in variants):
                 if progress:
-                    progress(f"placement round {r + 1}/{rounds}: {v}")
-                log_dir = Path(tmp) / f"{v}-{r}"
+                    progress(f"placement round {r + 1}/{rounds}: {v}, {n_load} busy loops")
+                log_dir = Path(tmp) / f"{v}-{n_load}-{r}"
                 log_dir.mkdir()
-                with background_load(load_procs, log_dir):
+                with background_load(n_load, log_dir):
                     t = transport_under(placements[v], n_transport)
                     e = e2e_under(
                         placements[v],
@@ -174,19 +189,24 @@ def bench_placement(
                 result["runs"].append(
                     {
                         "variant": v,
+                        "load_procs": n_load,
                         "round": r,
                         "transport_guidance_us": t,
                         "stack": e,
                         "load_avg": list(os.getloadavg()),
                     }
                 )
-    for v in variants:
-        runs = [x for x in result["runs"] if x["variant"] == v]
-        result[v] = {
+    for v, n_load in ((v, n) for n in loads for v in variants):
+        runs = [x for x in result["runs"] if x["variant"] == v and x["load_procs"] == n_load]
+        summary = {
             "transport_guidance_us_p99": [x["transport_guidance_us"].get("us_p99") for x in runs],
             "transport_guidance_us_p50": [x["transport_guidance_us"].get("us_p50") for x in runs],
             "e2e_ms_p99": [x["stack"]["e2e_ms"].get("p99") for x in runs],
             "fresh_fraction_scheduled": [x["stack"]["fresh_fraction_scheduled"] for x in runs],
+            "plans_per_frame": [x["stack"]["plans"] / max(1, x["stack"]["frames"]) for x in runs],
+            "extended_age_s_max": [x["stack"]["extended_age_s_max"] for x in runs],
         }
+        # one load keeps the old layout (result[variant]); several key each variant's summary by its load
+        result[v if len(loads) == 1 else f"{v}@load{n_load}"] = summary
     result["load_avg_end"] = list(os.getloadavg())
     return result

@@ -8,7 +8,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
-from runtime.placement import Placement, apply_to_process, current
+from runtime.placement import Placement, apply_to_process, current, without_unpermitted_realtime
 from runtime.units import DEFAULT_UNITS_DIR, load_unit
 
 GUIDANCE_UNIT = "mimir-slow-guidance.service"
@@ -26,13 +26,18 @@ def unit_placements(units_dir: Path = DEFAULT_UNITS_DIR) -> dict[str, Placement]
 
 
 def variant_placements(name: str) -> dict[str, Placement]:
-    """Per role placement of a variant: `none`, `units`, or one of PLACEMENT_VARIANTS."""
+    """Per role placement of a variant: `none`, `units` (as declared, whatever this user may apply of it),
+    `launcher` (what `mimir launch` applies of the units for this user: without a permitted real-time policy
+    neither it nor the pinning), or one of PLACEMENT_VARIANTS."""
     if name == "none":
         return {"guidance": Placement(), "planner": Placement(), "world": Placement()}
     if name == "units":
         return unit_placements()
+    if name == "launcher":
+        return without_unpermitted_realtime(unit_placements())[0]
     if name not in PLACEMENT_VARIANTS:
-        raise ValueError(f"unknown placement variant {name!r} (none, units, {', '.join(PLACEMENT_VARIANTS)})")
+        raise ValueError(f"unknown placement variant {name!r} (none, units, launcher, "
+                         f"{', '.join(PLACEMENT_VARIANTS)})")
     return {"world": Placement(), **PLACEMENT_VARIANTS[name]}
 
 
