@@ -78,6 +78,19 @@ class Observation:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
+def next_episode_key(episode: Any, last_frame: int, plan_frame: int) -> Any:
+    """The episode a plan belongs to. Plans carry no episode number; truth and plans arrive on separate
+    subscription threads (and the recorder logs them from separate zenoh callbacks), so under load the plan of
+    a new episode's frame 0 can be seen before that episode's truth or start event. A plan for one of the first
+    frames after one 5 or more frames past it is therefore the next episode's (episodes are numbered in order;
+    a plan 5 frames, 2.5 s at 2 Hz, behind its episode's truth would be a fault the run reports anyway)."""
+    if plan_frame <= 1 and last_frame >= plan_frame + 5:
+        if isinstance(episode, tuple):
+            return (episode[0], episode[1] + 1)
+        return episode + 1
+    return episode
+
+
 class Watcher:
     """A tool zenoh session on the stack's unix sockets: records truth and plans as they arrive."""
 
@@ -97,7 +110,8 @@ class Watcher:
 
     def _on_plan(self, msg: Any) -> None:
         with self.obs.lock:
-            self.obs.plans[(self.obs.episode, msg.frame_id)] = (
+            key = next_episode_key(self.obs.episode, self.obs.last[1], msg.frame_id)
+            self.obs.plans[(key, msg.frame_id)] = (
                 time.time(), msg.guidance_mode, msg.guidance_age_frames, msg.guidance_age_s)
 
     def garbage(self, topic: str, rng: random.Random, n: int = 200) -> None:
@@ -374,8 +388,8 @@ def plans_in_recordings(directory: Path) -> set[tuple[int, int]]:
     witness for a plan the tool session missed while reconnecting to a restarted planner."""
 
     found: set[tuple[int, int]] = set()
-    for f in sorted(directory.glob("*.mcap")):
-        episode = -1
+    episode, last_frame = -1, -1
+    for f in sorted(directory.glob("*.mcap")):  # split files continue one another (names sort in time order)
         with contextlib.suppress(Exception):  # an unfinished file is read through its recovered copy
             for topic, _log, _pub, data in iter_messages(f):
                 if not (topic.endswith("/plan") or topic.endswith("/episode")):
@@ -383,9 +397,13 @@ def plans_in_recordings(directory: Path) -> set[tuple[int, int]]:
                 try:
                     msg = msgpack.unpackb(data, raw=False)
                     if topic.endswith("/episode"):
-                        episode = int(msg["episode"]) if msg.get("event") == "start" else episode
+                        if msg.get("event") == "start":
+                            episode, last_frame = int(msg["episode"]), -1
                     else:
-                        found.add((episode, int(msg["frame_id"])))
+                        fid = int(msg["frame_id"])
+                        episode = next_episode_key(episode, last_frame, fid)  # a plan before its start event
+                        last_frame = fid
+                        found.add((episode, fid))
                 except Exception:  # noqa: BLE001 - garbage a chaos burst put on the topic
                     continue
     return found

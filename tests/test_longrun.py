@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import msgpack
 import pytest
 
 from mimir.longrun import (
@@ -121,3 +122,35 @@ def test_soak_profile_sets_the_runtime(tmp_path) -> None:
     assert tomllib.loads(text)["env"]["MIMIR_RUNTIME"] == "onnx"
     with pytest.raises(ValueError, match="unknown runtime"):
         write_profile(tmp_path, 2.0, 10, 15.0, runtime="tensorrt")
+
+
+def test_a_new_episodes_first_plan_seen_before_its_start_counts_for_it(tmp_path: Path) -> None:
+    """Under load the recorder (and the tool session) can get a new episode's first plan before that episode's
+    start event or truth; it belongs to the new episode, not to frame 0 of the old one. Split files continue
+    one another."""
+    from mimir.longrun import next_episode_key, plans_in_recordings
+
+    assert next_episode_key((0, 3), 29, 0) == (0, 4) and next_episode_key(3, 29, 1) == 4
+    assert next_episode_key(3, 2, 0) == 3  # the current episode's own late plan
+    d = tmp_path / "rec"
+    d.mkdir()
+    files = [McapRecorder(d / f"session_{i:03d}.mcap", {}) for i in range(2)]
+    for rec in files:
+        rec.channel("mimir/default/episode", "mimir.Episode", {"type": "object"})
+        rec.channel("mimir/default/plan", "mimir.Plan", {"type": "object"})
+    t = [0]
+
+    def put(rec: McapRecorder, topic: str, msg: dict) -> None:
+        t[0] += 1
+        rec.write(f"mimir/default/{topic}", msgpack.packb(msg), t[0], t[0])
+
+    put(files[0], "episode", {"event": "start", "episode": 0})
+    for f in range(30):
+        put(files[0], "plan", {"frame_id": f})
+    put(files[0], "plan", {"frame_id": 0})  # episode 1's first plan, before its start event
+    put(files[0], "episode", {"event": "start", "episode": 1})
+    for f in range(1, 4):
+        put(files[1], "plan", {"frame_id": f})  # the next file: no start event of its own
+    for rec in files:
+        rec.close()
+    assert plans_in_recordings(d) == {(0, f) for f in range(30)} | {(1, f) for f in range(4)}
