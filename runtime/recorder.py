@@ -93,6 +93,7 @@ class Recorder:
         self.live = live
         self._viz_prefix = prefix(node.namespace)
         self.written = 0
+        self._channels: set[str] = set()  # key expressions registered with self.mcap
         self.progress = sdnotify.Progress("writer")
         self._writer = threading.Thread(target=self._write_loop, name="recorder:writer", daemon=True)
         self._writer.start()
@@ -138,10 +139,13 @@ class Recorder:
         publish_ns = log_ns
         if topic is not None and not topic.recorded:  # the table says which topics a recording keeps
             return
-        if topic is None:
-            self.mcap.channel(key_expr, "mimir.Unknown", {"type": "object"})
-        else:
-            self.mcap.channel(key_expr, topic.message.SCHEMA, json_schema(topic.message))
+        if key_expr not in self._channels:  # once per topic: pydantic builds a JSON schema in ~3 ms
+            if topic is None:
+                self.mcap.channel(key_expr, "mimir.Unknown", {"type": "object"})
+            else:
+                self.mcap.channel(key_expr, topic.message.SCHEMA, json_schema(topic.message))
+            self._channels.add(key_expr)
+        if topic is not None:
             try:
                 envelope = msgpack.unpackb(payload, raw=False)
                 publish_ns = int(envelope["mono_ns"])
