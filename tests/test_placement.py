@@ -243,3 +243,14 @@ def test_an_unprivileged_launch_gets_the_unpinned_behaviour(tmp_path: Path) -> N
         assert len(lines) == 1 and lines[0] == report["warning"] and "CAP_SYS_NICE" in lines[0]
     finally:
         shutil.rmtree(shared, ignore_errors=True)
+
+
+def test_bench_launcher_variant_is_what_the_launcher_applies(monkeypatch: pytest.MonkeyPatch) -> None:
+    from mimir.bench import placement_variants as pv
+
+    monkeypatch.setattr(pl, "realtime_permitted", lambda priority=1: True)
+    assert pv.variant_placements("launcher") == pv.unit_placements()
+    monkeypatch.setattr(pl, "realtime_permitted", lambda priority=1: False)
+    assert set(pv.variant_placements("launcher").values()) == {Placement()}  # the units' roles ask only cpus+RR
+    with pytest.raises(ValueError, match="launcher"):
+        pv.variant_placements("bogus")
