@@ -86,7 +86,8 @@ def test_planner_step_heap_is_flat(tmp_path) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("runtime", ["eager", "onnx"])
 def test_planner_step_heap_is_flat_shipped_networks(tmp_path, runtime: str) -> None:
-    """The same with the shipped tiny checkpoints (slow: a real step under tracemalloc takes ~0.8 s)."""
+    """The same with the shipped tiny checkpoints (slow: an eager step under tracemalloc takes ~0.8 s; with 80
+    steps per window the bounded part alone came to 420-450 B/step, with 250 onnx showed 94 B/step)."""
     from fast_planner.service import SERVICE as PLANNER
     from slow_guidance.service import SERVICE as GUIDANCE
 
@@ -98,7 +99,7 @@ def test_planner_step_heap_is_flat_shipped_networks(tmp_path, runtime: str) -> N
     sensors = random_sensors("tiny", np.random.default_rng(0))
     step, node = planner_step(build(PLANNER), build(GUIDANCE), str(tmp_path), sensors)
     try:
-        per_step, top = growth_per_step(step, warmup=60, n=80)
+        per_step, top = growth_per_step(step, warmup=60, n=250)  # fewer steps amortise the bounded part too little
     finally:
         node.close()
     assert per_step < BOUND_B_PER_STEP, f"{per_step:.0f} B/step:\n{top}"
