@@ -87,7 +87,7 @@ def test_planner_step_heap_is_flat(tmp_path) -> None:
 @pytest.mark.parametrize("runtime", ["eager", "onnx"])
 def test_planner_step_heap_is_flat_shipped_networks(tmp_path, runtime: str) -> None:
     """The same with the shipped tiny checkpoints (slow: an eager step under tracemalloc takes ~0.8 s; with 80
-    steps per window the bounded part alone came to 420-450 B/step, with 250 onnx showed 94 B/step)."""
+    steps per window the bounded part alone came to 420-450 B/step; with 250, eager 67 and onnx 94 B/step)."""
     from fast_planner.service import SERVICE as PLANNER
     from slow_guidance.service import SERVICE as GUIDANCE
 
