@@ -23,7 +23,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-from runtime import foxglove
+from runtime import foxglove, sdnotify
 from runtime.live import DEFAULT_LIVE_PORT, LiveView, check_port, port_from_env
 from runtime.node import Node
 from runtime.recording import DiskFullError, McapRecorder
@@ -75,7 +75,7 @@ class Recorder:
                 raise ValueError(f"cannot create recording directory {out}: {exc.strerror or exc}") from None
             if not os.access(out, os.W_OK | os.X_OK):
                 raise ValueError(f"recording directory {out} is not writable")
-            if (out / "session.mcap").exists():  # left by a killed predecessor: keep it, start a new file
+            if any(out.glob("session*.mcap")):  # left by a killed predecessor (split or not): keep, start anew
                 out = out / time.strftime(f"session-%Y%m%d-%H%M%S-{os.getpid()}.mcap")
         meta = {"commit": git_commit(), "namespace": node.namespace, **(metadata or {})}
         self.mcap = McapRecorder(
@@ -93,6 +93,8 @@ class Recorder:
         self.live = live
         self._viz_prefix = prefix(node.namespace)
         self.written = 0
+        self._channels: set[str] = set()  # key expressions registered with self.mcap
+        self.progress = sdnotify.Progress("writer")
         self._writer = threading.Thread(target=self._write_loop, name="recorder:writer", daemon=True)
         self._writer.start()
         self._sub = node.session.declare_subscriber(all_key(node.namespace), self._on_sample)
@@ -105,9 +107,18 @@ class Recorder:
             self.node.stats.frames_dropped += 1
             self.node.reject("queue_full", str(sample.key_expr))
 
+    def healthy(self) -> bool:
+        """The watchdog's question before each ping: did the writer loop move since the last one? (It turns at
+        least once a second while the queue is empty, so an idle recorder is healthy and a stuck write is not.)"""
+        return self.progress.moved()
+
     def _write_loop(self) -> None:
         while True:
-            item = self._queue.get()
+            self.progress.beat()
+            try:
+                item = self._queue.get(timeout=1.0)
+            except queue.Empty:
+                continue
             if item is None:
                 return
             key_expr, payload, log_ns = item
@@ -128,10 +139,13 @@ class Recorder:
         publish_ns = log_ns
         if topic is not None and not topic.recorded:  # the table says which topics a recording keeps
             return
-        if topic is None:
-            self.mcap.channel(key_expr, "mimir.Unknown", {"type": "object"})
-        else:
-            self.mcap.channel(key_expr, topic.message.SCHEMA, json_schema(topic.message))
+        if key_expr not in self._channels:  # once per topic: pydantic builds a JSON schema in ~3 ms
+            if topic is None:
+                self.mcap.channel(key_expr, "mimir.Unknown", {"type": "object"})
+            else:
+                self.mcap.channel(key_expr, topic.message.SCHEMA, json_schema(topic.message))
+            self._channels.add(key_expr)
+        if topic is not None:
             try:
                 envelope = msgpack.unpackb(payload, raw=False)
                 publish_ns = int(envelope["mono_ns"])
@@ -228,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
         node.close()  # an open zenoh session must not be left to the interpreter's finalizers
         raise
     try:
-        serve(node, f"recording {all_key(args.namespace)} to {args.out}")
+        serve(node, f"recording {all_key(args.namespace)} to {args.out}", recorder.healthy)
     finally:
         recorder.close()
     if recorder.failure:

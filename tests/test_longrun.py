@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import msgpack
+import pytest
+
 from mimir.longrun import (
     PLANNER,
     Observation,
@@ -94,3 +97,60 @@ def test_long_runs_get_enough_episodes_to_keep_the_world_driving() -> None:
     assert episodes_for(3, 15.0) == 100
     assert episodes_for(30, 15.0) * 15.0 > 30 * 60  # the 30-minute soak never idles in its last window
     assert episodes_for(10_000, 15.0) == 1000  # never past the holdout seeds
+
+
+def test_rss_slope_fits_after_the_warmup_with_an_interval() -> None:
+    from mimir.longrun import rss_slope
+
+    # 1 MiB/min after a 60 s warm-up that jumped 50 MiB; a sample of a unit that is gone is skipped
+    samples = [(t, {"a": int((100 + (50 if t >= 60 else 0) + t / 60.0) * 1024), "b": 2048 if t < 200 else None})
+               for t in range(0, 600, 10)]
+    fit = rss_slope(samples, since_s=60)
+    assert abs(fit["a"]["slope_mib_per_min"] - 1.0) < 1e-3
+    lo, hi = fit["a"]["ci95_mib_per_min"]
+    assert lo <= 1.0 <= hi and hi - lo < 1e-2
+    assert fit["a"]["samples"] == 54
+    assert fit["b"]["slope_mib_per_min"] == 0.0 and fit["b"]["samples"] == 14
+
+
+def test_soak_profile_sets_the_runtime(tmp_path) -> None:
+    import tomllib
+
+    from mimir.longrun import write_profile
+
+    text = write_profile(tmp_path, 2.0, 10, 15.0, runtime="onnx").read_text()
+    assert tomllib.loads(text)["env"]["MIMIR_RUNTIME"] == "onnx"
+    with pytest.raises(ValueError, match="unknown runtime"):
+        write_profile(tmp_path, 2.0, 10, 15.0, runtime="tensorrt")
+
+
+def test_a_new_episodes_first_plan_seen_before_its_start_counts_for_it(tmp_path: Path) -> None:
+    """Under load the recorder (and the tool session) can get a new episode's first plan before that episode's
+    start event or truth; it belongs to the new episode, not to frame 0 of the old one. Split files continue
+    one another."""
+    from mimir.longrun import next_episode_key, plans_in_recordings
+
+    assert next_episode_key((0, 3), 29, 0) == (0, 4) and next_episode_key(3, 29, 1) == 4
+    assert next_episode_key(3, 2, 0) == 3  # the current episode's own late plan
+    d = tmp_path / "rec"
+    d.mkdir()
+    files = [McapRecorder(d / f"session_{i:03d}.mcap", {}) for i in range(2)]
+    for rec in files:
+        rec.channel("mimir/default/episode", "mimir.Episode", {"type": "object"})
+        rec.channel("mimir/default/plan", "mimir.Plan", {"type": "object"})
+    t = [0]
+
+    def put(rec: McapRecorder, topic: str, msg: dict) -> None:
+        t[0] += 1
+        rec.write(f"mimir/default/{topic}", msgpack.packb(msg), t[0], t[0])
+
+    put(files[0], "episode", {"event": "start", "episode": 0})
+    for f in range(30):
+        put(files[0], "plan", {"frame_id": f})
+    put(files[0], "plan", {"frame_id": 0})  # episode 1's first plan, before its start event
+    put(files[0], "episode", {"event": "start", "episode": 1})
+    for f in range(1, 4):
+        put(files[1], "plan", {"frame_id": f})  # the next file: no start event of its own
+    for rec in files:
+        rec.close()
+    assert plans_in_recordings(d) == {(0, f) for f in range(30)} | {(1, f) for f in range(4)}

@@ -1,0 +1,160 @@
+"""The planner's per-frame path must not grow the Python heap (issue 26).
+
+The 30-minute soak saw the planner's RSS climb 0.19 MiB/min; an hour-long soak cannot be a unit test, so this
+runs the planner service's frame step (guidance in, frame in, plan out through a real zenoh session and the
+node's stats) N times in process and bounds tracemalloc's growth per step after a warm-up. The cause found was
+NodeStats keeping its sliding windows as deques of (time, value) tuples: ~110 bytes per sample until a window
+held its 4096 samples, about 1.1 kB per frame over the planner's modules (measured here with the stand-ins),
+which at 2 Hz kept growing for over half an hour. BOUND_B_PER_STEP is ~1/5 of what the deques cost and well
+above what the fixed code shows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import time
+import tracemalloc
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from fast_planner.service import PlannerService
+from mimir.standins import make_guidance, make_planner, random_sensors, synthetic_frame
+from runtime.node import Node
+from runtime.stats import NodeStats, SampleRing
+from runtime.transport import LocalNetwork
+from slow_guidance.step import compute_guidance
+
+BOUND_B_PER_STEP = 200
+EPISODE_FRAMES = 30  # the step crosses episode boundaries too (cache and budget resets)
+
+
+def planner_step(planner: object, guidance: object, unix_dir: str,
+                 sensors: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[Callable[[int], None], Node]:
+    """(step(n), node): step n hands the service frame n's guidance (every other frame) and then the frame,
+    exactly as its subscriptions would; the plan goes out on the node's publisher."""
+    node = Node("fast_planner", network=LocalNetwork(unix_dir=unix_dir), stats_period_s=0.5)
+    service = PlannerService(node, planner, mode="realtime", guidance_budget_s=0.0)  # type: ignore[arg-type]
+    gstats = NodeStats("slow_guidance")
+    camera, lidar = sensors if sensors is not None else (None, None)
+
+    def step(n: int) -> None:
+        frame = synthetic_frame(n % EPISODE_FRAMES, 0.5, episode=n // EPISODE_FRAMES, camera=camera,
+                                lidar_bev=lidar)
+        frame.mono_ns = time.monotonic_ns()
+        if n % 2 == 0:
+            service.on_guidance(compute_guidance(guidance, frame, gstats))  # type: ignore[arg-type]
+        service.on_frame(frame)
+
+    return step, node
+
+
+def growth_per_step(step: Callable[[int], None], warmup: int, n: int) -> tuple[float, str]:
+    """tracemalloc's net growth per step over the second of two runs of `n` steps after `warmup`, and the top
+    growing lines. The first traced run lets what is bounded but traced late settle (free lists, the last
+    messages in flight), so what the second one adds grows with the number of steps."""
+    for i in range(warmup):
+        step(i)
+    tracemalloc.start(1)
+    try:
+        for i in range(warmup, warmup + n):
+            step(i)
+        gc.collect()
+        before = tracemalloc.take_snapshot()
+        for i in range(warmup + n, warmup + 2 * n):
+            step(i)
+        gc.collect()
+        after = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+    diff = after.compare_to(before, "lineno")
+    top = "\n".join(str(d) for d in diff[:5])
+    return sum(d.size_diff for d in diff) / n, top
+
+
+def test_planner_step_heap_is_flat(tmp_path) -> None:
+    step, node = planner_step(make_planner(), make_guidance(), str(tmp_path))
+    try:
+        per_step, top = growth_per_step(step, warmup=300, n=750)
+    finally:
+        node.close()
+    assert per_step < BOUND_B_PER_STEP, f"{per_step:.0f} B/step:\n{top}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("runtime", ["eager", "onnx"])
+def test_planner_step_heap_is_flat_shipped_networks(tmp_path, runtime: str) -> None:
+    """The same with the shipped tiny checkpoints (slow: an eager step under tracemalloc takes ~0.8 s; with 80
+    steps per window the bounded part alone came to 420-450 B/step; with 250, eager 67 and onnx 94 B/step)."""
+    from fast_planner.service import SERVICE as PLANNER
+    from slow_guidance.service import SERVICE as GUIDANCE
+
+    def build(service: object) -> object:
+        parser = argparse.ArgumentParser()
+        service.add_arguments(parser)  # type: ignore[attr-defined]
+        return service.build_model(parser.parse_args(["--runtime", runtime]))  # type: ignore[attr-defined]
+
+    sensors = random_sensors("tiny", np.random.default_rng(0))
+    step, node = planner_step(build(PLANNER), build(GUIDANCE), str(tmp_path), sensors)
+    try:
+        per_step, top = growth_per_step(step, warmup=60, n=250)  # fewer steps amortise the bounded part too little
+    finally:
+        node.close()
+    assert per_step < BOUND_B_PER_STEP, f"{per_step:.0f} B/step:\n{top}"
+
+
+def test_sample_ring_keeps_the_newest() -> None:
+    ring = SampleRing(4)
+    for i in range(6):
+        ring.append(float(i), 10.0 * i)
+    assert len(ring) == 4
+    assert sorted(ring.values().tolist()) == [20.0, 30.0, 40.0, 50.0]
+    assert ring.times_since(3.0).tolist() == [3.0, 4.0, 5.0]
+    assert ring.count_since(4.5) == 1
+    assert SampleRing(3).times_since(0.0).size == 0
+
+
+def _recorder_growth(tmp_path, split_seconds: float | None) -> float:
+    """tracemalloc growth (bytes per chunk) of an McapRecorder over its second 6,000 messages (4 kB chunks,
+    log time 20 ms apart)."""
+    from runtime.recording import McapRecorder
+
+    rec = McapRecorder(tmp_path / f"s{split_seconds}.mcap", {}, chunk_size=4096, split_seconds=split_seconds,
+                       wal=False)
+    topics = [f"mimir/default/t{i}" for i in range(12)]
+    for t in topics:
+        rec.channel(t, "mimir.X", {"type": "object"})
+    payload = bytes(900)
+    t_ns = [0]
+
+    def write(n: int) -> None:
+        for i in range(n):
+            t_ns[0] += 20_000_000
+            rec.write(topics[i % len(topics)], payload, t_ns[0], t_ns[0])
+
+    try:
+        write(6000)  # a split recorder has rolled over several files by now
+        gc.collect()
+        tracemalloc.start(1)
+        try:
+            before, chunks = tracemalloc.take_snapshot(), rec.chunks_flushed
+            write(6000)
+            gc.collect()
+            after = tracemalloc.take_snapshot()
+        finally:
+            tracemalloc.stop()
+        grown = sum(d.size_diff for d in after.compare_to(before, "lineno"))
+        return grown / max(1, rec.chunks_flushed - chunks)
+    finally:
+        rec.close()
+
+
+def test_split_recording_bounds_the_writer_index(tmp_path) -> None:
+    """An MCAP writer keeps every chunk's index until its file is finished (~1.4 kB a chunk here): one file for a
+    shift grows without end, a file per --split-s (the recorder unit's 300 s) does not."""
+    whole = _recorder_growth(tmp_path, None)
+    split = _recorder_growth(tmp_path, 20.0)  # 1,000 messages a file
+    assert whole > 500, whole  # the cost the split removes is there (else this test proves nothing)
+    assert split < 0.3 * whole, (split, whole)  # what is left: the open file's own index
