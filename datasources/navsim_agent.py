@@ -233,7 +233,11 @@ def step_of(timestamp_us: Any) -> int:
 
 
 def log_timestamps(path: str) -> Dict[str, int]:
-    """{CAM_F0 image file name: frame timestamp (us)} of one OpenScene log pickle ({} if it cannot be read)."""
+    """{CAM_F0 image file name: frame timestamp (us)} of one OpenScene log pickle ({} if it cannot be read).
+
+    A plain pickle.load: this runs inside NAVSIM, on the logs NAVSIM's own loader unpickles the same way, and this
+    file may import nothing of ours (so not datasources.safe_pickle, which the converter uses on logs from
+    anywhere)."""
     import pickle
 
     try:
