@@ -161,7 +161,9 @@ def run(args: argparse.Namespace) -> int:
             ),
             "mimir-slow-guidance.service": (*common, "--preset", args.preset, "--checkpoint", str(ckpts["guidance"])),
             "mimir-fast-planner.service": (*common, "--preset", args.preset, "--checkpoint", str(ckpts["planner"])),
-            RECORDER_UNIT: ("--log-level", "WARNING", "--out", str(out), "--metadata", json.dumps(metadata)),
+            # one session.mcap: a demo is minutes long, so the unit's 5-minute file series is not needed
+            RECORDER_UNIT: ("--log-level", "WARNING", "--out", str(out), "--split-s", "0",
+                            "--metadata", json.dumps(metadata)),
         },
     )
     if live_port is not None:

@@ -191,7 +191,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="MCAP file or directory (directory -> session.mcap)")
     parser.add_argument("--metadata", default=None, help="JSON object stored in the 'mimir' metadata record")
     parser.add_argument("--split-mb", type=float, default=None, help="start a new file after this many MB")
-    parser.add_argument("--split-s", type=float, default=None, help="start a new file after this many seconds")
+    parser.add_argument("--split-s", type=float, default=None, help="start a new file after this many seconds (0: "
+                        "one file, e.g. a short demo overriding the unit's 300)")
     parser.add_argument("--chunk-kb", type=int, default=64, help="MCAP chunk size (a kill loses <= one chunk)")
     parser.add_argument("--no-viz", action="store_true", help="skip the Foxglove visualisation channels")
     parser.add_argument(
@@ -231,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
             metadata,
             chunk_size=args.chunk_kb * 1024,
             split_bytes=int(args.split_mb * 1e6) if args.split_mb else None,
-            split_seconds=args.split_s,
+            split_seconds=args.split_s or None,
             viz=not args.no_viz,
             wal=not args.no_wal,
             live=live,

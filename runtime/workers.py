@@ -201,6 +201,7 @@ class Runner:
             ok = False
             try:
                 futs: dict[Future, int] = {ex.submit(fn, items[p]): p for p in todo}
+                procs.update(getattr(ex, "_processes", None) or {})  # every worker, also one that dies at once
                 left = set(futs)
                 while left:
                     done, left = wait(left, timeout=_POLL_S, return_when=FIRST_COMPLETED)
@@ -225,8 +226,10 @@ class Runner:
                 ex.shutdown(wait=ok and not lost, cancel_futures=True)
             if not lost:
                 return
-            dead = [f"pid {pid} {_signal_text(proc.exitcode)}" for pid, proc in procs.items()
-                    if proc.exitcode not in (None, 0)]
+            # the pool ends the other workers with SIGTERM once one has died: name the one that died first
+            ended = sorted(((pid, proc.exitcode) for pid, proc in procs.items() if proc.exitcode not in (None, 0)),
+                           key=lambda pe: pe[1] == -signal.SIGTERM)
+            dead = [f"pid {pid} {_signal_text(code)}" for pid, code in ended]
             self.info.dead_workers += dead
             cause = "its worker process died" + (f" ({', '.join(dead)})" if dead else "")
             suspects = [p for p in lost if p in running] or lost
