@@ -26,7 +26,7 @@ import torch
 from mimir.standins import synthetic_frame
 from modelio.checkpoint import SHIPPED_DIR, checkpoint_payload, write_checkpoint_file
 from runtime.node import Node
-from runtime.recording_read import iter_messages
+from runtime.recording_read import iter_messages, recover
 from runtime.transport import NODE_INDEX, LocalNetwork
 from tests.procs import free_base_port
 
@@ -143,7 +143,8 @@ def _limit_file_size(limit: int):  # noqa: ANN202 - a preexec_fn
 
 
 def test_full_disk_while_recording_closes_a_readable_file(short_dir: Path) -> None:
-    """RLIMIT_FSIZE 256 KiB: the recorder stops with one line, exit 2, and leaves a sealed, readable file."""
+    """RLIMIT_FSIZE 256 KiB: the recorder stops with one line, exit 2, and leaves a sealed, readable file, or,
+    when the last whole chunk leaves no room for the 50-byte seal, a file `mimir mcap recover` salvages."""
     limit = 256 * 1024
     unix = short_dir / "s"
     out = short_dir / "rec"
@@ -170,8 +171,13 @@ def test_full_disk_while_recording_closes_a_readable_file(short_dir: Path) -> No
             proc.kill()
             proc.communicate(timeout=10)
     res = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
-    one_line_error(res, "recording stopped", "disk full", "closed readable")
+    last = one_line_error(res, "recording stopped", "disk full")
     files = sorted(out.glob("*.mcap"))
     assert len(files) == 1 and files[0].stat().st_size <= limit
-    frames = [m for m in iter_messages(files[0]) if m[0].endswith("/sensors/frame")]
+    readable = files[0]
+    if "closed readable" not in last:  # the last whole chunk ended < 50 bytes below the limit: no room for the seal
+        assert "left unfinished (salvage it with `mimir mcap recover`)" in last, last
+        readable = short_dir / "recovered.mcap"
+        recover(files[0], readable)
+    frames = [m for m in iter_messages(readable) if m[0].endswith("/sensors/frame")]
     assert len(frames) > 50, len(frames)
