@@ -7,7 +7,8 @@ BIN := $(VENV)/bin
 EXTRAS := test,onnx,navsim,train
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)
 
-.PHONY: demo test lint install clean checkpoint refresh-replay baselines test-data score-heads
+.PHONY: demo test lint install clean checkpoint refresh-replay baselines test-data score-heads dagger-mimir \
+	dagger-diffusiondrive
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -43,6 +44,31 @@ checkpoint: $(STAMP)
 		--scenarios $(TRAIN_SCENARIOS) --overwrite
 	$(BIN)/mimir checkpoint train --data data/train --out runs/train-tiny --seed 0 \
 		--guidance-epochs 3 --planner-epochs 2
+	$(MAKE) dagger-mimir
+
+# One DAgger round per diffusion row (training/dagger.py, docs/results.md "DAgger"): the round-0 planner of
+# runs/train-tiny drives 200 train-split episodes (its classifier picking), the expert labels every state it
+# visits from a copy of the world (pdm-closed where that copy collides or leaves the road), and the planner is
+# fine-tuned for 700 steps on data/train plus those states, then shipped. The score heads are trained for the
+# new weights afterwards (`make score-heads`).
+DAGGER_SEEDS := 51000:51200
+FINETUNE := --out runs/dagger-tiny --epochs 1 --max-steps 700 --lr 2e-4 --seed 0 --threads 1 --no-progress
+dagger-mimir: $(STAMP)
+	$(BIN)/mimir checkpoint dagger mimir --checkpoint-dir runs/train-tiny --out data/dagger-mimir \
+		--seeds $(DAGGER_SEEDS) --workers 2 --overwrite --no-progress
+	mkdir -p runs/dagger-tiny && cp runs/train-tiny/vocabulary.npz runs/dagger-tiny/
+	$(BIN)/mimir train planner --data data/train,data/dagger-mimir $(FINETUNE) \
+		--init runs/train-tiny/planner.safetensors --goals runs/train-tiny/guidance.safetensors \
+		--goal-share 1 --set infer_steps=1
+	cp runs/dagger-tiny/planner.safetensors checkpoints/tiny/
+
+dagger-diffusiondrive: $(STAMP)
+	$(BIN)/mimir checkpoint dagger diffusiondrive --checkpoint-dir runs/train-tiny --out data/dagger-diffusiondrive \
+		--seeds $(DAGGER_SEEDS) --workers 2 --overwrite --no-progress
+	mkdir -p runs/dagger-tiny && cp runs/train-tiny/vocabulary.npz runs/dagger-tiny/
+	$(BIN)/mimir train baseline diffusiondrive --preset tiny --data data/train,data/dagger-diffusiondrive $(FINETUNE) \
+		--init runs/train-tiny/baseline_diffusiondrive.safetensors --set infer_steps=1
+	cp runs/dagger-tiny/baseline_diffusiondrive.safetensors checkpoints/tiny/
 
 # The diffusion rows' score heads (fast_planner/score_head.py): each planner's own candidates at 4,000 expert states
 # of data/train and at every state of 96 closed-loop rollouts on train seeds (its classifier driving), scored by the
@@ -75,6 +101,7 @@ baselines: $(STAMP)
 	$(BIN)/mimir train baseline mlp $(BASE_ARGS) --epochs 3
 	$(BIN)/mimir train baseline transfuser $(BASE_ARGS) --epochs 2
 	for f in $(BASELINE_FILES); do cp runs/train-tiny/$$f checkpoints/tiny/; done
+	$(MAKE) dagger-diffusiondrive
 
 # The test data of docs/results.md: data/test (64 test-split episodes) and data/test2 (seeds 200064-200191, the
 # samples the targets were checked on).

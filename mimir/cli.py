@@ -43,6 +43,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "training.score_head",
         "train a diffusion planner's per-candidate score head on its own candidates, scored by the world's scorer",
     ),
+    "checkpoint dagger": (
+        "training.dagger",
+        "one DAgger round's data: a planner's own closed-loop states, labelled by pdm-closed, as a dataset",
+    ),
     "checkpoint convert": ("training.checkpoint_cli", "rewrite trusted legacy pickle checkpoints as safetensors"),
     "checkpoint check": ("training.checkpoint_cli", "verify checkpoint files (format, digest, vocabulary)"),
     "onnx export": ("mimir.onnx_export", "export the networks' ONNX graphs for `--runtime onnx` ahead of time"),

@@ -24,6 +24,7 @@ from torch import nn
 from fast_planner.config import PlannerConfig
 from fast_planner.loss import planner_loss
 from fast_planner.model import PLANNER_KIND, PlannerNet
+from modelio.checkpoint import load_weights
 from perception.encoder import prepare_inputs
 from schemas.presets import PRESETS, get_preset
 from slow_guidance.config import GuidanceConfig
@@ -62,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-samples", type=int, default=None, help="use only the first N samples")
     parser.add_argument("--vocab-size", type=int, default=None, help="override the preset's vocabulary size")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/<name>_last.safetensors")
+    parser.add_argument("--init", default=None, metavar="CKPT", help="start from this checkpoint's weights (same "
+                        "network, config and vocabulary; a fine-tune, e.g. a DAgger round: training.dagger); "
+                        "the optimizer and schedule start fresh")
     parser.add_argument("--max-steps", type=int, default=None, help="stop each epoch after N steps (smoke runs)")
     parser.add_argument("--goals", default=None, help="planner: train on this guidance checkpoint's own (mu, b) "
                         "for each sample (precomputed once into OUT/<name>_goals.npz), as Mimir does")
@@ -293,6 +297,19 @@ def build_step(network: str, preset: Any, voc: Vocabulary, overrides: dict
     return cfg, net, PlannerStep(net), PLANNER_KIND, "ade_m"
 
 
+def init_weights(net: nn.Module, config: dict[str, Any], path: Path, kind: str, preset: str, vocab_id: str) -> None:
+    """Load `path`'s weights into `net` for a fine-tune; a checkpoint of another kind, preset, vocabulary or
+    config (keys both have that differ) is one ValueError line."""
+    ck = load_resume(path, kind, preset, vocab_id)
+    theirs = json.loads(json.dumps(ck.get("config") or {}))
+    ours = json.loads(json.dumps(config))
+    differ = sorted(k for k in ours if k in theirs and theirs[k] != ours[k])
+    if differ:
+        shown = ", ".join(f"{k}={theirs[k]!r} there, {ours[k]!r} here" for k in differ[:4])
+        raise ValueError(f"--init {path}: trained with another config ({shown}); use the same --set options")
+    load_weights(net, ck, path)
+
+
 def _train(args: argparse.Namespace, name: str, network: str, overrides: dict, rank: int, world: int,
            device: torch.device) -> int:
     if args.threads > 0:
@@ -322,6 +339,8 @@ def _train(args: argparse.Namespace, name: str, network: str, overrides: dict, r
     if masked and rank == 0:
         print(f"{name}: {args.data} has no BEV map target: map-head losses masked ({', '.join(masked)} = 0)",
               flush=True)
+    if args.init:
+        init_weights(net, cfg.to_dict(), Path(args.init), kind, preset.name, voc.vocab_id)
     step.to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     per_rank = len(train) // world

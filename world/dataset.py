@@ -27,6 +27,7 @@ import os
 import shutil
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -260,9 +261,16 @@ def write_dataset(
     overwrite: bool = False,
     progress: bool = True,
     shard_size: int = SHARD_SIZE,
+    episode_job: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+    job_extra: dict[str, Any] | None = None,
+    manifest_extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Generate the episodes (in parallel: `workers` spawn processes, or the worker WorkerOptions name), write
-    shards, logs and the manifest; returns the manifest (with `_run`: how it ran, not written to disk)."""
+    shards, logs and the manifest; returns the manifest (with `_run`: how it ran, not written to disk).
+
+    `episode_job` (default: the expert's rollout) makes one episode's result from its job dict (plus
+    `job_extra`); a result's `extra` dict goes into its manifest episode entry (training.dagger uses both);
+    `manifest_extra` is merged into the manifest."""
     from tqdm import tqdm
 
     preset = get_preset(preset_name)
@@ -279,7 +287,7 @@ def write_dataset(
         {
             "index": i, "scenario": sc, "seed": seed, "split": split, "duration_s": float(duration_s),
             "density": float(density), "preset": preset.name, "logs_dir": str(root / "logs"),
-        }
+        } | dict(job_extra or {})
         for i, (sc, seed) in enumerate(episodes)
     ]  # fmt: skip
     writer = _ShardWriter(root, fields, shard_size)
@@ -290,7 +298,7 @@ def write_dataset(
                dynamic_ncols=True)
     runner = Runner(options, initializer=_worker_init, label=_episode_label)
     try:
-        for res in runner.map(_episode_job, jobs):
+        for res in runner.map(episode_job or _episode_job, jobs):
             if res["reason"] is not None:
                 dropped.append({k: res[k] for k in ("scenario", "seed", "reason")} | {"message": res.get("message")})
             else:
@@ -300,7 +308,7 @@ def write_dataset(
                     {
                         "scenario": res["scenario"], "seed": res["seed"], "split": split,
                         "n_samples": int(samples["step"].shape[0]), "first_sample": writer.total, "log": res["log"],
-                    }
+                    } | dict(res.get("extra") or {})
                 )  # fmt: skip
                 writer.append(samples)
             bar.update(1)
@@ -324,7 +332,7 @@ def write_dataset(
         "episodes": kept,
         "dropped": dict(sorted(Counter(d["reason"] for d in dropped).items())),
         "dropped_episodes": dropped,
-    }
+    } | dict(manifest_extra or {})
     tmp = root / (MANIFEST + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=1))
     os.replace(tmp, root / MANIFEST)
