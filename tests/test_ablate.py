@@ -153,12 +153,43 @@ def test_goal_response_on_a_tiny_dataset(tmp_path: Path, ck: Path, capsys: pytes
     for b in RESPONSE_B:
         assert np.isfinite(m[f"resp_lat_b{b:g}"][0]) and np.isfinite(m[f"resp_lon_b{b:g}"][0])
     assert "oracle / goal-free" in md and "lat b=0.5" in md and "FDE" in md and "fde_oracle_m" in m
+    assert 0.0 <= m["lat_goals_on_road_share"] <= 1.0 and "drivable area only" in md
+    for rec in m["per_sample"]:
+        if rec["lat_goals_on_road"] == 2:  # both shifted goals on the road: the filtered response is the whole one
+            assert rec["resp_lat_onroad_b0.5"] == pytest.approx(rec["resp_lat_b0.5"])
     rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--planners", "cv",
                    "--json", str(tmp_path / "cv.json")])
     assert rc == 2 and "privileged scene" in capsys.readouterr().err
     rc = cli_main(["ablate", "goal-response", "--data", str(data), "--checkpoint-dir", str(ck), "--lat-shift", "0",
                    "--json", str(tmp_path / "bad.json")])
     assert rc == 2 and "--lat-shift" in capsys.readouterr().err
+
+
+def test_goal_response_on_road_filter_keeps_only_goals_on_the_road() -> None:
+    """A planner that follows a goal only to its left, with only the left goals on the road: the whole lateral
+    response is 0.5, the on-road one 1 (the right goal, off the road and ignored, is left out)."""
+    from training.ablations.goal_response import LAT_SHIFT_M, sample_response
+
+    truth = np.stack([np.linspace(2, 16, 8), np.zeros(8), np.zeros(8)], axis=1)
+
+    class LeftFollower:
+        guided = True
+
+        def guide(self, sample: dict) -> dict:
+            return {"mu": truth[-1, :2], "b": np.ones(2)}
+
+        def plan(self, sample: dict, scene: object, goal: tuple | None) -> np.ndarray:
+            out = truth.copy()
+            if goal is not None and goal[0][1] > 0:
+                out[-1, 1] = goal[0][1]
+            return out
+
+    rec = sample_response(LeftFollower(), {}, truth, on_road=lambda g: bool(g[1] > 0))
+    assert rec["lat_goals_on_road"] == 1
+    assert rec["resp_lat_b0.5"] == pytest.approx(0.5) and rec["resp_lat_onroad_b0.5"] == pytest.approx(1.0)
+    assert LAT_SHIFT_M > 0
+    none = sample_response(LeftFollower(), {}, truth, on_road=lambda g: False)
+    assert none["lat_goals_on_road"] == 0 and np.isnan(none["resp_lat_onroad_b1"])
 
 
 def test_markdown_handles_missing_values() -> None:

@@ -7,12 +7,15 @@ For each sample of a dataset and each planner:
   bootstrap 95% interval, and the paired differences;
 - the goal response: the oracle goal is moved sideways by +-LAT_SHIFT_M and forward/back by +-LON_SHIFT_M, and the
   plan end's shift along that axis per metre of goal shift is measured at each b in RESPONSE_B (the same b on both
-  axes). 1 = the plan ends where the goal moved to, 0 = the goal is ignored.
+  axes). 1 = the plan ends where the goal moved to, 0 = the goal is ignored. The lateral response is also reported
+  over the shifted goals that lie on the true drivable area only (`resp_lat_onroad_b*`): where a goal moved off the
+  road is not followed, staying on the road and following the goal pull apart, and the two are told apart.
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -38,8 +41,11 @@ def _errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 
 
 def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray, lat_shift_m: float = LAT_SHIFT_M,
-                    lon_shift_m: float = LON_SHIFT_M) -> dict[str, Any]:
-    """ADE goal-free / oracle / guidance and the per-metre end shifts of one sample (see the module docstring)."""
+                    lon_shift_m: float = LON_SHIFT_M,
+                    on_road: Callable[[np.ndarray], bool] | None = None) -> dict[str, Any]:
+    """ADE goal-free / oracle / guidance and the per-metre end shifts of one sample (see the module docstring).
+    `on_road(goal_xy)` (ego frame) says whether a shifted goal lies on the drivable area; with it, the lateral
+    response over the on-road shifted goals is added (NaN when neither lies on the road)."""
     def plan(goal: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
         return check_poses(pl.plan(sample, None, goal))
 
@@ -51,6 +57,10 @@ def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray, l
     out["ade_oracle"], out["fde_oracle"] = _errors(plan((end, np.full(2, ORACLE_B))), truth)
     g = pl.guide(sample)
     out["ade_guidance"], out["fde_guidance"] = _errors(plan((np.asarray(g["mu"]), np.asarray(g["b"]))), truth)
+    lat_on = None
+    if on_road is not None:
+        lat_on = [bool(on_road(end + np.array([0.0, sign * lat_shift_m]))) for sign in (1.0, -1.0)]
+        out["lat_goals_on_road"] = int(sum(lat_on))
     for b in RESPONSE_B:
         bb = np.full(2, b)
         base = plan((end, bb))[-1, :2]
@@ -61,7 +71,28 @@ def sample_response(pl: Any, sample: dict[str, np.ndarray], truth: np.ndarray, l
                 goal[axis] += sign * shift
                 moved.append((plan((goal, bb))[-1, axis] - base[axis]) / (sign * shift))
             out[f"resp_{name}_b{b:g}"] = float(np.mean(moved))
+            if name == "lat" and lat_on is not None:
+                kept = [m for m, ok in zip(moved, lat_on, strict=True) if ok]
+                out[f"resp_lat_onroad_b{b:g}"] = float(np.mean(kept)) if kept else float("nan")
     return out
+
+
+def goal_on_road(reader: SampleReader, sample: dict[str, np.ndarray], logs: dict[int, Any]
+                 ) -> Callable[[np.ndarray], bool]:
+    """Whether an ego-frame goal of `sample` lies on its episode's true drivable area (logs cached per episode)."""
+    from schemas.geometry import relative_to_absolute
+
+    ep = int(sample["episode"])
+    if ep not in logs:
+        logs[ep] = reader.log(ep)
+    log = logs[ep]
+    pose = np.asarray(log.ego[int(sample["step"]), :3], np.float64)
+
+    def check(goal_xy: np.ndarray) -> bool:
+        world = relative_to_absolute(pose, np.array([[float(goal_xy[0]), float(goal_xy[1]), 0.0]]))
+        return bool(log.geometry.in_drivable(world[:, :2])[0])
+
+    return check
 
 
 def _ratio_ci(num: np.ndarray, den: np.ndarray, seed: int = 0, n_boot: int = 2000) -> tuple[float, float, float]:
@@ -97,10 +128,12 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
         if not pl.uses_sample:
             raise ValueError(f"planner {name!r} plans from the privileged scene, not from sensors: no goal to follow")
         recs = []
+        logs: dict[int, Any] = {}
         for i in tqdm(idx, desc=f"goal-response {name}", disable=args.no_progress, dynamic_ncols=True):
             s = reader[i]
             sample = {k: s[k] for k in ("camera", "lidar_bev", "ego_status")}
-            recs.append(sample_response(pl, sample, np.asarray(s["trajectory"], np.float64), lat, lon))
+            recs.append(sample_response(pl, sample, np.asarray(s["trajectory"], np.float64), lat, lon,
+                                        goal_on_road(reader, s, logs)))
         row: dict[str, Any] = {"n": len(recs), "per_sample": recs}
         for err in ("ade", "fde"):
             none = np.array([r[f"{err}_none"] for r in recs])
@@ -113,7 +146,12 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
                     row[f"{key}_over_none"] = _ratio_ci(v, none)
             for key in recs[0]:
                 if key.startswith("resp_"):
-                    row[key] = _mean_ci(np.array([r[key] for r in recs]))
+                    v = np.array([r[key] for r in recs], np.float64)
+                    row[key] = _mean_ci(v[np.isfinite(v)]) if np.isfinite(v).any() else (float("nan"), 0.0)
+                    if key.startswith("resp_lat_onroad_"):
+                        row[f"n_{key}"] = int(np.isfinite(v).sum())
+            if "lat_goals_on_road" in recs[0]:
+                row["lat_goals_on_road_share"] = float(np.mean([r["lat_goals_on_road"] for r in recs]) / 2)
         report["rows"][name] = row
     return report
 
@@ -146,4 +184,13 @@ def markdown(report: dict[str, Any]) -> list[str]:
             continue
         cells = [_ci(r[f"resp_{ax}_b{b:g}"]) for ax in ("lat", "lon") for b in bs]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    onroad = {n: r for n, r in report["rows"].items() if f"resp_lat_onroad_b{bs[0]:g}" in r}
+    if onroad:
+        lines += ["", "Lateral response over the shifted goals on the true drivable area only (n = samples with at "
+                  "least one of the two on the road)", "",
+                  "| planner | shifted goals on the road | " + " | ".join(f"lat b={b:g} (n)" for b in bs) + " |",
+                  "|---|---|" + "---|" * len(bs)]
+        for name, r in onroad.items():
+            cells = [f"{_ci(r[f'resp_lat_onroad_b{b:g}'])} ({r[f'n_resp_lat_onroad_b{b:g}']})" for b in bs]
+            lines.append(f"| {name} | {r['lat_goals_on_road_share']:.2f} | " + " | ".join(cells) + " |")
     return lines
