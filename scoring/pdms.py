@@ -8,11 +8,12 @@ traffic lights, so no red-light polygon can ever be entered.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
 from scoring import metrics as m
+from scoring.reactive import reactive_agents
 from scoring.reference import reference_states
 from scoring.rollout import PLAN_INTERVAL_S, RawMetrics, as_batch, ego_progress, raw_metrics, simulate_plans
 from scoring.scene import ScoringScene
@@ -60,13 +61,34 @@ def reference_progress(scene: ScoringScene) -> tuple[float, float]:
 
 
 def human_metrics(scene: ScoringScene) -> RawMetrics | None:
-    """The human filter's run (ref. 3.7): the logged future, simulated and scored alone, without history."""
+    """The human filter's run (ref. 3.7): the logged future, simulated and scored alone, without history
+    (with reactive traffic, against the traffic's reaction to the human's run, as upstream)."""
     if scene.synthetic or scene.expert_poses is None:
         return None
     if "human" not in scene.cache:
         states = simulate_plans(scene, scene.expert_poses[None])
-        scene.cache["human"] = raw_metrics(scene, states, with_history=False)
+        view = with_agents(scene, reactive_agents(scene, states)[0]) if scene.mode.reactive_traffic else scene
+        scene.cache["human"] = raw_metrics(view, states, with_history=False)
     return scene.cache["human"]  # type: ignore[return-value]
+
+
+def with_agents(scene: ScoringScene, agents: np.ndarray) -> ScoringScene:
+    """`scene` with other agent rows (one plan's reactive traffic) and a fresh cache for their boxes."""
+    return replace(scene, agents=agents, cache={})
+
+
+def _reactive_raw(scene: ScoringScene, states: np.ndarray) -> tuple[RawMetrics, np.ndarray, np.ndarray]:
+    """Raw metrics of B plans, each against the traffic's reaction to it, and the reference's masked progress
+    (v1, v2) in that same traffic: upstream scores PDM-Closed next to the agent in the agent's environment."""
+    ref = reference_states(scene)
+    agents = reactive_agents(scene, states)
+    plans, ref1, ref2 = [], np.zeros(states.shape[0]), np.zeros(states.shape[0])
+    for i in range(states.shape[0]):
+        raw = raw_metrics(with_agents(scene, agents[i]), np.concatenate([states[i : i + 1], ref]))
+        plans.append(raw)
+        ref1[i], ref2[i] = raw.progress[1] * raw.mult_v1[1], raw.progress[1] * raw.mult_v2[1]
+    joined = RawMetrics(**{f.name: np.array([getattr(r, f.name)[0] for r in plans]) for f in fields(RawMetrics)})
+    return joined, ref1, ref2
 
 
 def score_many(scene: ScoringScene, poses_list: list[np.ndarray] | np.ndarray,
@@ -77,9 +99,13 @@ def score_many(scene: ScoringScene, poses_list: list[np.ndarray] | np.ndarray,
     if previous_poses is not None and len(previous_poses) != batch.shape[0]:
         raise ValueError(f"previous_poses has {len(previous_poses)} entries for {batch.shape[0]} plans")
     states = simulate_plans(scene, batch, interval_s)
-    raw = raw_metrics(scene, states)
-    ref1, ref2 = reference_progress(scene)
-    ep1, ep2 = ego_progress(raw, ref1, ref2)
+    if scene.mode.reactive_traffic:
+        raw, ref1_b, ref2_b = _reactive_raw(scene, states)
+        ep1, ep2 = ego_progress(raw, ref1_b, ref2_b)
+    else:
+        raw = raw_metrics(scene, states)
+        ref1, ref2 = reference_progress(scene)
+        ep1, ep2 = ego_progress(raw, ref1, ref2)
     ec = np.full(batch.shape[0], np.nan)
     if previous_poses is not None and any(p is not None for p in previous_poses):
         if scene.prev_state is None:

@@ -89,8 +89,10 @@ def raw_metrics(scene: ScoringScene, states: np.ndarray, with_history: bool = Tr
     )
 
 
-def ego_progress(raw: RawMetrics, ref_masked_v1: float, ref_masked_v2: float) -> tuple[np.ndarray, np.ndarray]:
-    """EP v1 (masked, ref. 2.4) and v2 (unmasked, clipped, ref. 3.4) against the reference's masked progress."""
+def ego_progress(raw: RawMetrics, ref_masked_v1: float | np.ndarray, ref_masked_v2: float | np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """EP v1 (masked, ref. 2.4) and v2 (unmasked, clipped, ref. 3.4) against the reference's masked progress
+    (one per scene, or one per plan where each plan has its own reactive traffic)."""
     masked1 = raw.progress * raw.mult_v1
     mx1 = np.maximum(ref_masked_v1, masked1)
     ep1 = np.where(mx1 > m.PROGRESS_THRESHOLD_M, masked1 / np.maximum(mx1, 1e-9), np.where(raw.mult_v1 > 0, 1.0, 0.0))

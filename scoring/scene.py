@@ -55,11 +55,13 @@ class ScoringMode:
     axles are NAVSIM's either way). `ttc_junction_at_rear_axle`: TTC's "ego in an intersection" test at the rear
     axle, as NAVSIM, instead of the box centre. `ddc_lane_direction`: the world's extra ONCOMING_TRAFFIC test (the
     centre in an on-route lane whose direction is against the motion); off is NAVSIM's rule (centre outside every
-    on-route lane)."""
+    on-route lane). `reactive_traffic`: NAVSIM v2's reactive traffic instead of log replay: the vehicles present
+    at t = 0 drive their logged paths under IDM and react to each scored plan (scoring/reactive.py)."""
 
     pacifica_box: bool = False
     ttc_junction_at_rear_axle: bool = False
     ddc_lane_direction: bool = True
+    reactive_traffic: bool = False
 
     @property
     def name(self) -> str:
@@ -72,14 +74,15 @@ class ScoringMode:
     def as_dict(self) -> dict[str, object]:
         return {"name": self.name, "pacifica_box": self.pacifica_box,
                 "ttc_junction_at_rear_axle": self.ttc_junction_at_rear_axle,
-                "ddc_lane_direction": self.ddc_lane_direction}
+                "ddc_lane_direction": self.ddc_lane_direction, "reactive_traffic": self.reactive_traffic}
 
 
 # option name -> (field, its upstream-exact value)
 SCORING_OPTIONS = {"pacifica": ("pacifica_box", True), "ttc-rear-axle": ("ttc_junction_at_rear_axle", True),
-                   "ddc-navsim": ("ddc_lane_direction", False)}
+                   "ddc-navsim": ("ddc_lane_direction", False), "reactive": ("reactive_traffic", True)}
 WORLD_SCORING = ScoringMode()
-UPSTREAM_SCORING = ScoringMode(pacifica_box=True, ttc_junction_at_rear_axle=True, ddc_lane_direction=False)
+UPSTREAM_SCORING = ScoringMode(pacifica_box=True, ttc_junction_at_rear_axle=True, ddc_lane_direction=False,
+                               reactive_traffic=True)
 
 
 def scoring_mode(spec: str | ScoringMode | None) -> ScoringMode:

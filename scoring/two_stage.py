@@ -3,10 +3,10 @@
 Stage 1 scores the real frame at `step` and its predecessor 0.5 s earlier. NAVSIM's stage 2 uses synthetic
 follow-up frames rendered 4 s (and 3.5 s) later around pre-computed rollouts; we build them from the
 stage-1 outcome: the simulated state of the submitted plan at 4.0 s (now_k) and 3.5 s (prev_k), perturbed
-laterally and in speed, with the log's agents replayed from that time (non-reactive; NAVSIM uses reactive
-IDM here) and a fresh map/centreline/reference per synthetic frame. Each pair is weighted by the Gaussian
-(sigma^2 = 0.1 m^2) of the distance between its start and the submitted plan's planned end point, uniform
-when those weights underflow.
+laterally and in speed, with the log's agents from that time (replayed by default; with the `reactive` scoring
+option, IDM in both stages as NAVSIM) and a fresh map/centreline/reference per synthetic frame. Each pair is
+weighted by the Gaussian (sigma^2 = 0.1 m^2) of the distance between its start and the submitted plan's
+planned end point, uniform when those weights underflow.
 """
 
 from __future__ import annotations
