@@ -22,11 +22,11 @@ from world.logs import rollout_episode
 def test_modes_parse_and_name_themselves() -> None:
     assert scoring_mode(None) is WORLD_SCORING and scoring_mode("world").name == "world"
     up = scoring_mode("upstream")
-    assert up == UPSTREAM_SCORING and (up.pacifica_box, up.ttc_junction_at_rear_axle, up.ddc_lane_direction) == (
-        True, True, False)
+    assert up == UPSTREAM_SCORING and (up.pacifica_box, up.ttc_junction_at_rear_axle, up.ddc_lane_direction,
+                                       up.reactive_traffic) == (True, True, False, True)
     one = scoring_mode("pacifica")
     assert one == ScoringMode(pacifica_box=True) and one.name == "pacifica" and scoring_mode(one.name) == one
-    assert scoring_mode("ddc-navsim,ttc-rear-axle,pacifica") == UPSTREAM_SCORING
+    assert scoring_mode("ddc-navsim,ttc-rear-axle,pacifica,reactive") == UPSTREAM_SCORING
     with pytest.raises(ValueError, match="unknown scoring option 'moon'"):
         scoring_mode("pacifica,moon")
 
@@ -75,6 +75,7 @@ def test_eval_and_calibrate_json_state_the_scoring_mode(tmp_path: Path) -> None:
                  "--json", str(out), "--no-progress"]) == 0
     rep = json.loads(out.read_text())
     assert rep["scoring"] == UPSTREAM_SCORING.as_dict() and rep["scoring"]["name"] == "upstream"
+    assert rep["scoring"]["reactive_traffic"] is True
     cal = tmp_path / "cal.json"
     assert main(["world", "calibrate", "--scenarios", "highway", "--episodes", "1", "--duration", "8",
                  "--workers", "1", "--scoring", "pacifica", "--json", str(cal)]) == 0
