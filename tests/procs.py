@@ -54,15 +54,21 @@ def _socket_inodes(pid: int) -> set[str]:
     return inodes
 
 
+def hex_ip(ip_hex: str) -> str:
+    """An address as /proc/net/{tcp,udp}[6] writes it (hex, host byte order per 32-bit word), as text."""
+    if len(ip_hex) == 8:
+        return socket.inet_ntop(socket.AF_INET, bytes.fromhex(ip_hex)[::-1])
+    raw = bytes.fromhex(ip_hex)
+    return socket.inet_ntop(socket.AF_INET6, b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4)))
+
+
+def is_loopback(ip: str) -> bool:
+    return ip.startswith("127.") or ip == "::1" or ip.startswith("::ffff:127.")
+
+
 def _hex_addr(addr: str) -> str:
     ip_hex, port_hex = addr.split(":")
-    port = int(port_hex, 16)
-    if len(ip_hex) == 8:
-        ip = socket.inet_ntop(socket.AF_INET, bytes.fromhex(ip_hex)[::-1])
-    else:
-        raw = bytes.fromhex(ip_hex)
-        ip = socket.inet_ntop(socket.AF_INET6, b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4)))
-    return f"{ip}:{port}"
+    return f"{hex_ip(ip_hex)}:{int(port_hex, 16)}"
 
 
 def inet_sockets(pid: int) -> list[tuple[str, str, str, str]]:
@@ -81,14 +87,44 @@ def inet_sockets(pid: int) -> list[tuple[str, str, str, str]]:
     return found
 
 
+def listening_sockets(pids: set[int]) -> list[tuple[int, str, int]]:
+    """(pid, address, port) of every listening TCP socket and every UDP socket of the processes, by inode."""
+    out = []
+    for pid in pids:
+        for proto, local, _remote, state in inet_sockets(pid):
+            if proto.startswith("udp") or state == "0A":  # TCP_LISTEN
+                ip, port = local.rsplit(":", 1)
+                out.append((pid, ip, int(port)))
+    return out
+
+
+def descendants(root: int) -> set[int]:
+    """root and every process below it (from /proc's parent links)."""
+    parent: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            parent[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out, frontier = {root}, [root]
+    while frontier:
+        p = frontier.pop()
+        kids = [c for c, pp in parent.items() if pp == p and c not in out]
+        out.update(kids)
+        frontier += kids
+    return out
+
+
 def non_loopback(sockets: list[tuple[str, str, str, str]]) -> list[tuple[str, str, str, str]]:
     """Sockets bound to or talking to anything but loopback, and any UDP socket at all (multicast scouting)."""
     bad = []
     for proto, local, remote, state in sockets:
         lip = local.rsplit(":", 1)[0]
         rip = remote.rsplit(":", 1)[0]
-        loop = lip.startswith("127.") or lip == "::1" or lip.startswith("::ffff:127.")
-        rloop = rip.startswith("127.") or rip in ("::1", "0.0.0.0", "::") or rip.startswith("::ffff:127.")
+        loop = is_loopback(lip)
+        rloop = is_loopback(rip) or rip in ("0.0.0.0", "::")
         if proto.startswith("udp") or not loop or not rloop:
             bad.append((proto, local, remote, state))
     return bad

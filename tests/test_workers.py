@@ -17,6 +17,7 @@ import pytest
 
 from mimir.cli import main as cli_main
 from runtime.workers import JobFailed, Runner, WorkerOptions, WorkerSetupError, import_ray
+from tests.procs import descendants, hex_ip, is_loopback, listening_sockets
 from tests.worker_items import items, square
 from training import jobs
 
@@ -155,70 +156,6 @@ def test_eval_json_is_identical_on_a_local_ray(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ loopback only
-def listening_sockets(pids: set[int]) -> list[tuple[int, str, int]]:
-    """(pid, address, port) of every listening TCP socket and bound UDP socket of the processes, by inode."""
-    table: dict[str, tuple[str, int]] = {}
-    for name in ("tcp", "tcp6", "udp", "udp6"):
-        try:
-            lines = Path(f"/proc/net/{name}").read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            f = line.split()
-            if name.startswith("tcp") and f[3] != "0A":  # TCP_LISTEN
-                continue
-            hexip, hexport = f[1].split(":")
-            table[f[9]] = (_ip(hexip), int(hexport, 16))
-    out = []
-    for pid in pids:
-        try:
-            fds = os.listdir(f"/proc/{pid}/fd")
-        except OSError:
-            continue
-        for fd in fds:
-            try:
-                link = os.readlink(f"/proc/{pid}/fd/{fd}")
-            except OSError:
-                continue
-            if link.startswith("socket:[") and link[8:-1] in table:
-                out.append((pid, *table[link[8:-1]]))
-    return out
-
-
-def _ip(hexip: str) -> str:
-    raw = bytes.fromhex(hexip)
-    if len(raw) == 4:
-        return ".".join(str(b) for b in raw[::-1])
-    words = [raw[i:i + 4][::-1] for i in range(0, 16, 4)]
-    six = b"".join(words)
-    if six[:12] == b"\x00" * 10 + b"\xff\xff":  # IPv4-mapped
-        return ".".join(str(b) for b in six[12:])
-    return ":".join(six[i:i + 2].hex() for i in range(0, 16, 2))
-
-
-def is_loopback(ip: str) -> bool:
-    return ip.startswith("127.") or ip == "0000:0000:0000:0000:0000:0000:0000:0001"
-
-
-def descendants(root: int) -> set[int]:
-    """root and every process below it (from /proc's parent links)."""
-    parent: dict[int, int] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                stat = Path(f"/proc/{entry}/stat").read_text()
-            except OSError:
-                continue
-            parent[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
-    out, frontier = {root}, [root]
-    while frontier:
-        p = frontier.pop()
-        kids = [c for c, pp in parent.items() if pp == p and c not in out]
-        out.update(kids)
-        frontier += kids
-    return out
-
-
 def test_socket_listing_sees_a_wildcard_bind() -> None:
     """The checker below can fail: a socket bound to every interface shows up as non-loopback."""
     import socket
@@ -303,7 +240,7 @@ def test_two_node_cluster_joined_by_address_is_loopback_only(tmp_path: Path) -> 
     assert out["info"]["nodes"] == 2 and out["info"]["workers"] == 2
     listening = {line.strip() for line in (tmp_path / "listening.txt").read_text().splitlines() if line.strip()}
     assert len(listening) >= 4, listening  # GCS, two raylets, workers at least
-    bad = [a for a in listening if not is_loopback(_ip(a.split(":")[0]))]
+    bad = [a for a in listening if not is_loopback(hex_ip(a.split(":")[0]))]
     assert not bad, f"cluster sockets on non-loopback addresses: {bad}"
 
 
