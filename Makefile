@@ -34,7 +34,7 @@ clean:
 
 # Reproduce the shipped tiny checkpoint (seed 0): dataset of ~25k train samples from 860 expert episodes, then
 # guidance (3 epochs), then the planner (2 epochs) on that guidance's own goals, one DDIM step (1 thread each), then
-# copied to checkpoints/tiny/. It first installs the exact versions of constraints.txt (the reference environment):
+# copied to checkpoints/tiny/, then one DAgger round of the planner (dagger-mimir below). It first installs the exact versions of constraints.txt (the reference environment):
 # the dataset's warps (opencv) and the weights (torch, numpy, scikit-learn) depend on them.
 # See docs/results.md for timings.
 TRAIN_SCENARIOS := highway,merge,exit,roundabout,intersection,racetrack,two-way
