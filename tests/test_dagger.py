@@ -72,6 +72,9 @@ def test_dagger_cli_rejects_unknown_and_rule_based_planners(tmp_path, capsys) ->
     for name, says in (("nosuch", "unknown planner 'nosuch'"), ("pdm-closed", "rule-based")):
         assert main(["checkpoint", "dagger", name, "--out", str(tmp_path / "d"), "--seeds", "61000:61002"]) == 2
         assert says in capsys.readouterr().err
+    assert main(["checkpoint", "dagger", "mimir", "--out", str(tmp_path / "d"), "--seeds", "61000:61002",
+                 "--checkpoint-dir", str(tmp_path / "none")]) == 2
+    assert "none" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
 
 

@@ -76,6 +76,18 @@ def dagger_episode_job(job: dict[str, Any]) -> dict[str, Any]:
     recover from far off its lane (a roundabout exit it missed), pdm-closed steers back to the route."""
     import torch
 
+    torch.set_num_threads(1)  # parallelism comes from the worker processes
+    result: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"]}
+    try:
+        return _dagger_episode(job, result)
+    except (FileNotFoundError, ImportError):
+        raise  # a missing checkpoint or package fails every episode: stop with its one line
+    except Exception as exc:  # a world bug for one seed must not lose the whole round; it is counted
+        result.update(reason=f"error:{type(exc).__name__}", message=str(exc)[:300])
+        return result
+
+
+def _dagger_episode(job: dict[str, Any], result: dict[str, Any]) -> dict[str, Any]:
     from fast_planner.goal_cache import GoalCache
     from fast_planner.step import plan_frame
     from runtime.stats import NodeStats
@@ -85,8 +97,6 @@ def dagger_episode_job(job: dict[str, Any]) -> dict[str, Any]:
     from world.dataset import episode_samples
     from world.episode import ClosedLoopEpisode
 
-    torch.set_num_threads(1)  # parallelism comes from the worker processes
-    result: dict[str, Any] = {"index": job["index"], "scenario": job["scenario"], "seed": job["seed"]}
     planner = get_planner(job["planner"], job["checkpoint_dir"], "cpu")
     preset = get_preset(job["preset"])
     ep = ClosedLoopEpisode(job["scenario"], job["seed"], preset.sensors, job["duration_s"], job["density"],
@@ -151,7 +161,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from training.planners import SCENE_PLANNERS, canonical_name, split_variant
+    from training.planners import SCENE_PLANNERS, canonical_name, load_planner_by_name, split_variant
     from training.score_head import DIFFUSION_ROWS
     from world.dataset import plan_episodes, write_dataset
 
@@ -160,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
     if base in SCENE_PLANNERS:
         raise ValueError(f"{base} is a rule-based planner; DAgger rolls out a learned one")
     name = f"{args.name}@head=0" if base in DIFFUSION_ROWS and "head" not in opts else args.name
+    load_planner_by_name(name, args.checkpoint_dir)  # a missing or broken checkpoint: one line, before any episode
     episodes = plan_episodes("train", args.episodes, parse_seeds(args.seeds), parse_scenarios(args.scenarios))
     extra_job = {"planner": name, "checkpoint_dir": args.checkpoint_dir, "labeller": args.labeller}
     manifest = write_dataset(
