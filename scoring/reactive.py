@@ -185,6 +185,14 @@ def _ego_track(states: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([states, extra], axis=1)
 
 
+def _agent_rows(setup: ReactiveSetup, pose: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """(B, A, 3) path poses and (B, A) speeds -> (B, A, 6) agent rows in the scene's layout (x, y, heading, speed,
+    length, width)."""
+    shape = vel.shape
+    return np.concatenate([pose, vel[..., None], np.broadcast_to(setup.length, shape)[..., None],
+                           np.broadcast_to(setup.width, shape)[..., None]], axis=-1)
+
+
 def reactive_agents(scene: ScoringScene, states: np.ndarray) -> np.ndarray:
     """(B, 41, 11) simulated rear-axle ego states -> (B, F, N, 6) agent rows with IDM vehicles (F, N as scene.agents).
 
@@ -224,10 +232,7 @@ def reactive_agents(scene: ScoringScene, states: np.ndarray) -> np.ndarray:
         ego_c = track_c[:, k - 1]  # (B, 4, 2)
         ego_center = ego_c.mean(axis=1)
         alive &= np.hypot(pose[..., 0] - ego_center[:, None, 0], pose[..., 1] - ego_center[:, None, 1]) <= RADIUS_M
-        rows = np.concatenate([pose[..., :2], pose[..., 2:], vel[..., None],
-                               np.broadcast_to(setup.length, (b, a))[..., None],
-                               np.broadcast_to(setup.width, (b, a))[..., None]], axis=-1)
-        ag_c = agent_corners(rows)  # (B, A, 4, 2)
+        ag_c = agent_corners(_agent_rows(setup, pose, vel))  # (B, A, 4, 2)
         objs = np.concatenate([ego_c[:, None], ag_c], axis=1)  # (B, 1 + A, 4, 2): ego first
         s, lat = _frenet(setup, objs.reshape(b, -1, 2))
         s = s.reshape(b, a, 1 + a, 4)
@@ -252,8 +257,7 @@ def reactive_agents(scene: ScoringScene, states: np.ndarray) -> np.ndarray:
         prog = np.minimum(prog + SIM_DT_S * vel, setup.length_path[None])
         vel = np.maximum(vel + SIM_DT_S * acc, 0.0)
         pose = _poses_at(setup, prog)
-        frame = np.concatenate([pose, vel[..., None], np.broadcast_to(setup.length, (b, a))[..., None],
-                                np.broadcast_to(setup.width, (b, a))[..., None]], axis=-1)
+        frame = _agent_rows(setup, pose, vel)
         frame[..., 2] = wrap_angle(frame[..., 2])
         frame[~alive] = np.nan
         out[:, k, setup.cols] = frame

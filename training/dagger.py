@@ -88,32 +88,29 @@ def dagger_episode_job(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _dagger_episode(job: dict[str, Any], result: dict[str, Any]) -> dict[str, Any]:
-    from fast_planner.goal_cache import GoalCache
-    from fast_planner.step import plan_frame
     from runtime.stats import NodeStats
     from schemas.presets import get_preset
-    from training.planners import StepPlanner, get_planner, guide_step
+    from training.planners import StepPlanner, drive_closed_episode, get_planner
     from world import logs
     from world.dataset import episode_samples
-    from world.episode import ClosedLoopEpisode
+    from world.episode import TICKS_PER_FRAME, ClosedLoopEpisode
 
     planner = get_planner(job["planner"], job["checkpoint_dir"], "cpu")
     preset = get_preset(job["preset"])
     ep = ClosedLoopEpisode(job["scenario"], job["seed"], preset.sensors, job["duration_s"], job["density"],
                            episode=job["index"])
     counters: dict[str, int] = {}
-    model = StepPlanner(planner, counters)
-    cache = GoalCache(planner.vocabulary, planner.vocab_id, extension=EXTENSION) if planner.guided else None
-    hook = NodeStats("dagger")
     expert_labels: dict[int, tuple[np.ndarray, bool]] = {}
-    while not ep.done:
-        frame, _truth = ep.frame_messages()
-        if job["labeller"] == "expert":
-            expert_labels[ep.log_step] = expert_label(ep.sim)
-        if cache is not None and frame.frame_id % EVERY_K == 0:
-            guide_step(cache, planner, frame, counters, hook)
-        ep.take_plan(plan_frame(model, cache, frame, hook, source="dagger"))
-        ep.advance()
+    stride = TICKS_PER_FRAME  # 10 Hz log steps per 2 Hz frame, the dataset's sample spacing
+    first = (preset.history_frames - 1) * stride  # world.dataset.sample_steps: only these states become samples
+    last = ep.n_frames * stride - preset.horizon_poses * stride
+
+    def label(step: int) -> None:
+        if job["labeller"] == "expert" and first <= step <= last:
+            expert_labels[step] = expert_label(ep.sim)
+
+    drive_closed_episode(ep, planner, StepPlanner(planner, counters), NodeStats("dagger"), counters, EVERY_K,
+                         EXTENSION, "dagger", label)
     log = ep.episode_log()
     samples = episode_samples(log, preset)
     if samples["step"].shape[0] == 0:

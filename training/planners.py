@@ -453,3 +453,23 @@ def guide_step(cache: GoalCache, planner: EvalPlanner, frame: SensorFrame, count
         cache.update_guidance(guidance_sample(compute_guidance(StepGuidance(planner), frame, hook)))
     except ValueError:
         counters["invalid_guidance"] = counters.get("invalid_guidance", 0) + 1
+
+
+def drive_closed_episode(ep: Any, planner: EvalPlanner, model: Any, hook: Instrument, counters: dict[str, int],
+                         every_k: int, extension: str, source: str,
+                         after_plan: Callable[[int], None] | None = None) -> None:
+    """Drive a world.episode.ClosedLoopEpisode to its end with the live steps: the guidance step every k-th frame
+    into a goal cache, the planner step (`model`) every frame. `after_plan(log_step)` runs once the frame's plan is
+    taken and before the world moves, so it sees the state the plan was made at (training data from the planner's
+    own states: training.score_head, training.dagger)."""
+    cache = None
+    if planner.guided and planner.vocabulary is not None:
+        cache = GoalCache(planner.vocabulary, planner.vocab_id, extension=extension)
+    while not ep.done:
+        frame, _truth = ep.frame_messages()
+        if cache is not None and frame.frame_id % every_k == 0:
+            guide_step(cache, planner, frame, counters, hook)
+        ep.take_plan(plan_frame(model, cache, frame, hook, source=source))
+        if after_plan is not None:
+            after_plan(ep.log_step)
+        ep.advance()

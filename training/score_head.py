@@ -147,12 +147,10 @@ class _RecordingModel:
 def closed_states_job(job: dict[str, Any]) -> dict[str, Any]:
     """One closed-loop episode of the planner; its candidates at every visited state, scored after the episode
     against what the traffic did (the same steps the live nodes run: training.evaluate.closed_job)."""
-    from fast_planner.goal_cache import GoalCache
-    from fast_planner.step import plan_frame
     from runtime.stats import NodeStats
     from schemas.presets import get_preset
     from scoring.scene import FUTURE_FRAMES
-    from training.planners import get_planner, guide_step
+    from training.planners import drive_closed_episode, get_planner
     from world.episode import ClosedLoopEpisode
 
     planner = get_planner(job["planner"], job["checkpoint_dir"], "cpu")
@@ -160,19 +158,13 @@ def closed_states_job(job: dict[str, Any]) -> dict[str, Any]:
     spec = get_preset(planner.preset or "tiny").sensors
     ep = ClosedLoopEpisode(job["scenario"], job["seed"], spec, CLOSED_DURATION_S, 1.0, episode=job["index"])
     model = _RecordingModel(planner)
-    cache = GoalCache(planner.vocabulary, planner.vocab_id, extension="dac") if planner.guided else None
-    hook, counters = NodeStats("score-head"), {}
     visited: list[tuple[int, dict[str, Any]]] = []
-    while not ep.done:
-        frame, _truth = ep.frame_messages()
-        if cache is not None and frame.frame_id % CLOSED_EVERY_K == 0:
-            guide_step(cache, planner, frame, counters, hook)
-        step = ep.log_step
-        plan = plan_frame(model, cache, frame, hook, source="score-head")
+
+    def keep(step: int) -> None:
         if model.last is not None:
             visited.append((step, model.last))
-        ep.take_plan(plan)
-        ep.advance()
+
+    drive_closed_episode(ep, planner, model, NodeStats("score-head"), {}, CLOSED_EVERY_K, "dac", "score-head", keep)
     log = ep.episode_log()
     out: dict[str, list[np.ndarray]] = {"bev": [], "cands": [], "cls": [], "ego_status": [], "targets": []}
     for step, rec in visited:
