@@ -8,6 +8,7 @@ from perception.encoder import PerceptionBackedConfig, PerceptionConfig
 from schemas.presets import Preset
 
 DISTRIBUTIONS = ("laplace", "gaussian")
+DAC_TARGETS = ("bev", "map")
 
 
 @dataclass
@@ -24,6 +25,9 @@ class GuidanceConfig(PerceptionBackedConfig):
     select_dac_weight: float = 1.0
     pred_goal_prob: float = 0.5  # training: share of samples refining the scorer's own (detached) goal
     dropout: float = 0.1
+    # what the DAC head learns: "bev", the footprint on the BEV raster's road cells; "map", the footprint inside
+    # the world's exact drivable area (the episode logs' map, training.data.map_dac_targets)
+    dac_target: str = "bev"
     # loss weights
     w_dis: float = 1.0
     w_dac: float = 1.0
@@ -36,6 +40,8 @@ class GuidanceConfig(PerceptionBackedConfig):
     def __post_init__(self) -> None:
         if self.distribution not in DISTRIBUTIONS:
             raise ValueError(f"distribution must be one of {DISTRIBUTIONS}, got {self.distribution!r}")
+        if self.dac_target not in DAC_TARGETS:
+            raise ValueError(f"dac_target must be one of {DAC_TARGETS}, got {self.dac_target!r}")
         if self.vocab_size < 2:
             raise ValueError(f"vocab_size must be >= 2, got {self.vocab_size}")
 

@@ -32,18 +32,27 @@ def distance_targets(vocab_xy: torch.Tensor, goal_xy: torch.Tensor) -> torch.Ten
     return F.softmax(-torch.cdist(goal_xy, vocab_xy) ** 2, dim=-1)
 
 
-def dac_targets(vocab: torch.Tensor, bev_semantic: torch.Tensor, x_range: tuple[float, float],
-                y_range: tuple[float, float]) -> torch.Tensor:
-    """1 where the ego footprint (centre + 4 corners, heading from the vocabulary when it has one) placed at the
-    candidate lies on non-background BEV cells, else 0 (also outside the grid). (B, K) float."""
+def footprint_points(vocab: torch.Tensor) -> torch.Tensor:
+    """The ego footprint (centre + 4 corners, heading from the vocabulary when it has one) placed at each
+    vocabulary point: (K, 5, 2) in the ego frame. Both kinds of DAC target test these points."""
     k = vocab.shape[0]
-    heading = vocab[:, 2] if vocab.shape[1] > 2 else torch.zeros(k, device=vocab.device)
+    heading = vocab[:, 2] if vocab.shape[1] > 2 else torch.zeros(k, device=vocab.device, dtype=vocab.dtype)
     hl, hw = EGO_LENGTH_M / 2, EGO_WIDTH_M / 2
     local = torch.tensor([[0, 0], [hl, hw], [hl, -hw], [-hl, hw], [-hl, -hw]], device=vocab.device,
                          dtype=vocab.dtype)
     c, s = torch.cos(heading)[:, None], torch.sin(heading)[:, None]
-    pts = torch.stack((vocab[:, None, 0] + c * local[:, 0] - s * local[:, 1],
-                       vocab[:, None, 1] + s * local[:, 0] + c * local[:, 1]), dim=-1)  # (K, 5, 2)
+    return torch.stack((vocab[:, None, 0] + c * local[:, 0] - s * local[:, 1],
+                        vocab[:, None, 1] + s * local[:, 0] + c * local[:, 1]), dim=-1)
+
+
+def dac_targets(vocab: torch.Tensor, bev_semantic: torch.Tensor, x_range: tuple[float, float],
+                y_range: tuple[float, float]) -> torch.Tensor:
+    """1 where the ego footprint (`footprint_points`) placed at the candidate lies on non-background BEV
+    cells, else 0 (also outside the grid). (B, K) float. The raster's cells are coarse (2 m in the tiny
+    preset), so a point up to a cell off the road can count as on it: `dac_target = "map"` trains on the
+    world's exact map test instead (training.data.map_dac_targets)."""
+    k = vocab.shape[0]
+    pts = footprint_points(vocab)
     h, w = bev_semantic.shape[-2:]
     row, col = ego_xy_to_pixel(pts, x_range, y_range, (h, w))
     inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
@@ -68,9 +77,14 @@ def guidance_loss(cfg: GuidanceConfig, out: dict, batch: dict[str, torch.Tensor]
     gt_goal = batch["trajectory"][:, -1, :2].float()
     pc = cfg.perception
     nll = laplace_nll if cfg.distribution == "laplace" else gaussian_nll
+    if cfg.dac_target == "map":
+        if "vocab_on_road" not in batch:
+            raise ValueError("dac_target 'map' needs the exact targets (training.data.map_dac_targets) in the batch")
+        y_dac = batch["vocab_on_road"].float()
+    else:
+        y_dac = dac_targets(vocab, batch["bev_semantic"], pc.bev_x_range, pc.bev_y_range)
     y_dis = distance_targets(vocab[:, :2], gt_goal)
     l_dis = -(y_dis * F.log_softmax(out["dis_logits"], dim=-1)).sum(-1).mean()
-    y_dac = dac_targets(vocab, batch["bev_semantic"], pc.bev_x_range, pc.bev_y_range)
     l_dac = F.binary_cross_entropy_with_logits(out["dac_logits"], y_dac)
     l_unc = sum(nll(gt_goal, mu, b) for mu, b in zip(out["mu_layers"], out["b_layers"], strict=True))
     nxt = next_goal_target(batch["trajectory"].float())

@@ -125,6 +125,47 @@ def _validate(arrays: dict[str, np.ndarray], preset: Preset) -> None:
         raise ValueError("dataset trajectories contain non-finite values")
 
 
+def map_dac_targets(path: str | Path, vocab: np.ndarray, max_samples: int | None = None) -> np.ndarray:
+    """The guidance's exact DAC targets: (N, K) bool, True where the ego footprint (slow_guidance.loss.
+    footprint_points) placed at vocabulary point k, seen from sample n's ego pose, passes the world's own
+    off-road rule: every point within OFF_ROAD_TOLERANCE_M of the episode's true drivable area. Read from each
+    episode's log (its map and the ego's 10 Hz states), in the sample order of `load_samples(path, ...,
+    max_samples)`; only datasets written by `mimir world dataset` have logs."""
+    from shapely import contains_xy, prepare
+
+    from schemas.geometry import relative_to_absolute
+    from slow_guidance.loss import footprint_points
+
+    try:
+        from world.dataset import SampleReader  # type: ignore[import-not-found]
+        from world.sim import OFF_ROAD_TOLERANCE_M
+    except ImportError:
+        raise ValueError("exact DAC targets need world.dataset (the episode logs)") from None
+    pts = footprint_points(torch.from_numpy(np.asarray(vocab, np.float64))).numpy().reshape(-1, 2)
+    local = np.concatenate([pts, np.zeros((len(pts), 1))], axis=1)
+    k = int(np.asarray(vocab).shape[0])
+    parts = []
+    for one in (p for p in str(path).split(",") if p.strip()):
+        root = Path(one)
+        if sorted(root.glob("shard_*.npz")):
+            raise ValueError(f"{root}: exact DAC targets need a dataset written by `mimir world dataset` (episode "
+                             "logs); this one has plain shards")
+        reader = SampleReader(root)
+        episodes, steps = reader.column("episode"), reader.column("step")
+        out = np.zeros((len(episodes), k), bool)
+        for ep in np.unique(episodes):
+            rows = np.nonzero(episodes == ep)[0]
+            log = reader.log(int(ep))
+            area = log.geometry.drivable.buffer(OFF_ROAD_TOLERANCE_M)
+            prepare(area)
+            poses = log.ego[steps[rows], :3]
+            world = relative_to_absolute(poses[:, None, :], local[None])[..., :2].reshape(-1, 2)
+            out[rows] = contains_xy(area, world[:, 0], world[:, 1]).reshape(len(rows), k, 5).all(axis=-1)
+        parts.append(out)
+    targets = np.concatenate(parts) if parts else np.zeros((0, k), bool)
+    return targets[:max_samples] if max_samples is not None else targets
+
+
 def split_by_episode(samples: SampleSet, val_fraction: float, seed: int = 0) -> tuple[SampleSet, SampleSet]:
     """Hold out whole episodes (no leakage between neighbouring frames); falls back to a sample split."""
     if not 0 < val_fraction < 1:

@@ -32,7 +32,7 @@ from slow_guidance.loss import guidance_loss
 from slow_guidance.model import GUIDANCE_KIND, GuidanceNet
 from training.baselines import BASELINE_NETWORKS, BaselineStep, baseline_kind, build_baseline
 from training.checkpoint import load_resume, save_checkpoint
-from training.data import SampleSet, load_samples, split_by_episode
+from training.data import SampleSet, load_samples, map_dac_targets, split_by_episode
 from training.vocabulary import VOCAB_FILE, Vocabulary, build_vocabulary
 
 # baseline name -> (network, config overrides). cv has nothing to train.
@@ -331,6 +331,11 @@ def _train(args: argparse.Namespace, name: str, network: str, overrides: dict, r
         overrides["guidance_goal_share"] = args.goal_share
         samples.arrays.update(guidance_goals(samples, Path(args.goals), preset.name, voc.vocab_id, device,
                                              out_dir / f"{name}_goals.npz", rank == 0 and not args.no_progress))
+    if network == "guidance" and overrides.get("dac_target") == "map":
+        samples.arrays["vocab_on_road"] = map_dac_targets(args.data, voc.goals, args.max_samples)
+        if rank == 0:
+            print(f"{name}: exact DAC targets from the episode logs, {samples.arrays['vocab_on_road'].mean():.3f} "
+                  "of the vocabulary's footprints on the road", flush=True)
     train, val = split_by_episode(samples, args.val_fraction, args.seed)
     cfg, net, step, kind, key_metric = build_step(network, preset, voc, overrides)
     from datasources.openscene import mask_map_losses

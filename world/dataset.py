@@ -378,6 +378,15 @@ class SampleReader:
         off = j - int(self._starts[shard])
         return {name: np.array(arr[off]) for name, arr in self._shards[shard].items()}
 
+    def column(self, name: str) -> np.ndarray:
+        """One field of every sample, in reader order (e.g. `episode`, `step`), without reading the others."""
+        if name not in self.fields:
+            raise KeyError(f"{self.root} has no field {name!r}")
+        if not self._shards:
+            dtype, shape = self.fields[name]
+            return np.zeros((0, *shape), np.dtype(dtype))
+        return np.concatenate([np.asarray(arrays[name]) for arrays in self._shards])
+
     @property
     def episodes(self) -> list[dict[str, Any]]:
         return self.manifest["episodes"]
