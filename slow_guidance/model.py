@@ -123,6 +123,7 @@ class GuidanceNet(nn.Module):
         self.cfg = cfg
         self.vocab_id = vocab_id
         self.register_buffer("vocab_xy", torch.from_numpy(vocabulary[:, :2].copy()))
+        self.vocab_poses = vocabulary.copy()  # (K, 2 or 3): with the heading, where the DAC targets put the car
         self.perception = PerceptionEncoder(cfg.perception)
         w = cfg.perception.width
         self.scorer = GoalScorer(cfg)

@@ -133,6 +133,11 @@ def test_goals_on_a_tiny_dataset(tmp_path: Path, ck: Path) -> None:
                     "mimir-gauss,mimir", "--plot-dir", str(tmp_path / "plots"), "--bev-examples", "1")
     row = r["rows"]["mimir"]
     assert row["n"] > 3 and row["raw_goal_l2_m"] >= 0 and -1 <= row["spearman_b_vs_err"] <= 1
+    # the DAC head against the exact map, over the distance head's top candidates
+    assert row["dac_top_k"] == 64 and 0 <= row["dac_candidates_off_road"] <= 1
+    assert 0 <= row["goal_footprint_off_road"] <= 1
+    assert row["dac_false_on_road"] is None or 0 <= row["dac_false_on_road"] <= 1
+    assert row["dac_auc"] is None or 0 <= row["dac_auc"] <= 1
     assert Path(r["plot"]).is_file() and r["bev"] and all(Path(b["path"]).is_file() for b in r["bev"])
     assert "mimir-gauss" in md
 

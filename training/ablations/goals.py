@@ -1,6 +1,7 @@
 """`goals` table: goal quality of a guidance net on a dataset: L2 error at 4 s of the raw and refined goal,
-Spearman correlation between the predicted b and the actual error, a b-vs-error plot and BEV pictures of
-confident and uncertain wrong goals."""
+Spearman correlation between the predicted b and the actual error, the DAC head against the world's exact map
+(how often it calls an off-road candidate on-road, and whether the chosen goal's footprint is off the road), a
+b-vs-error plot and BEV pictures of confident and uncertain wrong goals."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from training.ablations.common import (
     header,
     pyplot,
 )
+from training.data import map_dac_targets
 from training.jobs import (
     spread,
 )
@@ -26,6 +28,7 @@ from world.dataset import SampleReader
 from world.pictures import VizFrame, draw_frame
 
 NAME = "goals"
+DAC_TOP_K = 64  # the DAC head is judged where it matters: on the candidates the distance head ranks highest
 
 
 def table(args: argparse.Namespace) -> dict[str, Any]:
@@ -43,9 +46,18 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
         if not pl.guided or pl.guidance is None:
             raise ValueError(f"planner {name!r} has no guidance net")
         raw_err, mu_err, bs, err_xy, meta = [], [], [], [], []
+        on_road = map_dac_targets(args.data, pl.guidance.vocab_poses)  # (N, K): the exact map, from the logs
+        dac_top: list[np.ndarray] = []
+        road_top: list[np.ndarray] = []
+        chosen_off: list[bool] = []
         for i in idx:
             s = reader[i]
             out = pl.guidance.infer({k: s[k] for k in ("camera", "lidar_bev", "ego_status")})
+            top = np.argsort(-np.asarray(out["goal_scores"]))[:DAC_TOP_K]  # the candidates the distance head likes
+            dac_top.append(np.asarray(out["dac_scores"], np.float64)[top])
+            road_top.append(on_road[i, top])
+            chosen = int(np.argmin(np.linalg.norm(pl.guidance.vocabulary[:, :2] - out["raw_goal"], axis=1)))
+            chosen_off.append(not bool(on_road[i, chosen]))
             truth = np.asarray(s["trajectory"][-1, :2], np.float64)
             raw_err.append(float(np.hypot(*(out["raw_goal"] - truth))))
             mu_err.append(float(np.hypot(*(out["mu"] - truth))))
@@ -64,13 +76,30 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
                "b_mean": [float(v) for v in b.mean(axis=0)],
                "spearman_b_vs_err": float(rho), "spearman_p": float(pval),
                "spearman_bx_vs_errx": float(rho_x[0]), "spearman_by_vs_erry": float(rho_y[0]),
-               "err_by_b_quartile_m": _by_quartile(b_mean, e)}
+               "err_by_b_quartile_m": _by_quartile(b_mean, e),
+               **dac_against_map(np.concatenate(dac_top), np.concatenate(road_top), chosen_off)}
         report["rows"][name] = row
         if args.plot_dir and name == args.planners.split(",")[-1].strip():
             report["plot"] = _plot_b_vs_err(b_mean, e, Path(args.plot_dir) / "goal_b_vs_error.png", name, rho)
             report["bev"] = _bev_examples(reader, meta, b_mean, e, Path(args.plot_dir), args.bev_examples,
                                           lambda smp, o, pl=pl: pl.plan(smp, None, (o["mu"], o["b"])))
     return report
+
+
+def dac_against_map(dac: np.ndarray, on_road: np.ndarray, chosen_off: list[bool]) -> dict[str, Any]:
+    """The DAC head over the top-K distance candidates against the exact map: the share of off-road candidates
+    it calls on-road (p > 0.5), its AUC, and the share of chosen goals whose footprint is off the road."""
+    off = ~on_road
+    npos, nneg = int(on_road.sum()), int(off.sum())
+    auc = None
+    if npos and nneg:
+        from scipy.stats import rankdata
+
+        ranks = rankdata(dac)
+        auc = float((ranks[on_road].sum() - npos * (npos + 1) / 2) / (npos * nneg))
+    return {"dac_top_k": DAC_TOP_K, "dac_candidates_off_road": float(off.mean()) if off.size else None,
+            "dac_false_on_road": float((dac[off] > 0.5).mean()) if nneg else None, "dac_auc": auc,
+            "goal_footprint_off_road": float(np.mean(chosen_off)) if chosen_off else None}
 
 
 def _by_quartile(b: np.ndarray, e: np.ndarray) -> list[dict[str, float]]:
@@ -150,11 +179,13 @@ def _bev_examples(reader: Any, meta: list, b: np.ndarray, e: np.ndarray, out_dir
 def markdown(report: dict[str, Any]) -> list[str]:
     """The markdown lines of a goals report."""
     lines = header("| guidance | n | raw goal L2 (m) | refined mu L2 (m) | median raw / mu (m) | mean b (x, y) | "
-                 "Spearman(b, err) | Spearman x / y |", 8)
+                   "Spearman(b, err) | Spearman x / y | DAC: off-road candidates called on-road | DAC AUC | "
+                   "chosen goal's footprint off the road |", 11)
     for p, r in report["rows"].items():
         lines.append(f"| {p} | {r['n']} | {fmt(r['raw_goal_l2_m'], 2)} | {fmt(r['mu_l2_m'], 2)} | "
                      f"{fmt(r['raw_goal_l2_median_m'], 2)} / {fmt(r['mu_l2_median_m'], 2)} | "
                      f"{fmt(r['b_mean'][0], 2)}, {fmt(r['b_mean'][1], 2)} | {fmt(r['spearman_b_vs_err'])} "
                      f"(p={r['spearman_p']:.1g}) | {fmt(r['spearman_bx_vs_errx'])} / "
-                     f"{fmt(r['spearman_by_vs_erry'])} |")
+                     f"{fmt(r['spearman_by_vs_erry'])} | {fmt(r.get('dac_false_on_road'))} | {fmt(r.get('dac_auc'))} | "
+                     f"{fmt(r.get('goal_footprint_off_road'))} |")
     return lines
