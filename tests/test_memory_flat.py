@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import threading
 import time
 import tracemalloc
 from collections.abc import Callable
@@ -158,3 +159,37 @@ def test_split_recording_bounds_the_writer_index(tmp_path) -> None:
     split = _recorder_growth(tmp_path, 20.0)  # 1,000 messages a file
     assert whole > 500, whole  # the cost the split removes is there (else this test proves nothing)
     assert split < 0.3 * whole, (split, whole)  # what is left: the open file's own index
+
+
+class _WorldNode:
+    """What WorldService needs of a Node, without zenoh: publishers that drop, no plans coming in."""
+
+    def __init__(self) -> None:
+        self.stats = NodeStats("world")
+        self.shutdown = threading.Event()
+
+    def publisher(self, topic: str) -> object:
+        return type("Pub", (), {"put": lambda self, msg: None})()
+
+    def subscribe(self, topic: str, handler: Callable[[object], None], **kw: object) -> None:
+        pass
+
+
+def test_world_episode_leaves_no_cyclic_garbage() -> None:
+    """A finished episode's highway-env world is a web of reference cycles that CPython's collector reached only
+    in its rare full collections (none in 80 episodes of an in-process world at 20 Hz: the world's malloc in use
+    grew ~65 kB an episode, RSS 35 kB an episode in the hour-long soak); the world service now collects each
+    episode's garbage when it ends, so nothing is left for the collector after run_episode."""
+    from schemas.presets import get_preset
+    from world.service import WorldService
+
+    service = WorldService(_WorldNode(), get_preset("tiny").sensors, "lockstep", plan_timeout_s=0.0)
+    gc.collect()
+    gc.disable()  # only what run_episode itself frees counts
+    try:
+        result = service.run_episode(0, "highway", 900000, 2.0, 1.0, score=False)
+        left = gc.collect()
+    finally:
+        gc.enable()
+    assert result.frames == 4
+    assert left < 50, f"{left} unreachable objects left by one episode (one highway-env world is ~400)"

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import threading
@@ -172,7 +173,25 @@ class WorldService:
             scores["pdms"] = result.mean_pdms or 0.0
         self._episode_pub.put(Episode(event="end", episode=index, scenario=scenario, seed=seed, scores=scores,
                                       reason=ep.ended_by or "duration"))
+        del ep
+        with self.loop.busy(WORK_LIMIT_S):
+            free_episode_garbage()
         return result
+
+
+def free_episode_garbage() -> int:
+    """Collect what a finished episode leaves to the cyclic garbage collector; -> objects freed.
+
+    A highway-env world is a web of reference cycles (the road and its vehicles point at each other), so a
+    finished episode's simulation is freed only by the cyclic collector, and by then it is old: it lived
+    through the young collections that the frame and plan messages set off into the oldest generation, which
+    CPython collects only once the objects added there since the last full collection reach a quarter of those
+    it already holds (a world process tracks ~160,000). In an in-process world at 20 Hz that took more than
+    80 episodes (no full collection in 80), and every finished simulation stayed in memory until then: malloc's
+    bytes in use grew ~65 kB an episode, the hour-long soak's world RSS ~35 kB (docs/reliability.md). One
+    full collection per episode (~0.1 s, between episodes) frees each one when it ends.
+    """
+    return gc.collect()
 
 
 def finished_episodes(results_path: Path | None) -> set[int]:
