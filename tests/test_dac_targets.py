@@ -73,23 +73,8 @@ def test_loss_with_map_targets_needs_them() -> None:
 
 def test_train_guidance_on_map_targets(tmp_path: Path, world_data: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "out"
-    common = [
-        "--out",
-        str(out),
-        "--vocab-size",
-        "8",
-        "--batch-size",
-        "4",
-        "--max-steps",
-        "1",
-        "--no-progress",
-        "--threads",
-        "1",
-        "--epochs",
-        "1",
-        "--set",
-        "dac_target=map",
-    ]
+    common = ["--out", str(out), "--vocab-size", "8", "--batch-size", "4", "--max-steps", "1", "--no-progress",
+              "--threads", "1", "--epochs", "1", "--set", "dac_target=map"]
     assert cli_main(["train", "guidance", "--data", str(world_data), *common]) == 0
     assert "exact DAC targets" in capsys.readouterr().out
     assert read_checkpoint(out / "guidance.safetensors", "guidance")["config"]["dac_target"] == "map"

@@ -147,7 +147,7 @@ def map_dac_targets(path: str | Path, vocab: np.ndarray, max_samples: int | None
     parts = []
     for one in (p for p in str(path).split(",") if p.strip()):
         root = Path(one)
-        if sorted(root.glob("shard_*.npz")):
+        if any(root.glob("shard_*.npz")):
             raise ValueError(f"{root}: exact DAC targets need a dataset written by `mimir world dataset` (episode "
                              "logs); this one has plain shards")
         reader = SampleReader(root)

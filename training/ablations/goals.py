@@ -41,12 +41,16 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
     reader = SampleReader(args.data)
     idx = spread(list(range(len(reader))), args.max_samples)
     report: dict[str, Any] = {"table": "goals", "data": args.data, "checkpoint_dir": args.checkpoint_dir, "rows": {}}
+    on_road_by_vocab: dict[str, np.ndarray] = {}  # rows that share a vocabulary share its exact targets
     for name in [p.strip() for p in args.planners.split(",") if p.strip()]:
         pl = get_planner(name, args.checkpoint_dir, args.device)
         if not pl.guided or pl.guidance is None:
             raise ValueError(f"planner {name!r} has no guidance net")
         raw_err, mu_err, bs, err_xy, meta = [], [], [], [], []
-        on_road = map_dac_targets(args.data, pl.guidance.vocab_poses)  # (N, K): the exact map, from the logs
+        vid = str(pl.guidance.vocab_id)
+        if vid not in on_road_by_vocab:  # (N, K): the exact map, from the logs
+            on_road_by_vocab[vid] = map_dac_targets(args.data, pl.guidance.vocab_poses)
+        on_road = on_road_by_vocab[vid]
         dac_top: list[np.ndarray] = []
         road_top: list[np.ndarray] = []
         chosen_off: list[bool] = []
