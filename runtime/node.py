@@ -18,6 +18,7 @@ from typing import Any, Generic, TypeVar
 import zenoh
 
 from runtime import sdnotify
+from runtime.heap import TRIM_PERIOD_S, release_free_heap
 from runtime.stats import NodeStats
 from runtime.transport import LocalNetwork, open_session
 from schemas.arrays import MessageError
@@ -265,11 +266,17 @@ class Node:
             log.exception("%s: handler failed", self.name)
 
     def _stats_loop(self, period_s: float) -> None:
+        next_trim = time.monotonic() + TRIM_PERIOD_S
         while not self.shutdown.wait(period_s):
             try:
                 assert self._stats_pub is not None
                 self._stats_pub.put(self.stats.snapshot())
                 time.sleep(0.05)  # let it leave before the session closes
+                if time.monotonic() >= next_trim:  # runtime/heap.py: keep RSS on what the process holds
+                    next_trim = time.monotonic() + TRIM_PERIOD_S
+                    took = release_free_heap()
+                    if took is not None:
+                        self.stats.set_gauges({"heap_trim_ms": took})
             except zenoh.ZError:
                 return
             except Exception:
