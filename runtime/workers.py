@@ -50,6 +50,7 @@ RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0"}
 # them a fraction of the CPU that the process worker's children (the caller's priority) get
 LOCAL_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_worker_niceness": "0"}
 RAY_INSTALL_HINT = "pip install 'mimir-runtime[ray]' (or pip install 'ray>=2.40')"
+_REAP_WAIT_S = 2.0  # for a dead worker's exit code, so its death reason can name the signal
 _POLL_S = 0.2
 
 
@@ -226,6 +227,10 @@ class Runner:
                 ex.shutdown(wait=ok and not lost, cancel_futures=True)
             if not lost:
                 return
+            # a worker's exit code can still be unread here under load (the pool's own thread reaps it): wait for it
+            for proc in procs.values():
+                if proc.exitcode is None:
+                    proc.join(timeout=_REAP_WAIT_S)
             # the pool ends the other workers with SIGTERM once one has died: name the one that died first
             ended = sorted(((pid, proc.exitcode) for pid, proc in procs.items() if proc.exitcode not in (None, 0)),
                            key=lambda pe: pe[1] == -signal.SIGTERM)

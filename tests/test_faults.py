@@ -29,7 +29,8 @@ from runtime.recording_read import iter_messages, recover
 from runtime.supervisor import Event, Supervisor
 from runtime.transport import LocalNetwork
 from runtime.units import DEFAULT_UNITS_DIR
-from schemas.messages import Plan
+from schemas.messages import ModuleStats, Plan
+from schemas.service_table import stats_key
 from tests.procs import alive, free_base_port
 
 RATE_HZ = 8.0
@@ -58,6 +59,7 @@ class World:
     plans: dict[int, PlanRow] = field(default_factory=dict)
     published: dict[int, float] = field(default_factory=dict)  # frame -> wall time of publish
     peers: list[tuple[float, str, bool]] = field(default_factory=list)
+    planner_stats: list[tuple[float, ModuleStats]] = field(default_factory=list)  # (wall, the planner's own)
     lock: threading.Lock = field(default_factory=threading.Lock)
     stop: threading.Event = field(default_factory=threading.Event)
 
@@ -65,6 +67,7 @@ class World:
         self.node = Node("world", network=LocalNetwork(base_port=self.port), stats_period_s=0)
         self.node.subscribe("plan", self._on_plan, depth=512)
         self.node.watch_peers(self._on_peer)
+        self.node.subscribe("stats/*", self._on_stats, depth=64, key_expr=stats_key(self.node.namespace, "*"))
         self._thread: threading.Thread | None = None
 
     def _on_plan(self, msg: Plan) -> None:
@@ -73,6 +76,21 @@ class World:
                 msg.frame_id, msg.guidance_mode, msg.guidance_frame, msg.guidance_age_frames, time.time(),
                 msg.e2e_latency_ms,
             )
+
+    def _on_stats(self, msg: ModuleStats) -> None:
+        if msg.node == "fast_planner":
+            with self.lock:
+                self.planner_stats.append((time.time(), msg))
+
+    def planner_dropped(self, since: float, until: float) -> int:
+        """Frames the planner counted as dropped (skipped by its newest-only ring) between two wall times, from
+        its statistics (published once a second): the last report before `since` to the first after `until`."""
+        with self.lock:
+            reports = list(self.planner_stats)
+        before = [s.frames_dropped for t, s in reports if t <= since] or [0]  # the counter starts at 0
+        after = [s.frames_dropped for t, s in reports if t >= until]
+        assert after, "no planner statistics after the window"
+        return after[0] - before[-1]
 
     def _on_peer(self, name: str, is_alive: bool) -> None:
         with self.lock:
@@ -200,6 +218,8 @@ def kill_guidance_and_check(stack: Stack, name: str, wait_frames: int = 2) -> di
     back = world.wait_fresh(40.0, kill_frame)
     assert back is not None, "guidance did not come back: " + "\n".join(stack.sup.status_lines())
     time.sleep(3 * PERIOD_S)
+    t_window_end = time.time()
+    time.sleep(1.5)  # the planner's next statistics report, which counts the window's drops
     ev = stack.events_since(GUIDANCE, t_kill)
     exit_ev, restart_ev = first(ev, "exit"), first(ev, "restart")
     ready_ev = first(ev, "ready")
@@ -207,8 +227,10 @@ def kill_guidance_and_check(stack: Stack, name: str, wait_frames: int = 2) -> di
     rows = world.rows(kill_frame - 4, back)
     frames = [r.frame for r in rows]
     missing = sorted(set(range(kill_frame - 4, back + 1)) - set(frames))
-    # every frame gets a plan; on an overloaded machine (load >> cores) the planner's ring of 1 may lose one
-    assert len(missing) <= max(1, (back - kill_frame) // 20), f"frames without a plan: {missing}"
+    # every frame gets a plan or is a counted drop: on an overloaded machine (load >> cores) the planner's
+    # newest-only ring may skip a frame, and then its own statistics say so (never a silent loss)
+    dropped = world.planner_dropped(world.published[kill_frame - 4] - 0.1, t_window_end)
+    assert len(missing) <= dropped, f"frames without a plan: {missing}, dropped by the planner: {dropped}"
     # The last guidance the planner had: the newest fresh frame at or before the kill.
     last_g = max(r.guidance_frame for r in rows if r.frame <= kill_frame + 1 and r.mode == "fresh")
     outage = [r for r in rows if last_g < r.frame < back]
@@ -233,6 +255,7 @@ def kill_guidance_and_check(stack: Stack, name: str, wait_frames: int = 2) -> di
         "frames_without_fresh": len(outage),
         "first_fresh_frame": back,
         "frames_missing_plan": len(missing),
+        "frames_dropped_by_planner": dropped,
         "liveliness_delete_s": round(deletes[0] - t_kill, 3) if deletes else None,
         "exit_event_s": round(exit_ev.wall - t_kill, 3),
         "restart_event_s": round(restart_ev.wall - t_kill, 3),
