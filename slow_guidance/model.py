@@ -24,6 +24,7 @@ from perception.sampling import sample_bev
 from slow_guidance.config import GuidanceConfig
 
 GUIDANCE_KIND = "guidance"
+ORACLE_DAC_LOGIT = 30.0  # a known verdict: outweighs any distance term in the selection, still finite
 
 
 def positive_scale(x: torch.Tensor, min_scale: float) -> torch.Tensor:
@@ -138,8 +139,13 @@ class GuidanceNet(nn.Module):
     def encode(self, inputs: dict[str, torch.Tensor], with_aux: bool = True) -> PerceptionOutput:
         return self.perception(inputs["camera"], inputs["lidar"], inputs["ego_status"], with_aux=with_aux)
 
-    def score(self, per: PerceptionOutput, ego_status: torch.Tensor) -> dict[str, torch.Tensor]:
+    def score(self, per: PerceptionOutput, ego_status: torch.Tensor,
+              dac_override: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """dac_override (B, K) bool, evaluation only: the DAC head's verdicts replaced by known ones (the
+        privileged-map upper bound of `mimir ablate closed` with `mimir@oracle_dac=1`)."""
         dis, dac = self.scorer(per, ego_status, self.vocab_xy)
+        if dac_override is not None:
+            dac = torch.where(dac_override.to(dac.device), ORACLE_DAC_LOGIT, -ORACLE_DAC_LOGIT).to(dac.dtype)
         combined = (self.cfg.select_dis_weight * F.log_softmax(dis, dim=-1)
                     + self.cfg.select_dac_weight * F.logsigmoid(dac))
         idx = combined.argmax(dim=-1)
@@ -174,8 +180,9 @@ class GuidanceNet(nn.Module):
         return out
 
     @torch.inference_mode()
-    def infer(self, sample: dict[str, np.ndarray]) -> dict:
-        """Single-sample inference for the service: numpy outputs plus per-module wall times in ms."""
+    def infer(self, sample: dict[str, np.ndarray], dac_override: np.ndarray | None = None) -> dict:
+        """Single-sample inference for the service: numpy outputs plus per-module wall times in ms
+        (`dac_override` (K,) bool: see `score`)."""
         was_training = self.training
         if was_training:  # eval()/train() walk every submodule: only when needed
             self.eval()
@@ -185,7 +192,8 @@ class GuidanceNet(nn.Module):
         t0 = time.perf_counter()
         per = self.encode(inputs, with_aux=False)
         t1 = time.perf_counter()
-        sc = self.score(per, inputs["ego_status"])
+        override = None if dac_override is None else torch.as_tensor(np.asarray(dac_override, bool))[None]
+        sc = self.score(per, inputs["ego_status"], override)
         t2 = time.perf_counter()
         un = self.refine(per, sc["raw_goal"], inputs["ego_status"])
         t3 = time.perf_counter()

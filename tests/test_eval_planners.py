@@ -134,3 +134,24 @@ def test_planner_variant_names() -> None:
         canonical_name("mimir@colour=red")
     with pytest.raises(ValueError, match="diffusion planners only"):
         canonical_name("cv@noise=none")
+
+
+def test_oracle_dac_picks_only_candidates_known_to_be_on_the_road(ckpt_dir: Path, sample) -> None:
+    """mimir@oracle_dac=1: the guidance's DAC verdicts replaced by known ones (the closed loop's privileged
+    upper bound) pick a goal among the allowed candidates, whatever the distance head prefers."""
+    planner = load_planner_by_name("mimir@oracle_dac=1", ckpt_dir)
+    free = planner.guidance.infer(sample)
+    allowed = np.zeros(len(planner.vocabulary), bool)
+    allowed[np.argsort(free["goal_scores"])[:3]] = True  # the distance head's three least liked candidates
+    planner.dac_verdicts = allowed
+    out = planner.guide(sample)
+    assert out is not None and planner.dac_verdicts is None  # one frame's verdicts serve one call
+    picked = int(np.argmin(np.linalg.norm(planner.vocabulary - out["raw_goal"], axis=1)))
+    assert allowed[picked], (picked, np.nonzero(allowed)[0])
+    np.testing.assert_allclose(out["dac_scores"] > 0.5, allowed)
+    with pytest.raises(ValueError, match="needs the world's map"):
+        planner.guide(sample)  # no verdicts for this frame: refused, not silently the head's
+    with pytest.raises(ValueError, match="needs a guidance network"):
+        load_planner_by_name("diffusiondrive@oracle_dac=1", ckpt_dir)
+    with pytest.raises(ValueError, match="oracle_dac must be 0 or 1"):
+        load_planner_by_name("mimir@oracle_dac=yes", ckpt_dir)

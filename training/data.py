@@ -12,6 +12,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -125,24 +126,44 @@ def _validate(arrays: dict[str, np.ndarray], preset: Preset) -> None:
         raise ValueError("dataset trajectories contain non-finite values")
 
 
-def map_dac_targets(path: str | Path, vocab: np.ndarray, max_samples: int | None = None) -> np.ndarray:
-    """The guidance's exact DAC targets: (N, K) bool, True where the ego footprint (slow_guidance.loss.
-    footprint_points) placed at vocabulary point k, seen from sample n's ego pose, passes the world's own
-    off-road rule: every point within OFF_ROAD_TOLERANCE_M of the episode's true drivable area. Read from each
-    episode's log (its map and the ego's 10 Hz states), in the sample order of `load_samples(path, ...,
-    max_samples)`; only datasets written by `mimir world dataset` have logs."""
-    from shapely import contains_xy, prepare
+def footprints_on_map(area: Any, poses: np.ndarray, vocab: np.ndarray) -> np.ndarray:
+    """(N, K) bool: the ego footprint (slow_guidance.loss.footprint_points: centre and 4 corners, with the
+    vocabulary heading) placed at every vocabulary point, seen from each ego pose (N, 3: x, y, heading), lies
+    inside `area` at all 5 points. `area` is a prepared shapely geometry: the true drivable area grown by the
+    world's OFF_ROAD_TOLERANCE_M is the world's own off-road rule."""
+    from shapely import contains_xy
 
     from schemas.geometry import relative_to_absolute
     from slow_guidance.loss import footprint_points
 
+    vocab = np.asarray(vocab, np.float64)
+    pts = footprint_points(torch.from_numpy(vocab)).numpy().reshape(-1, 2)
+    local = np.concatenate([pts, np.zeros((len(pts), 1))], axis=1)
+    poses = np.asarray(poses, np.float64).reshape(-1, 3)
+    world = relative_to_absolute(poses[:, None, :], local[None])[..., :2].reshape(-1, 2)
+    return contains_xy(area, world[:, 0], world[:, 1]).reshape(len(poses), len(vocab), 5).all(axis=-1)
+
+
+def drivable_with_tolerance(drivable: Any) -> Any:
+    """The drivable area grown by the world's off-road tolerance, prepared for many point tests."""
+    from shapely import prepare
+
+    from world.sim import OFF_ROAD_TOLERANCE_M  # type: ignore[import-not-found]
+
+    area = drivable.buffer(OFF_ROAD_TOLERANCE_M)
+    prepare(area)
+    return area
+
+
+def map_dac_targets(path: str | Path, vocab: np.ndarray, max_samples: int | None = None) -> np.ndarray:
+    """The guidance's exact DAC targets: (N, K) bool, True where the ego footprint placed at vocabulary point k,
+    seen from sample n's ego pose, passes the world's own off-road rule (`footprints_on_map`). Read from each
+    episode's log (its map and the ego's 10 Hz states), in the sample order of `load_samples(path, ...,
+    max_samples)`; only datasets written by `mimir world dataset` have logs."""
     try:
         from world.dataset import SampleReader  # type: ignore[import-not-found]
-        from world.sim import OFF_ROAD_TOLERANCE_M
     except ImportError:
         raise ValueError("exact DAC targets need world.dataset (the episode logs)") from None
-    pts = footprint_points(torch.from_numpy(np.asarray(vocab, np.float64))).numpy().reshape(-1, 2)
-    local = np.concatenate([pts, np.zeros((len(pts), 1))], axis=1)
     k = int(np.asarray(vocab).shape[0])
     parts = []
     for one in (p for p in str(path).split(",") if p.strip()):
@@ -156,11 +177,8 @@ def map_dac_targets(path: str | Path, vocab: np.ndarray, max_samples: int | None
         for ep in np.unique(episodes):
             rows = np.nonzero(episodes == ep)[0]
             log = reader.log(int(ep))
-            area = log.geometry.drivable.buffer(OFF_ROAD_TOLERANCE_M)
-            prepare(area)
-            poses = log.ego[steps[rows], :3]
-            world = relative_to_absolute(poses[:, None, :], local[None])[..., :2].reshape(-1, 2)
-            out[rows] = contains_xy(area, world[:, 0], world[:, 1]).reshape(len(rows), k, 5).all(axis=-1)
+            out[rows] = footprints_on_map(drivable_with_tolerance(log.geometry.drivable), log.ego[steps[rows], :3],
+                                          vocab)
         parts.append(out)
     targets = np.concatenate(parts) if parts else np.zeros((0, k), bool)
     return targets[:max_samples] if max_samples is not None else targets

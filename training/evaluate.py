@@ -49,6 +49,7 @@ from scoring.reference import reference_plan
 from scoring.scene import FUTURE_FRAMES, SCORING_OPTIONS, scene_from_log, scoring_mode
 from scoring.tracker import AX, AY, HEADING, VX, X, Y
 from scoring.two_stage import STAGE_STEPS, two_stage_score
+from training.data import drivable_with_tolerance, footprints_on_map
 from training.jobs import (
     EvalJob,
     closed_stats,
@@ -210,9 +211,13 @@ def closed_job(job: dict[str, Any], hook: Any = None) -> dict[str, Any]:
                                      job["density"])
     k = max(int(job["every_k"]), 1)
     goals: dict[str, int] = {}  # injected goals on / off the true drivable area, fresh and extended
+    area = drivable_with_tolerance(ep.sim.geometry.drivable) if getattr(planner, "oracle_dac", False) else None
     while not ep.done:
         frame, _truth = ep.frame_messages()
         if cache is not None and frame.frame_id % k == 0:
+            if area is not None:  # the privileged upper bound: the guidance's DAC verdicts from the true map
+                planner.dac_verdicts = footprints_on_map(  # type: ignore[attr-defined]
+                    area, np.asarray(frame.ego_pose, np.float64), planner.guidance.vocab_poses)[0]  # type: ignore[attr-defined]
             t0 = time.perf_counter()
             guide_step(cache, planner, frame, out["counters"], hook)
             out["guide_s"] += time.perf_counter() - t0

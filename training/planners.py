@@ -82,7 +82,7 @@ def default_checkpoint_dir(preset: str = DEFAULT_PRESET) -> Path:
 # score head's selection weights, fast_planner/score_head.py).
 HEAD_WEIGHT_KEYS = ("w_dac", "w_nc", "w_ep")
 VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed", "goal_weight", "goal_check", "map_select",
-                "map_threshold", "head", *HEAD_WEIGHT_KEYS)
+                "map_threshold", "head", "oracle_dac", *HEAD_WEIGHT_KEYS)
 
 
 def split_variant(name: str) -> tuple[str, dict[str, str]]:
@@ -225,6 +225,10 @@ class DiffusionPlanner(EvalPlanner):
         self.seed: int | None = seed  # None: a new noise seed every call (ablation only; the runtime uses 0)
         self.last_mode: int | None = None
         self._calls = 0
+        # oracle_dac=1 (closed-loop ablation only): the guidance's DAC verdicts come from the world's true map;
+        # the episode runner sets `dac_verdicts` (K,) bool for the current frame before each guidance call
+        self.oracle_dac = False
+        self.dac_verdicts: np.ndarray | None = None
         self.preset = _preset_of(planner.cfg.perception)
         if self.guidance is not None:
             gp = _preset_of(self.guidance.cfg.perception)
@@ -236,7 +240,13 @@ class DiffusionPlanner(EvalPlanner):
     def guide(self, sample: Sample) -> dict[str, Any] | None:
         if self.guidance is None:
             return None
-        out = self.guidance.infer(sample)
+        if self.oracle_dac:
+            if self.dac_verdicts is None:
+                raise ValueError(f"planner {self.name!r}: oracle_dac=1 needs the world's map (closed loop only)")
+            out = self.guidance.infer(sample, dac_override=self.dac_verdicts)
+            self.dac_verdicts = None  # one frame's verdicts serve that frame only
+        else:
+            out = self.guidance.infer(sample)
         if self.goal_source == "raw":  # GoalFlow-like: the raw goal, taken as certain (b is not used)
             return {"mu": np.asarray(out["raw_goal"], np.float64), "b": np.ones(2), "raw_goal": out["raw_goal"],
                     "dac_scores": out["dac_scores"], "mu_next": None, "b_next": None, "vocab_id": out["vocab_id"],
@@ -273,6 +283,12 @@ class DiffusionPlanner(EvalPlanner):
                 self.seed = None if opts["seed"] == "frame" else int(opts["seed"])
             if "goal_weight" in opts:
                 cfg.goal_select_weight = float(opts["goal_weight"])
+            if "oracle_dac" in opts:
+                if opts["oracle_dac"] not in ("0", "1"):
+                    raise ValueError(f"oracle_dac must be 0 or 1, got {opts['oracle_dac']!r}")
+                if self.guidance is None:
+                    raise ValueError("oracle_dac needs a guidance network")
+                self.oracle_dac = opts["oracle_dac"] == "1"
             for key, field_name in (("goal_check", "map_goal_check"), ("map_select", "map_select")):
                 if key in opts:
                     if opts[key] not in ("0", "1"):
