@@ -149,8 +149,8 @@ def test_oracle_dac_picks_only_candidates_known_to_be_on_the_road(ckpt_dir: Path
     picked = int(np.argmin(np.linalg.norm(planner.vocabulary - out["raw_goal"], axis=1)))
     assert allowed[picked], (picked, np.nonzero(allowed)[0])
     np.testing.assert_allclose(out["dac_scores"] > 0.5, allowed)
-    with pytest.raises(ValueError, match="needs the world's map"):
-        planner.guide(sample)  # no verdicts for this frame: refused, not silently the head's
+    with pytest.raises(RuntimeError, match="needs the world's map"):
+        planner.guide(sample)  # no verdicts for this frame: refused (not a ValueError, which guide_step counts)
     with pytest.raises(ValueError, match="needs a guidance network"):
         load_planner_by_name("diffusiondrive@oracle_dac=1", ckpt_dir)
     with pytest.raises(ValueError, match="oracle_dac must be 0 or 1"):

@@ -386,6 +386,8 @@ def run(args: argparse.Namespace) -> int:
             return run_proxy(args, planner)
     jobs = build_jobs(args, planner)
     loaded = get_planner(planner, args.checkpoint_dir, args.device)  # fail fast, in one line, before spawning
+    if getattr(loaded, "oracle_dac", False) and args.protocol != "closed":
+        raise ValueError(f"planner {planner!r}: oracle_dac=1 takes the world's map, closed loop only")
     t0 = time.perf_counter()
     results, info = run_jobs_info(JOBS[args.protocol], jobs, options, progress=not args.no_progress,
                                   desc=f"{planner} {args.protocol}")

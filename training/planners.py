@@ -241,8 +241,8 @@ class DiffusionPlanner(EvalPlanner):
         if self.guidance is None:
             return None
         if self.oracle_dac:
-            if self.dac_verdicts is None:
-                raise ValueError(f"planner {self.name!r}: oracle_dac=1 needs the world's map (closed loop only)")
+            if self.dac_verdicts is None:  # not a ValueError: guide_step would count it as invalid guidance
+                raise RuntimeError(f"planner {self.name!r}: oracle_dac=1 needs the world's map (closed loop only)")
             out = self.guidance.infer(sample, dac_override=self.dac_verdicts)
             self.dac_verdicts = None  # one frame's verdicts serve that frame only
         else:
