@@ -44,13 +44,15 @@ class SampleRing:
     A deque of tuples grew by ~110 bytes per sample until it held `size` of them: at 2 Hz the planner's
     windows took over half an hour to fill, which the 30-minute soak saw as a steady RSS climb (issue 26).
     Here the memory is taken once, when the module first reports, and recording a sample allocates nothing
-    that outlives the call."""
+    that outlives the call. The arrays are written through at creation: pages that malloc hands out fresh
+    are mapped only when first written, so `np.empty` rings (one per module and per topic, 64 kB each) faulted
+    in page by page as they filled, which at 2 Hz the hour-long soak saw as a rise over the first half hour."""
 
     __slots__ = ("_t", "_v", "_next", "_n")
 
     def __init__(self, size: int) -> None:
-        self._t = np.empty(size, dtype=np.float64)
-        self._v = np.empty(size, dtype=np.float64)
+        self._t = np.full(size, np.nan, dtype=np.float64)
+        self._v = np.full(size, np.nan, dtype=np.float64)
         self._next = 0
         self._n = 0
 

@@ -117,6 +117,40 @@ def test_sample_ring_keeps_the_newest() -> None:
     assert SampleRing(3).times_since(0.0).size == 0
 
 
+_RING_FILL_SCRIPT = """
+import sys
+from runtime.stats import NodeStats
+
+def rss_kb():
+    with open('/proc/self/status') as f:
+        return next(int(line.split()[1]) for line in f if line.startswith('VmRSS'))
+
+stats = NodeStats('fast_planner')
+modules = [f'module{i}' for i in range(40)]
+for frame in range(4200):
+    stats.record_many({m: 1.0 for m in modules})
+    stats.frame_processed()
+    if frame == 300:
+        start = rss_kb()
+print(rss_kb() - start)
+"""
+
+
+def test_stats_rings_take_their_memory_at_creation() -> None:
+    """A node's statistics rings must not fault their pages in as they fill: at 2 Hz a ring of 4096 samples
+    fills for 34 minutes, and `np.empty` rings did so page by page (41 rings of 64 kB: ~1.5 MB from frame 300
+    to 4200 here, the hour-long soak's early rise). Measured in a fresh interpreter, whose RSS nothing else
+    moves."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-c", _RING_FILL_SCRIPT], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parents[1], check=True)
+    grown_kb = int(out.stdout.strip().splitlines()[-1])
+    assert grown_kb < 256, f"RSS grew {grown_kb} kB while the rings filled"
+
+
 def _recorder_growth(tmp_path, split_seconds: float | None) -> float:
     """tracemalloc growth (bytes per chunk) of an McapRecorder over its second 6,000 messages (4 kB chunks,
     log time 20 ms apart)."""
