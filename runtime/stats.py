@@ -45,7 +45,7 @@ class SampleRing:
     windows took over half an hour to fill, which the 30-minute soak saw as a steady RSS climb (issue 26).
     Here the memory is taken once, when the module first reports, and recording a sample allocates nothing
     that outlives the call. The arrays are written through at creation: pages that malloc hands out fresh
-    are mapped only when first written, so `np.empty` rings (one per module and per topic, 64 kB each) faulted
+    are mapped only when first written, so `np.empty` rings (64 kB a module or topic; 14 in the planner) faulted
     in page by page as they filled, which at 2 Hz the hour-long soak saw as a rise over the first half hour."""
 
     __slots__ = ("_t", "_v", "_next", "_n")
