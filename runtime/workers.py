@@ -227,10 +227,14 @@ class Runner:
                 ex.shutdown(wait=ok and not lost, cancel_futures=True)
             if not lost:
                 return
-            # a worker's exit code can still be unread here under load (the pool's own thread reaps it): wait for it
+            # a worker's exit code can still be unread here under load: the pool's own thread reaps it, and while
+            # that thread holds the status but has not stored it, our join finds no child and returns at once
+            deadline = time.monotonic() + _REAP_WAIT_S
             for proc in procs.values():
-                if proc.exitcode is None:
-                    proc.join(timeout=_REAP_WAIT_S)
+                while proc.exitcode is None and time.monotonic() < deadline:
+                    proc.join(timeout=0.05)
+                    if proc.exitcode is None:
+                        time.sleep(0.01)
             # the pool ends the other workers with SIGTERM once one has died: name the one that died first
             ended = sorted(((pid, proc.exitcode) for pid, proc in procs.items() if proc.exitcode not in (None, 0)),
                            key=lambda pe: pe[1] == -signal.SIGTERM)
