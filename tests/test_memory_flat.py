@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import argparse
 import gc
+import subprocess
+import sys
 import threading
 import time
 import tracemalloc
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -118,7 +121,6 @@ def test_sample_ring_keeps_the_newest() -> None:
 
 
 _RING_FILL_SCRIPT = """
-import sys
 from runtime.stats import NodeStats
 
 def rss_kb():
@@ -138,13 +140,9 @@ print(rss_kb() - start)
 
 def test_stats_rings_take_their_memory_at_creation() -> None:
     """A node's statistics rings must not fault their pages in as they fill: at 2 Hz a ring of 4096 samples
-    fills for 34 minutes, and `np.empty` rings did so page by page (41 rings of 64 kB: ~1.5 MB from frame 300
-    to 4200 here, the hour-long soak's early rise). Measured in a fresh interpreter, whose RSS nothing else
-    moves."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
+    fills for 34 minutes, and `np.empty` rings did so page by page (41 rings of 64 kB: ~1.7 MB from frame
+    300 to 4200 here; the planner's and the guidance's early rise in the hour-long soak). Measured in a
+    fresh interpreter, whose RSS nothing else moves."""
     out = subprocess.run([sys.executable, "-c", _RING_FILL_SCRIPT], capture_output=True, text=True, timeout=60,
                          cwd=Path(__file__).resolve().parents[1], check=True)
     grown_kb = int(out.stdout.strip().splitlines()[-1])
