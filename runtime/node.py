@@ -59,6 +59,11 @@ class TypedPublisher(Generic[M]):
         self._node.stats.record("codec", (time.perf_counter() - t0) * 1e3)
         self._pub.put(payload)
 
+    @property
+    def matched(self) -> bool:
+        """Whether a subscriber is connected to this key now; a put before that reaches no one."""
+        return bool(self._pub.matching_status.matching)
+
 
 class LatestRing:
     """The newest `depth` messages of a subscription, oldest first; put() says whether it pushed one out."""

@@ -71,6 +71,13 @@ class LocalNetwork:
         return local_config(listen, connect, shared_memory=self.shared_memory, lease_ms=self.lease_ms)
 
 
+# How long a put waits for room in a full transmit queue before zenoh drops it (zenoh's default is 1 ms). The
+# queue holds 2 batches per priority; with 2 cores shared by 4 processes its TX task is often not scheduled
+# within 1 ms of a burst of puts, and the message (a plan, a truth) was lost with nothing counting it. 20 ms is
+# well inside a frame period; fragmented (large) messages already wait up to 50 ms (zenoh's default).
+DROP_WAIT_US = 20_000
+
+
 def local_config(
     listen: list[str], connect: list[str], *, shared_memory: bool = True, lease_ms: int = 2000
 ) -> zenoh.Config:
@@ -86,6 +93,7 @@ def local_config(
     cfg.insert_json5("adminspace/enabled", json.dumps(False))
     cfg.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
     cfg.insert_json5("transport/link/tx/lease", json.dumps(lease_ms))
+    cfg.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", json.dumps(DROP_WAIT_US))
     return cfg
 
 

@@ -72,6 +72,15 @@ class Feeder(threading.Thread):
         self.stats = node.session.declare_publisher("mimir/default/stats/fast_planner")
         self.sent = 0
 
+    def wait_matched(self, timeout_s: float = 20.0) -> None:
+        """Block until the recorder's subscribers are connected: a put before that reaches no one."""
+        deadline = time.monotonic() + timeout_s
+        while not (all(p.matched for p in self.pubs.values())
+                   and self.plan_pub.matching_status.matching and self.stats.matching_status.matching):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no subscriber matched the feeder's publishers within {timeout_s} s")
+            time.sleep(0.05)
+
     def run(self) -> None:
         from schemas.codec import encode
 
@@ -143,7 +152,7 @@ def test_a_foxglove_client_watches_the_live_view(tmp_path: Path) -> None:
     recorder = Recorder(rec_node, tmp_path / "rec", live=live)
     feeder = Feeder(src)
     try:
-        time.sleep(0.5)
+        feeder.wait_matched()
         feeder.start()
         got = asyncio.run(_watch(live.url))
         feeder.stop.set()

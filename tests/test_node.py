@@ -45,6 +45,22 @@ def test_config_refuses_non_loopback_endpoints() -> None:
     assert cfg.get_json("listen/endpoints") == '["tcp/127.0.0.1:17000"]'
 
 
+def test_a_publisher_says_when_a_subscriber_is_connected(network: LocalNetwork) -> None:
+    world = Node("world", network=network, stats_period_s=0)
+    try:
+        pub = world.publisher("sensors/frame")
+        assert not pub.matched  # nobody subscribes yet: a put now would reach no one
+        planner = Node("fast_planner", network=network, stats_period_s=0)
+        try:
+            planner.subscribe("sensors/frame", lambda _m: None, depth=1)
+            assert wait_until(lambda: pub.matched)
+        finally:
+            planner.close()
+        assert wait_until(lambda: not pub.matched)
+    finally:
+        world.close()
+
+
 def test_typed_pubsub_rejects_and_liveliness(network: LocalNetwork) -> None:
     world = Node("world", network=network, stats_period_s=0)
     planner = Node("fast_planner", network=network, stats_period_s=0)
@@ -56,7 +72,7 @@ def test_typed_pubsub_rejects_and_liveliness(network: LocalNetwork) -> None:
         assert wait_until(lambda: ("world", True) in peers)
         pub = world.publisher("sensors/frame")
         raw = world.session.declare_publisher(key("default", "sensors/frame"))
-        time.sleep(0.5)
+        assert wait_until(lambda: pub.matched and raw.matching_status.matching), "the planner never matched"
         pub.put(synthetic_frame(1, 0.5))
         raw.put(b"\x93garbage")
         bad = synthetic_frame(2, 0.5)

@@ -76,7 +76,8 @@ def test_peer_config_files_match_the_code() -> None:
         cfg = net.config(node)
         assert doc["mode"] == "peer"
         assert doc["scouting"]["multicast"]["enabled"] is False and doc["scouting"]["gossip"]["enabled"] is False
-        for k in ("listen/endpoints", "connect/endpoints", "transport/link/tx/lease"):
+        for k in ("listen/endpoints", "connect/endpoints", "transport/link/tx/lease",
+                  "transport/link/tx/queue/congestion_control/drop/wait_before_drop"):
             a, b = k.split("/", 1)
             got = doc[a]
             for part in b.split("/"):
