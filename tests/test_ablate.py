@@ -229,3 +229,22 @@ def test_closed_table_every_row_with_pairs(tmp_path: Path, ck: Path) -> None:
     assert r["paired"]["mimir~diffusiondrive"]["driving_score"]["n"] == 2
     assert md.index("driving score") < md.index("EPDMS")
     assert "mimir - diffusiondrive paired per episode (n=2)" in md
+
+
+def test_closed_table_pools_seed_ranges_as_their_own_tables_would(tmp_path: Path, ck: Path) -> None:
+    """`--seeds A:B,C:D` drives each range as its own table would (same scenario per seed, same cached episodes)
+    and pools them; overlapping ranges and a contradicting --closed-episodes are refused in one line."""
+    common = ["closed", "--checkpoint-dir", str(ck), "--scenarios", "highway,merge", "--closed-duration", "3",
+              "--planners", "cv,diffusiondrive", "--cache-dir", str(tmp_path / "cache")]
+    one, _ = _ablate(tmp_path, *common, "--seeds", "200010:200012", name="one.json")
+    pooled, md = _ablate(tmp_path, *common, "--seeds", "200000:200001,200010:200012", name="pooled.json")
+    eps = [(e["scenario"], e["seed"]) for e in pooled["rows"]["cv"]["episode_results"]]
+    assert eps == [("highway", 200000), ("highway", 200010), ("merge", 200011)]
+    assert pooled["rows"]["cv"]["episode_results"][1:] == one["rows"]["cv"]["episode_results"]
+    assert pooled["paired"]["cv~diffusiondrive"]["driving_score"]["n"] == 3 and "(n=3)" in md
+    with pytest.raises(ValueError, match="overlap"):
+        ablate.run(argparse.Namespace(**{**vars(_parse([*common, "--seeds", "200000:200005,200004:200006",
+                                                          "--json", str(tmp_path / "x.json")]))}))
+    with pytest.raises(ValueError, match="not --closed-episodes 2"):
+        ablate.run(argparse.Namespace(**{**vars(_parse([*common, "--seeds", "200000:200001,200010:200012",
+                                                          "--closed-episodes", "2", "--json", str(tmp_path / "y.json")]))}))

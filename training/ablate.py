@@ -55,7 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           "(closed loop, every row, driving score first).")
     parser.add_argument("table", choices=list(TABLES))
     parser.add_argument("--split", default="test", choices=SPLITS)
-    parser.add_argument("--seeds", default=None, help="seed range A:B inside the split")
+    parser.add_argument("--seeds", default=None, help="seed range A:B inside the split; closed-loop tables also "
+                        "take A:B,C:D (every seed of each range, pooled into one table with paired intervals)")
     parser.add_argument("--scenarios", default="all")
     parser.add_argument("--episodes", type=int, default=None, help="episodes (open-loop tables; default all of "
                         "--data, else 8)")

@@ -118,14 +118,33 @@ def two_stage_cached_job(job: EvalJob) -> dict[str, Any]:
     return cached(evaluate.two_stage_job, job, prefix="ts_")
 
 
+def parse_seed_ranges(text: str) -> list[range]:
+    """Parse `A:B[,C:D...]` into ranges, refusing overlaps (an episode would be counted twice when pooled).
+
+    Here, not in world/splits.py: the closed-loop cache keys hash world/ (training.jobs.code_stamp)."""
+    ranges = [parse_seeds(part) for part in text.split(",")]
+    ordered = sorted(ranges, key=lambda r: r.start)
+    for a, b in zip(ordered, ordered[1:], strict=False):
+        if b.start < a.stop:
+            raise ValueError(f"bad --seeds {text!r}; ranges {a.start}:{a.stop} and {b.start}:{b.stop} overlap")
+    return ranges
+
+
 def closed_jobs(args: argparse.Namespace, planner: str, every_k: int, extension: str,
                 use_b_next: bool) -> list[EvalJob]:
     """Closed-loop episode jobs of one table row (keys unchanged, so earlier cached episodes stay valid)."""
-    seeds = parse_seeds(args.seeds) if args.seeds else None
-    n = args.closed_episodes if args.closed_episodes is not None else (args.episodes or 8)
-    if seeds is not None and args.closed_episodes is None and args.episodes is None:
-        n = len(seeds)
-    plan = plan_episodes(args.split, n, seeds, parse_scenarios(args.scenarios))
+    ranges = parse_seed_ranges(args.seeds) if args.seeds else []
+    if len(ranges) > 1:  # pooled seed sets: each range planned as its own table would plan it, then joined
+        plan = [ep for r in ranges for ep in plan_episodes(args.split, None, r, parse_scenarios(args.scenarios))]
+        if args.closed_episodes is not None and args.closed_episodes != len(plan):
+            raise ValueError(f"--seeds {args.seeds} gives {len(plan)} episodes, not --closed-episodes "
+                             f"{args.closed_episodes}; several ranges drive every seed of each")
+    else:
+        seeds = ranges[0] if ranges else None
+        n = args.closed_episodes if args.closed_episodes is not None else (args.episodes or 8)
+        if seeds is not None and args.closed_episodes is None and args.episodes is None:
+            n = len(seeds)
+        plan = plan_episodes(args.split, n, seeds, parse_scenarios(args.scenarios))
     stamp = checkpoint_stamp(planner, args.checkpoint_dir)
     controller = getattr(args, "controller", DEFAULT_CONTROLLER)
     extra = {} if controller == DEFAULT_CONTROLLER else {"controller": controller}  # default: cache keys unchanged
