@@ -93,6 +93,7 @@ class Recorder:
         self.live = live
         self._viz_prefix = prefix(node.namespace)
         self.written = 0
+        self.queue_high = 0  # most messages ever waiting for the writer (ModuleStats.gauges["queue_high"])
         self._channels: set[str] = set()  # key expressions registered with self.mcap
         self.progress = sdnotify.Progress("writer")
         self._writer = threading.Thread(target=self._write_loop, name="recorder:writer", daemon=True)
@@ -106,6 +107,11 @@ class Recorder:
         except queue.Full:
             self.node.stats.frames_dropped += 1
             self.node.reject("queue_full", str(sample.key_expr))
+            return
+        depth = self._queue.qsize()
+        if depth > self.queue_high:  # the backlog's high-water mark: how far the writer fell behind, and when
+            self.queue_high = depth
+            self.node.stats.set_gauges({"queue_high": depth})
 
     def healthy(self) -> bool:
         """The watchdog's question before each ping: did the writer loop move since the last one? (It turns at

@@ -243,8 +243,7 @@ def test_closed_table_pools_seed_ranges_as_their_own_tables_would(tmp_path: Path
     assert pooled["rows"]["cv"]["episode_results"][1:] == one["rows"]["cv"]["episode_results"]
     assert pooled["paired"]["cv~diffusiondrive"]["driving_score"]["n"] == 3 and "(n=3)" in md
     with pytest.raises(ValueError, match="overlap"):
-        ablate.run(argparse.Namespace(**{**vars(_parse([*common, "--seeds", "200000:200005,200004:200006",
-                                                          "--json", str(tmp_path / "x.json")]))}))
+        ablate.run(_parse([*common, "--seeds", "200000:200005,200004:200006", "--json", str(tmp_path / "x.json")]))
     with pytest.raises(ValueError, match="not --closed-episodes 2"):
-        ablate.run(argparse.Namespace(**{**vars(_parse([*common, "--seeds", "200000:200001,200010:200012",
-                                                          "--closed-episodes", "2", "--json", str(tmp_path / "y.json")]))}))
+        ablate.run(_parse([*common, "--seeds", "200000:200001,200010:200012", "--closed-episodes", "2",
+                           "--json", str(tmp_path / "y.json")]))

@@ -71,3 +71,35 @@ def test_a_restarted_split_recorder_keeps_the_old_files(tmp_path: Path) -> None:
     new = sorted(p.name for p in out.glob("session-*_000.mcap"))
     assert len(new) == 1, sorted(p.name for p in out.iterdir())
     assert isinstance(summary(out / new[0]), dict)  # finished and readable
+
+
+def test_the_writer_backlog_high_water_mark_is_published(tmp_path: Path) -> None:
+    """A writer that falls behind shows it: ModuleStats.gauges["queue_high"] is the most messages ever waiting."""
+    import threading
+    import types
+
+    from runtime.node import Node
+    from runtime.recorder import Recorder
+    from runtime.transport import LocalNetwork
+
+    node = Node("recorder", network=LocalNetwork(unix_dir=str(tmp_path / "sock")), stats_period_s=0)
+    release = threading.Event()
+    try:
+        rec = Recorder(node, tmp_path / "rec", viz=False, wal=False)
+        real_write = rec._write
+        rec._write = lambda *a: (release.wait(10), real_write(*a))  # type: ignore[method-assign]
+
+        def sample(i: int) -> types.SimpleNamespace:
+            payload = types.SimpleNamespace(to_bytes=lambda: b"raw")
+            return types.SimpleNamespace(key_expr=f"mimir/default/unknown/{i}", payload=payload)
+
+        for i in range(6):
+            rec._on_sample(sample(i))  # type: ignore[arg-type]
+        assert 5 <= rec.queue_high <= 6  # the writer may have taken the first one off the queue
+        assert node.stats.gauges["queue_high"] == rec.queue_high
+        release.set()
+        rec.close()
+        assert rec.written == 6 and node.stats.gauges["queue_high"] == rec.queue_high  # a high-water mark stays
+    finally:
+        release.set()
+        node.close()
