@@ -225,3 +225,46 @@ def test_world_episode_leaves_no_cyclic_garbage() -> None:
         gc.enable()
     assert result.frames == 4
     assert left < 50, f"{left} unreachable objects left by one episode (one highway-env world is ~400)"
+
+
+def test_recorder_python_heap_is_flat_with_the_foxglove_channels(tmp_path) -> None:
+    """The recorder's own path (envelope, MCAP, the Foxglove channels: scene, JPEG camera, PNG LiDAR, stats)
+    keeps no Python memory per message: tracemalloc growth over its third 600 frames (each a frame, a truth,
+    a plan, and a stats message every 10th) is under 60 B per frame; measured 16-22, the last 64 truths the scene
+    joins with (bounded) turning over. One kept object per frame would fail it; the hour-long soak's recorder rise,
+    at 2 Hz, would be about 200 B per frame if it grew with the messages (docs/reliability.md, "Hour-long soak")."""
+    from runtime.recorder import Recorder
+    from schemas.codec import encode
+    from schemas.messages import LatencyStats, ModuleStats, Plan, Truth
+
+    node = Node("recorder", network=LocalNetwork(unix_dir=str(tmp_path / "sock")), stats_period_s=0)
+    rng = np.random.default_rng(0)
+    cam = rng.integers(0, 255, (64, 256, 3), dtype=np.uint8)
+    bev = rng.integers(0, 255, (1, 64, 64), dtype=np.uint8)
+    stats = encode(ModuleStats(node="fast_planner", window_s=1.0, fps=2.0,
+                               latency={"total": LatencyStats(p50_ms=30.0, p95_ms=40.0, p99_ms=50.0, count=2)}))
+    rec = Recorder(node, tmp_path / "rec", split_seconds=30)
+    t0 = time.time_ns()
+
+    def frame(n: int) -> None:
+        ep, log_ns = n // 30, t0 + n * 100_000_000  # log time 0.1 s apart: a split every 300 frames
+        truth = Truth(frame_id=n, stamp_ns=n * 100_000_000, episode=ep, agent_ids=np.arange(3),
+                      ego_state=np.array([2.0 * n, 0, 0, 10, 0, 0, 0]), agents=rng.random((3, 6)))
+        plan = Plan(frame_id=n, stamp_ns=n * 100_000_000, poses=np.cumsum(np.full((8, 3), 1.5, np.float32), axis=0),
+                    mu=np.array([12.0, 1.0], np.float32), b=np.array([2.0, 0.5], np.float32), guidance_mode="fresh",
+                    candidate_scores=rng.random(20).astype(np.float32),
+                    candidates=rng.random((20, 8, 3)).astype(np.float32), e2e_latency_ms=9.0)
+        rec._write("mimir/default/truth", encode(truth), log_ns)
+        sensors = synthetic_frame(n, 0.1, episode=ep, camera=cam, lidar_bev=bev)
+        rec._write("mimir/default/sensors/frame", encode(sensors), log_ns)
+        rec._write("mimir/default/plan", encode(plan), log_ns)
+        if n % 10 == 0:
+            rec._write("mimir/default/stats/fast_planner", stats, log_ns)
+
+    try:
+        per_frame, top = growth_per_step(frame, warmup=600, n=600)
+    finally:
+        rec.close()
+        node.close()
+    assert len(rec.mcap.files) >= 6  # splits happened inside the measured frames too
+    assert per_frame < 60, f"{per_frame:.0f} B/frame:\n{top}"
