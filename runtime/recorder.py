@@ -139,6 +139,10 @@ class Recorder:
             except Exception:  # one bad message must not stop the recording
                 self.node.stats.reject("write_error")
                 log.exception("recorder: cannot write a message on %s", key_expr)
+                if self.mcap.closed and self.failure is None:  # a split could not open its file: stop, be restarted
+                    self.failure = "the recording could not go on after a file split (see the error above)"
+                    log.error("recording stopped: %s", self.failure)
+                    self.node.shutdown.set()
 
     def _write(self, key_expr: str, payload: bytes, log_ns: int) -> None:
         topic = topic_of_key(self.node.namespace, key_expr)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import json
+import logging
 import os
 import re
 import threading
@@ -38,6 +39,7 @@ DEFAULT_FILE_NAME = "session.mcap"
 _U64_MAX = 2**64 - 1
 _U32_MAX = 2**32 - 1
 _SPLIT_RE = re.compile(r"_(\d{3,})\.mcap$")
+log = logging.getLogger("mimir.recorder")
 
 __all__ = ["McapRecorder", "DiskFullError"]
 
@@ -195,7 +197,15 @@ class McapRecorder:
     def _next_path(self) -> Path:
         if not self.splitting:
             return self._base
-        return self._base.with_name(f"{self._base.stem}_{len(self.files):03d}.mcap")
+        path = self._base.with_name(f"{self._base.stem}_{len(self.files):03d}.mcap")
+        if self.files and path.exists() and not self._overwrite:
+            # a split must not end the recording: another writer took the name, so this series goes on under a
+            # name of its own (session-<pid>_001.mcap, ...), which the readers list beside the other one
+            log.warning("%s already exists (another recorder here?); going on as %s-%d_*.mcap", path,
+                        self._base.stem, os.getpid())
+            self._base = self._base.with_name(f"{self._base.stem}-{os.getpid()}.mcap")
+            path = self._base.with_name(f"{self._base.stem}_{len(self.files):03d}.mcap")
+        return path
 
     def _open_file(self) -> None:
         path = self._next_path()
@@ -459,6 +469,11 @@ class McapRecorder:
         """Bytes on disk across all files of the session (open file included, open chunk excluded)."""
         open_bytes = self._stream.tell() if self._stream is not None else 0
         return self._bytes_in_closed_files + open_bytes
+
+    @property
+    def closed(self) -> bool:
+        """Closed by close(), or after a split that could not open its next file (the files before are valid)."""
+        return self._closed
 
     def counters(self) -> dict[str, Any]:
         """Counters for the recorder node's stats message."""

@@ -103,3 +103,31 @@ def test_the_writer_backlog_high_water_mark_is_published(tmp_path: Path) -> None
     finally:
         release.set()
         node.close()
+
+
+def test_a_split_that_cannot_open_its_file_stops_the_recorder_with_one_line(tmp_path: Path) -> None:
+    """The files before are valid, but nothing more can be written: the node stops (and is restarted by its
+    unit, into a new series) instead of logging a failed write for every message that follows."""
+    import time
+
+    from runtime.node import Node
+    from runtime.recorder import Recorder
+    from runtime.transport import LocalNetwork
+
+    node = Node("recorder", network=LocalNetwork(unix_dir=str(tmp_path / "sock")), stats_period_s=0)
+    try:
+        rec = Recorder(node, tmp_path / "rec", split_seconds=1, viz=False, wal=False)
+
+        def cannot_open() -> None:
+            raise ValueError("cannot create recording: Permission denied")
+
+        rec.mcap._open_file = cannot_open  # type: ignore[method-assign]
+        t0 = time.time_ns()
+        for i in range(3):  # the second message is 2 s of log time later: it splits
+            rec._queue.put(("mimir/default/unknown", b"raw", t0 + i * 2_000_000_000))
+        assert node.shutdown.wait(10)
+        assert rec.failure is not None and "split" in rec.failure
+        rec.close()
+    finally:
+        node.close()
+    assert node.stats.rejected.get("write_error", 0) >= 1

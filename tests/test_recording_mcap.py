@@ -184,3 +184,19 @@ def test_flush_interval_closes_chunks_in_time(tmp_path: Path) -> None:
             rec.write("t", b"small", i, i)
             assert rec.durable_messages == i + 1  # each rare message reaches the kernel at once
     assert summary(tmp_path / "s.mcap")["chunks"] == 5
+
+
+def test_a_split_onto_a_taken_name_goes_on_under_a_name_of_its_own(tmp_path: Path) -> None:
+    """Another writer made session_001.mcap first: the split does not end the recording (nothing is lost); the
+    series goes on as session-<pid>_001.mcap, ..., and the directory reads back every message."""
+    (tmp_path / "session_001.mcap").write_bytes(b"another recorder's file")
+    msgs = [(TOPICS[0], i * 100_000_000, i, b"m%d" % i) for i in range(30)]  # 10 Hz for 3 s
+    with McapRecorder(tmp_path / "session.mcap", {}, split_seconds=1.0) as rec:
+        rec.channel(TOPICS[0], "mimir.X", {"type": "object"})
+        for topic, log_ns, pub_ns, data in msgs:
+            rec.write(topic, data, log_ns, pub_ns)
+        assert not rec.closed
+    assert (tmp_path / "session_001.mcap").read_bytes() == b"another recorder's file"
+    ours = [tmp_path / "session_000.mcap", *sorted(tmp_path.glob(f"session-{os.getpid()}_*.mcap"))]
+    assert [f.name for f in ours[1:]] == [f"session-{os.getpid()}_{i:03d}.mcap" for i in (1, 2)]
+    assert [m for f in ours for m in iter_messages(f)] == msgs
