@@ -132,17 +132,19 @@ class Recorder:
                 self._write(key_expr, payload, log_ns)
             except DiskFullError as exc:  # the file is sealed; stop the node with one clear line
                 self.node.stats.reject("disk_full")
-                if self.failure is None:
-                    self.failure = str(exc)
-                    log.error("recording stopped: %s", exc)
-                    self.node.shutdown.set()
-            except Exception:  # one bad message must not stop the recording
+                self._stop(str(exc))
+            except Exception as exc:  # one bad message must not stop the recording
                 self.node.stats.reject("write_error")
                 log.exception("recorder: cannot write a message on %s", key_expr)
-                if self.mcap.closed and self.failure is None:  # a split could not open its file: stop, be restarted
-                    self.failure = "the recording could not go on after a file split (see the error above)"
-                    log.error("recording stopped: %s", self.failure)
-                    self.node.shutdown.set()
+                if self.mcap.closed:  # a split could not open its next file: stop, to be restarted into a new series
+                    self._stop(f"the recording could not go on after a file split: {exc}")
+
+    def _stop(self, reason: str) -> None:
+        """Stop the node once, with one line; the service exits non-zero with `failure` and its unit restarts it."""
+        if self.failure is None:
+            self.failure = reason
+            log.error("recording stopped: %s", reason)
+            self.node.shutdown.set()
 
     def _write(self, key_expr: str, payload: bytes, log_ns: int) -> None:
         topic = topic_of_key(self.node.namespace, key_expr)
