@@ -98,3 +98,50 @@ def test_init_fine_tunes_from_a_checkpoint_and_rejects_another_config(tmp_path, 
     assert len(learned) > 100
     worst = max(float(torch.max(torch.abs(tuned[k].float() - start[k].float()))) for k in learned)
     assert worst < 1e-4
+
+
+def test_plan_drift_turns_plans_about_the_car_in_events_only() -> None:
+    """The drift turns every pose about the ego origin by one angle per event, and leaves plans alone between
+    events; a rate of 0 never drifts."""
+    from schemas.messages import Plan
+    from training.dagger import PlanDrift, parse_drift, turn_poses
+
+    poses = np.stack([np.linspace(2, 16, 8), np.zeros(8), np.zeros(8)], 1).astype(np.float32)
+    turned = turn_poses(poses, np.radians(5.0))
+    np.testing.assert_allclose(np.hypot(turned[:, 0], turned[:, 1]), poses[:, 0], rtol=1e-5)
+    np.testing.assert_allclose(turned[:, 2], np.radians(5.0), rtol=1e-5)
+    assert turned[-1, 1] == pytest.approx(16 * np.sin(np.radians(5.0)), rel=1e-5)
+    plan = lambda i: Plan(frame_id=i, poses=poses, mu=np.zeros(2, np.float32), b=np.ones(2, np.float32),  # noqa: E731
+                          candidate_scores=np.zeros(1, np.float32))
+    always = PlanDrift(7, (3.0, 3.0), 1.0)
+    out = [always(plan(i)) for i in range(8)]
+    assert [float(abs(p.poses[0, 2])) > 0 for p in out] == [False, False] + [True] * 6  # from frame 2 on
+    assert always.drifted_frames == 6
+    assert np.allclose(np.abs(np.degrees(out[5].poses[:, 2])), 3.0, atol=1e-4)
+    never = PlanDrift(7, (3.0, 3.0), 0.0)
+    assert all(np.array_equal(never(plan(i)).poses, poses) for i in range(8)) and never.drifted_frames == 0
+    assert parse_drift(None) is None and parse_drift("2:6") == (2.0, 6.0)
+    for bad in ("6:2", "x", "2:90", "1:2:3"):
+        with pytest.raises(ValueError, match="--drift"):
+            parse_drift(bad)
+
+
+def test_dagger_episode_with_drift_visits_states_off_the_planners_line(tmp_path) -> None:
+    """With a drift at every frame the car's path leaves the one it drives undisturbed, and the states it
+    reaches are still labelled."""
+    base = {"index": 0, "scenario": "highway", "seed": 60011, "split": "train", "duration_s": 6.0,
+            "density": 1.0, "preset": "tiny", "planner": "mimir@head=0", "checkpoint_dir": None,
+            "labeller": "expert"}
+    from world.logs import load_log
+
+    runs = {}
+    for name, drift in (("plain", None), ("drift", (6.0, 6.0))):
+        res = dagger_episode_job({**base, "logs_dir": str(tmp_path / name / "logs"), "drift": drift, "drift_rate": 1.0})
+        assert res["reason"] is None, res
+        runs[name] = (res, load_log(tmp_path / name / res["log"]))
+    assert runs["plain"][0]["extra"]["drifted_frames"] == 0
+    assert runs["drift"][0]["extra"]["drifted_frames"] >= 6
+    n = min(runs["plain"][1].ego.shape[0], runs["drift"][1].ego.shape[0])
+    gap = np.hypot(*(runs["plain"][1].ego[:n, :2] - runs["drift"][1].ego[:n, :2]).T)
+    assert gap.max() > 1.0
+    assert np.all(np.isfinite(runs["drift"][0]["samples"]["trajectory"]))

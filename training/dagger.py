@@ -12,6 +12,12 @@ its lane), the label is pdm-closed's plan from the same state (scoring.reference
 back to the route; `--labeller pdm-closed` uses pdm-closed everywhere. So a state off the road or about to
 collide is labelled with a way back, not with the log of the planner's own mistake.
 
+`--drift A:B` adds states the planner does not drive itself into (DART-style noise in the executed plan, the
+SimScale line's off-log states): at a rate of `--drift-rate` per frame a drift event starts, lasting 1-3
+frames, in which the planner's plan is turned by A-B degrees (either side) about the car before the tracker
+drives it, so the car heads for a lane or road edge as a steering bias would take it. The labels stay the
+expert's from the drifted state: the way back.
+
 The output is a dataset directory like `mimir world dataset`'s (manifest, shards, the closed-loop logs), with
 a `dagger` block in the manifest and per-episode outcomes; train on it next to the expert data with
 `mimir train planner --data data/train,DIR --init CKPT`.
@@ -59,6 +65,48 @@ def _on_road(log: Any, step: int, label: np.ndarray) -> bool:
 
     poses = relative_to_absolute(np.asarray(log.ego[step, :3], np.float64), label.astype(np.float64))
     return bool(np.all(log.geometry.in_drivable(poses[:, :2])))
+
+
+class PlanDrift:
+    """Turns plans about the car during drift events (see the module docstring); counts the frames it turned."""
+
+    def __init__(self, seed: int, degrees: tuple[float, float], rate: float, frames: tuple[int, int] = (1, 3),
+                 first_frame: int = 2) -> None:
+        self.rng = np.random.default_rng([seed, 0xD1F7])
+        self.degrees, self.rate, self.frames, self.first_frame = degrees, rate, frames, first_frame
+        self.left = 0
+        self.angle = 0.0
+        self.drifted_frames = 0
+
+    def __call__(self, plan: Any) -> Any:
+        if self.left == 0 and plan.frame_id >= self.first_frame and self.rng.random() < self.rate:
+            self.left = int(self.rng.integers(self.frames[0], self.frames[1] + 1))
+            self.angle = float(np.radians(self.rng.uniform(*self.degrees)) * self.rng.choice([-1.0, 1.0]))
+        if self.left == 0:
+            return plan
+        self.left -= 1
+        self.drifted_frames += 1
+        return plan.model_copy(update={"poses": turn_poses(np.asarray(plan.poses), self.angle)})
+
+
+def turn_poses(poses: np.ndarray, angle: float) -> np.ndarray:
+    """(N, 3) ego-frame poses turned by `angle` radians about the ego origin."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = poses[:, 0].astype(np.float64), poses[:, 1].astype(np.float64)
+    return np.stack([c * x - s * y, s * x + c * y, poses[:, 2] + angle], axis=1).astype(np.float32)
+
+
+def parse_drift(text: str | None) -> tuple[float, float] | None:
+    """'A:B' degrees -> (A, B); None stays None; anything else is a one-line ValueError."""
+    if text is None:
+        return None
+    try:
+        a, b = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--drift {text!r}: expected A:B in degrees, e.g. 2:6") from None
+    if not 0.0 <= a <= b <= 45.0:
+        raise ValueError(f"--drift {text!r}: need 0 <= A <= B <= 45 degrees")
+    return a, b
 
 
 def pdm_label(log: Any, step: int) -> np.ndarray:
@@ -109,8 +157,11 @@ def _dagger_episode(job: dict[str, Any], result: dict[str, Any]) -> dict[str, An
         if job["labeller"] == "expert" and first <= step <= last:
             expert_labels[step] = expert_label(ep.sim)
 
+    drift = None
+    if job.get("drift") is not None:
+        drift = PlanDrift(job["seed"], tuple(job["drift"]), job["drift_rate"])
     drive_closed_episode(ep, planner, StepPlanner(planner, counters), NodeStats("dagger"), counters, EVERY_K,
-                         EXTENSION, "dagger", label)
+                         EXTENSION, "dagger", label, perturb=drift)
     log = ep.episode_log()
     samples = episode_samples(log, preset)
     if samples["step"].shape[0] == 0:
@@ -131,7 +182,8 @@ def _dagger_episode(job: dict[str, Any], result: dict[str, Any]) -> dict[str, An
     result.update(reason=None, log=f"logs/{name}.npz", samples=samples,
                   extra={"off_road": bool(off.any()), "crashed": bool(ep.sim.crashed),
                          "label_shift_m": float(np.mean(shift)), "label_fallback": int(fallback),
-                         "off_road_samples": int(np.sum(off[samples["step"]]))})
+                         "off_road_samples": int(np.sum(off[samples["step"]])),
+                         "drifted_frames": 0 if drift is None else drift.drifted_frames})
     return result
 
 
@@ -149,6 +201,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--labeller", choices=LABELLERS, default="expert", help="who labels each visited state: "
                         "the expert driving a copy of the world from it (the teacher of data/train; default; "
                         "pdm-closed where that copy collides or leaves the road), or pdm-closed alone")
+    parser.add_argument("--drift", default=None, metavar="A:B", help="turn the executed plan by A-B degrees "
+                        "during drift events (states off the planner's own line; default: none)")
+    parser.add_argument("--drift-rate", type=float, default=0.1, help="chance per frame that a drift event "
+                        "starts (1-3 frames long; default 0.1)")
     parser.add_argument("--preset", default="tiny")
     parser.add_argument("--duration", type=float, default=20.0, help="episode length in seconds (default 20)")
     parser.add_argument("--density", type=float, default=1.0)
@@ -162,6 +218,9 @@ def run(args: argparse.Namespace) -> int:
     from training.score_head import DIFFUSION_ROWS
     from world.dataset import plan_episodes, write_dataset
 
+    drift = parse_drift(args.drift)
+    if not 0.0 <= args.drift_rate <= 1.0:
+        raise ValueError(f"--drift-rate {args.drift_rate}: need a probability in [0, 1]")
     base, opts = split_variant(args.name)
     base = canonical_name(base)  # an unknown planner: one line, before any episode runs
     if base in SCENE_PLANNERS:
@@ -169,25 +228,28 @@ def run(args: argparse.Namespace) -> int:
     name = f"{args.name}@head=0" if base in DIFFUSION_ROWS and "head" not in opts else args.name
     load_planner_by_name(name, args.checkpoint_dir)  # a missing or broken checkpoint: one line, before any episode
     episodes = plan_episodes("train", args.episodes, parse_seeds(args.seeds), parse_scenarios(args.scenarios))
-    extra_job = {"planner": name, "checkpoint_dir": args.checkpoint_dir, "labeller": args.labeller}
+    extra_job = {"planner": name, "checkpoint_dir": args.checkpoint_dir, "labeller": args.labeller,
+                 "drift": drift, "drift_rate": args.drift_rate}
     manifest = write_dataset(
         args.out, "train", episodes, preset_name=args.preset, workers=options_from_args(args),
         duration_s=args.duration, density=args.density, overwrite=args.overwrite, progress=not args.no_progress,
         episode_job=dagger_episode_job, job_extra=extra_job,
         manifest_extra={"dagger": {"planner": name, "labeller": args.labeller, "every_k": EVERY_K,
-                                   "extension": EXTENSION}},
+                                   "extension": EXTENSION, "drift_degrees": drift,
+                                   "drift_rate": args.drift_rate if drift else None}},
     )  # fmt: skip
     eps = manifest["episodes"]
     n = manifest["n_samples"]
     rate = lambda key: float(np.mean([e.get(key, False) for e in eps])) if eps else 0.0  # noqa: E731
     off_samples = sum(e.get("off_road_samples", 0) for e in eps)
     fallback = sum(e.get("label_fallback", 0) for e in eps)
+    drifted = sum(e.get("drifted_frames", 0) for e in eps)
     shift = float(np.average([e["label_shift_m"] for e in eps], weights=[e["n_samples"] for e in eps])) if eps else 0
     print(f"wrote {n} samples from {len(eps)}/{len(episodes)} episodes of {name} to {args.out} in "
           f"{manifest['_elapsed_s']:.1f} s; episodes off the road {rate('off_road'):.2f}, crashed "
           f"{rate('crashed'):.2f}; samples off the road {off_samples}; {args.labeller} label vs the planner's own "
           f"path at 4 s: {shift:.2f} m mean; labelled by pdm-closed where the expert's copy collided or left the "
-          f"road: {fallback}")
+          f"road: {fallback}" + (f"; frames driven with a drift: {drifted}" if drift else ""))
     if n == 0:
         print("warning: no samples were written (every episode was dropped or too short)")
         return 1

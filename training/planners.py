@@ -473,11 +473,13 @@ def guide_step(cache: GoalCache, planner: EvalPlanner, frame: SensorFrame, count
 
 def drive_closed_episode(ep: Any, planner: EvalPlanner, model: Any, hook: Instrument, counters: dict[str, int],
                          every_k: int, extension: str, source: str,
-                         after_plan: Callable[[int], None] | None = None) -> None:
+                         after_plan: Callable[[int], None] | None = None,
+                         perturb: Callable[[Any], Any] | None = None) -> None:
     """Drive a world.episode.ClosedLoopEpisode to its end with the live steps: the guidance step every k-th frame
     into a goal cache, the planner step (`model`) every frame. `after_plan(log_step)` runs once the frame's plan is
     taken and before the world moves, so it sees the state the plan was made at (training data from the planner's
-    own states: training.score_head, training.dagger)."""
+    own states: training.score_head, training.dagger). `perturb(plan) -> plan` changes the plan before the car
+    drives it (training.dagger's drift: states off the planner's own line)."""
     cache = None
     if planner.guided and planner.vocabulary is not None:
         cache = GoalCache(planner.vocabulary, planner.vocab_id, extension=extension)
@@ -485,7 +487,10 @@ def drive_closed_episode(ep: Any, planner: EvalPlanner, model: Any, hook: Instru
         frame, _truth = ep.frame_messages()
         if cache is not None and frame.frame_id % every_k == 0:
             guide_step(cache, planner, frame, counters, hook)
-        ep.take_plan(plan_frame(model, cache, frame, hook, source=source))
+        plan = plan_frame(model, cache, frame, hook, source=source)
+        if perturb is not None and plan is not None:
+            plan = perturb(plan)
+        ep.take_plan(plan)
         if after_plan is not None:
             after_plan(ep.log_step)
         ep.advance()
