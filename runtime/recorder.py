@@ -29,6 +29,7 @@ from runtime.node import Node
 from runtime.recording import DiskFullError, McapRecorder
 from runtime.service_base import add_common_arguments, network_from_args, serve, setup_process
 from schemas.arrays import MessageError
+from schemas.codec import keep_map_keys
 from schemas.service_table import all_key, json_schema, prefix, topic_of_key
 
 log = logging.getLogger("mimir.recorder")
@@ -159,7 +160,7 @@ class Recorder:
             self._channels.add(key_expr)
         if topic is not None:
             try:
-                envelope = msgpack.unpackb(payload, raw=False)
+                envelope = msgpack.unpackb(payload, raw=False, object_hook=keep_map_keys)
                 publish_ns = int(envelope["mono_ns"])
             except Exception:
                 self.node.reject("unparsable_envelope", key_expr)

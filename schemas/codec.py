@@ -20,6 +20,22 @@ M = TypeVar("M", bound=Message)
 
 MAX_PAYLOAD_BYTES = 32 << 20
 
+# msgpack interns every map key it decodes. A key that nothing else in the process holds (a stats module name, a
+# counter, a score) dies with its message and leaves a dead slot in CPython's table of interned strings; when
+# the slots run out the table is rebuilt, sized from its live strings, and in a process with ~27k of them (the
+# recorder, after its imports) that rebuild doubles it to 1.9 MB: the recorder's one-time RSS step at ~16 min
+# of the hour-long soak (docs/reliability.md). Holding each key once keeps it in the table, so decoding the
+# same keys again adds nothing. Bounded, so that a stream of ever-new keys cannot grow it.
+KEPT_KEYS_MAX = 4096
+_kept_keys: set[str | bytes] = set()
+
+
+def keep_map_keys(d: dict[Any, Any]) -> dict[Any, Any]:
+    """msgpack `object_hook`: remember the map's keys (up to KEPT_KEYS_MAX in all) and return the map as it is."""
+    if len(_kept_keys) < KEPT_KEYS_MAX:
+        _kept_keys.update(d)
+    return d
+
 
 def _wire_value(value: Any) -> Any:
     if isinstance(value, np.ndarray):
@@ -43,7 +59,8 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError("oversized", f"payload {len(payload)} bytes")
     try:
-        d = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=MAX_PAYLOAD_BYTES)
+        d = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=MAX_PAYLOAD_BYTES,
+                            object_hook=keep_map_keys)
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
         raise MessageError("malformed", type(exc).__name__) from None
     except Exception as exc:  # msgpack raises assorted errors on truncated input

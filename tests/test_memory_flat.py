@@ -268,3 +268,34 @@ def test_recorder_python_heap_is_flat_with_the_foxglove_channels(tmp_path) -> No
         node.close()
     assert len(rec.mcap.files) >= 6  # splits happened inside the measured frames too
     assert per_frame < 60, f"{per_frame:.0f} B/frame:\n{top}"
+
+
+def test_decoding_the_same_keys_again_leaves_the_interned_string_table_alone() -> None:
+    """msgpack interns every map key it decodes; keys that die with their message (a stats module name, a
+    counter) fill CPython's interned-string table with dead slots until it is rebuilt, in the recorder at twice
+    the size (its +0.9-1.9 MB step at ~16 min of the hour-long soak). 20,000 decodes of one ModuleStats with 40
+    such keys (800,000 re-interned keys without the fix, more than any table here has room for) must allocate
+    no large block from the decoder, and the kept keys stay bounded however many new keys arrive."""
+    import msgpack
+
+    from schemas import codec
+    from schemas.codec import KEPT_KEYS_MAX, decode, encode, keep_map_keys
+    from schemas.messages import ModuleStats
+
+    names = [f"churn_module_{i:02d}_step" for i in range(20)]
+    payload = encode(ModuleStats(node="planner", window_s=1.0, fps=2.0, counters={n: 1 for n in names},
+                                 gauges={n + "_gauge": 1.0 for n in names}))
+    decode(payload, ModuleStats)  # the first decode keeps the keys
+    gc.collect()
+    tracemalloc.start(1)
+    try:
+        for _ in range(20_000):
+            decode(payload, ModuleStats)
+        snap = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+    big = [t for t in snap.traces if t.size >= 64 << 10 and t.traceback[0].filename.endswith("codec.py")]
+    assert not big, [f"{t.size} B at {t.traceback[0]}" for t in big]
+    for i in range(2 * KEPT_KEYS_MAX):
+        msgpack.unpackb(msgpack.packb({f"ever_new_{i}": i}), object_hook=keep_map_keys)
+    assert len(codec._kept_keys) <= KEPT_KEYS_MAX
