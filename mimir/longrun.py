@@ -655,7 +655,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                  "stand-in models and synthetic frames (mimir/soak.py)")
 
 
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Any:
+    """While the run lasts, SIGTERM raises KeyboardInterrupt in the main thread, so the run's `finally` stops
+    the stack it started. SIGTERM's default action would end this process alone and leave the launcher (its
+    own process group) and every unit running. A second SIGTERM during that cleanup is ignored."""
+
+    def on_term(_signum: int, _frame: Any) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run(args: argparse.Namespace) -> int:
+    with sigterm_as_interrupt():
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     standins = getattr(args, "standins", False)
     if args.minutes is None:
         args.minutes = 10.0 if args._command == "chaos" else 5.0 if standins else 30.0
