@@ -8,7 +8,7 @@ EXTRAS := test,onnx,navsim,train
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)
 
 .PHONY: demo test lint install clean checkpoint refresh-replay baselines test-data score-heads dagger-mimir \
-	dagger-diffusiondrive
+	dagger-diffusiondrive round2
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -79,6 +79,35 @@ score-heads: $(STAMP)
 	$(BIN)/mimir checkpoint score-head mimir $(HEAD_ARGS)
 	$(BIN)/mimir checkpoint score-head diffusiondrive $(HEAD_ARGS)
 	$(BIN)/mimir checkpoint score-head goalflow $(HEAD_ARGS)
+
+# The second round that ships (docs/results.md, "A drift round"), for both diffusion rows alike: each rolls out its
+# round-1 files with its head on 200 train episodes as it drives (data/dagger2-*), and on 200 more with drift events
+# (the executed plan turned 1-4 degrees, 1-3 frames at a time, 10% of frames; data/drift-*), the expert labelling
+# every visited state; both are then fine-tuned from round 1 on data/train plus all four sets (700 steps, lr 2e-4)
+# and shipped, and their heads retrained. Needs the round-1 files and heads in checkpoints/tiny/ (`make checkpoint`,
+# `make baselines`, `make score-heads`); keeps a copy of them in runs/round1-tiny/. About 85 min on 2 cores here.
+ROUND2_DATA := data/train,data/dagger2-mimir,data/dagger2-diffusiondrive,data/drift-mimir,data/drift-diffusiondrive
+ROUND2_FT := --epochs 1 --max-steps 700 --lr 2e-4 --seed 0 --threads 1 --no-progress
+ROUND1 := runs/round1-tiny
+round2: $(STAMP)
+	rm -rf $(ROUND1) && cp -r checkpoints/tiny $(ROUND1)
+	$(BIN)/mimir checkpoint dagger mimir@head=1 --checkpoint-dir $(ROUND1) --out data/dagger2-mimir \
+		--seeds 52000:52200 --workers 2 --overwrite --no-progress
+	$(BIN)/mimir checkpoint dagger diffusiondrive@head=1 --checkpoint-dir $(ROUND1) --out data/dagger2-diffusiondrive \
+		--seeds 52000:52200 --workers 2 --overwrite --no-progress
+	$(BIN)/mimir checkpoint dagger mimir@head=1 --checkpoint-dir $(ROUND1) --out data/drift-mimir \
+		--seeds 54000:54200 --drift 1:4 --drift-rate 0.1 --workers 2 --overwrite --no-progress
+	$(BIN)/mimir checkpoint dagger diffusiondrive@head=1 --checkpoint-dir $(ROUND1) --out data/drift-diffusiondrive \
+		--seeds 55000:55200 --drift 1:4 --drift-rate 0.1 --workers 2 --overwrite --no-progress
+	mkdir -p runs/round2-mimir runs/round2-diffusiondrive
+	cp $(ROUND1)/vocabulary.npz runs/round2-mimir/ && cp $(ROUND1)/vocabulary.npz runs/round2-diffusiondrive/
+	$(BIN)/mimir train planner --data $(ROUND2_DATA) --out runs/round2-mimir $(ROUND2_FT) \
+		--init $(ROUND1)/planner.safetensors --goals $(ROUND1)/guidance.safetensors --goal-share 1 --set infer_steps=1
+	$(BIN)/mimir train baseline diffusiondrive --preset tiny --data $(ROUND2_DATA) --out runs/round2-diffusiondrive \
+		$(ROUND2_FT) --init $(ROUND1)/baseline_diffusiondrive.safetensors --set infer_steps=1
+	cp runs/round2-mimir/planner.safetensors runs/round2-diffusiondrive/baseline_diffusiondrive.safetensors checkpoints/tiny/
+	$(BIN)/mimir checkpoint score-head mimir $(HEAD_ARGS)
+	$(BIN)/mimir checkpoint score-head diffusiondrive $(HEAD_ARGS)
 
 # Re-record the replay regression recording after the shipped checkpoint changed.
 refresh-replay: $(STAMP)
