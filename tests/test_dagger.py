@@ -128,8 +128,9 @@ def test_plan_drift_turns_plans_about_the_car_in_events_only() -> None:
 
 def test_dagger_episode_with_drift_visits_states_off_the_planners_line(tmp_path) -> None:
     """With a drift at every frame the car's path leaves the one it drives undisturbed, and the states it
-    reaches are still labelled."""
-    base = {"index": 0, "scenario": "highway", "seed": 60011, "split": "train", "duration_s": 6.0,
+    reaches are still labelled. (A racetrack: light traffic and no junctions, so neither run ends early in a
+    collision, as a highway episode of the shipped planner can.)"""
+    base = {"index": 0, "scenario": "racetrack", "seed": 60011, "split": "train", "duration_s": 8.0,
             "density": 1.0, "preset": "tiny", "planner": "mimir@head=0", "checkpoint_dir": None,
             "labeller": "expert"}
     from world.logs import load_log
@@ -140,7 +141,7 @@ def test_dagger_episode_with_drift_visits_states_off_the_planners_line(tmp_path)
         assert res["reason"] is None, res
         runs[name] = (res, load_log(tmp_path / name / res["log"]))
     assert runs["plain"][0]["extra"]["drifted_frames"] == 0
-    assert runs["drift"][0]["extra"]["drifted_frames"] >= 6
+    assert runs["drift"][0]["extra"]["drifted_frames"] >= 10
     n = min(runs["plain"][1].ego.shape[0], runs["drift"][1].ego.shape[0])
     gap = np.hypot(*(runs["plain"][1].ego[:n, :2] - runs["drift"][1].ego[:n, :2]).T)
     assert gap.max() > 1.0
