@@ -85,7 +85,8 @@ score-heads: $(STAMP)
 # (the executed plan turned 1-4 degrees, 1-3 frames at a time, 10% of frames; data/drift-*), the expert labelling
 # every visited state; both are then fine-tuned from round 1 on data/train plus all four sets (700 steps, lr 2e-4)
 # and shipped, and their heads retrained. Needs the round-1 files and heads in checkpoints/tiny/ (`make checkpoint`,
-# `make baselines`, `make score-heads`); keeps a copy of them in runs/round1-tiny/. About 85 min on 2 cores here.
+# `make baselines`, `make score-heads`); keeps a copy of them in runs/round1-tiny/. About 85 min on 2 cores here, summed
+# from its steps timed one by one (not yet run end to end).
 ROUND2_DATA := data/train,data/dagger2-mimir,data/dagger2-diffusiondrive,data/drift-mimir,data/drift-diffusiondrive
 ROUND2_FT := --epochs 1 --max-steps 700 --lr 2e-4 --seed 0 --threads 1 --no-progress
 ROUND1 := runs/round1-tiny
