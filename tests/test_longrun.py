@@ -157,19 +157,6 @@ def test_a_new_episodes_first_plan_seen_before_its_start_counts_for_it(tmp_path:
     assert plans_in_recordings(d) == {(0, f) for f in range(30)} | {(1, f) for f in range(4)}
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(entry.name))
-    return out
-
-
 def test_a_sigtermed_soak_stops_its_stack_and_keeps_its_recording(tmp_path: Path) -> None:
     """SIGTERM to `mimir soak` (what a shell's kill, a CI timeout or systemd sends) stops the stack it started,
     exits 130 with one line, and leaves finished recordings; it used to die alone and leave every unit running."""
@@ -178,7 +165,7 @@ def test_a_sigtermed_soak_stops_its_stack_and_keeps_its_recording(tmp_path: Path
     import sys
     import time
 
-    from mimir.longrun import _alive
+    from tests.procs import alive, descendants
 
     run_dir = tmp_path / "soak"
     proc = subprocess.Popen([sys.executable, "-m", "mimir", "soak", "--standins", "--minutes", "3", "--run-dir",
@@ -188,7 +175,7 @@ def test_a_sigtermed_soak_stops_its_stack_and_keeps_its_recording(tmp_path: Path
         deadline = time.monotonic() + 120
         recordings = run_dir / "run" / "state" / "mimir" / "recordings"
         while time.monotonic() < deadline and proc.poll() is None:
-            units = [p for p in _children(proc.pid) if _alive(p)]
+            units = [p for p in descendants(proc.pid) - {proc.pid} if alive(p)]
             if len(units) >= 3 and any(recordings.glob("*.mcap")):
                 break
             time.sleep(0.5)
@@ -201,10 +188,10 @@ def test_a_sigtermed_soak_stops_its_stack_and_keeps_its_recording(tmp_path: Path
             proc.kill()
             proc.wait(10)
         for pid in units:  # never leave a unit behind, whatever failed above
-            if _alive(pid):
+            if alive(pid):
                 os.kill(pid, signal.SIGKILL)
     assert proc.returncode == 130, err
     assert "interrupted" in err
-    assert not [p for p in units if _alive(p)]
+    assert not [p for p in units if alive(p)]
     checked = check_recordings(recordings)
     assert checked["files"] >= 1 and checked["finished"] == checked["files"] and checked["messages"] > 0, checked
