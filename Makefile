@@ -52,7 +52,8 @@ checkpoint: $(STAMP)
 # fine-tuned for 700 steps on data/train plus those states, then shipped. The score heads are trained for the
 # new weights afterwards (`make score-heads`).
 DAGGER_SEEDS := 51000:51200
-FINETUNE := --out runs/dagger-tiny --epochs 1 --max-steps 700 --lr 2e-4 --seed 0 --threads 1 --no-progress
+FT_STEPS := --epochs 1 --max-steps 700 --lr 2e-4 --seed 0 --threads 1 --no-progress
+FINETUNE := --out runs/dagger-tiny $(FT_STEPS)
 dagger-mimir: $(STAMP)
 	$(BIN)/mimir checkpoint dagger mimir --checkpoint-dir runs/train-tiny --out data/dagger-mimir \
 		--seeds $(DAGGER_SEEDS) --workers 2 --overwrite --no-progress
@@ -88,24 +89,23 @@ score-heads: $(STAMP)
 # `make baselines`, `make score-heads`); keeps a copy of them in runs/round1-tiny/. About 85 min on 2 cores here, summed
 # from its steps timed one by one (not yet run end to end).
 ROUND2_DATA := data/train,data/dagger2-mimir,data/dagger2-diffusiondrive,data/drift-mimir,data/drift-diffusiondrive
-ROUND2_FT := --epochs 1 --max-steps 700 --lr 2e-4 --seed 0 --threads 1 --no-progress
 ROUND1 := runs/round1-tiny
+DRIFT := --drift 1:4 --drift-rate 0.1
+# $(call ROLLOUT,ROW,OUT,SEEDS[,OPTIONS]): ROW's round-1 files drive with its head, the expert labels the states
+ROLLOUT = $(BIN)/mimir checkpoint dagger $(1)@head=1 --checkpoint-dir $(ROUND1) --out $(2) --seeds $(3) $(4) \
+	--workers 2 --overwrite --no-progress
 round2: $(STAMP)
 	rm -rf $(ROUND1) && cp -r checkpoints/tiny $(ROUND1)
-	$(BIN)/mimir checkpoint dagger mimir@head=1 --checkpoint-dir $(ROUND1) --out data/dagger2-mimir \
-		--seeds 52000:52200 --workers 2 --overwrite --no-progress
-	$(BIN)/mimir checkpoint dagger diffusiondrive@head=1 --checkpoint-dir $(ROUND1) --out data/dagger2-diffusiondrive \
-		--seeds 52000:52200 --workers 2 --overwrite --no-progress
-	$(BIN)/mimir checkpoint dagger mimir@head=1 --checkpoint-dir $(ROUND1) --out data/drift-mimir \
-		--seeds 54000:54200 --drift 1:4 --drift-rate 0.1 --workers 2 --overwrite --no-progress
-	$(BIN)/mimir checkpoint dagger diffusiondrive@head=1 --checkpoint-dir $(ROUND1) --out data/drift-diffusiondrive \
-		--seeds 55000:55200 --drift 1:4 --drift-rate 0.1 --workers 2 --overwrite --no-progress
+	$(call ROLLOUT,mimir,data/dagger2-mimir,52000:52200)
+	$(call ROLLOUT,diffusiondrive,data/dagger2-diffusiondrive,52000:52200)
+	$(call ROLLOUT,mimir,data/drift-mimir,54000:54200,$(DRIFT))
+	$(call ROLLOUT,diffusiondrive,data/drift-diffusiondrive,55000:55200,$(DRIFT))
 	mkdir -p runs/round2-mimir runs/round2-diffusiondrive
 	cp $(ROUND1)/vocabulary.npz runs/round2-mimir/ && cp $(ROUND1)/vocabulary.npz runs/round2-diffusiondrive/
-	$(BIN)/mimir train planner --data $(ROUND2_DATA) --out runs/round2-mimir $(ROUND2_FT) \
+	$(BIN)/mimir train planner --data $(ROUND2_DATA) --out runs/round2-mimir $(FT_STEPS) \
 		--init $(ROUND1)/planner.safetensors --goals $(ROUND1)/guidance.safetensors --goal-share 1 --set infer_steps=1
 	$(BIN)/mimir train baseline diffusiondrive --preset tiny --data $(ROUND2_DATA) --out runs/round2-diffusiondrive \
-		$(ROUND2_FT) --init $(ROUND1)/baseline_diffusiondrive.safetensors --set infer_steps=1
+		$(FT_STEPS) --init $(ROUND1)/baseline_diffusiondrive.safetensors --set infer_steps=1
 	cp runs/round2-mimir/planner.safetensors runs/round2-diffusiondrive/baseline_diffusiondrive.safetensors checkpoints/tiny/
 	$(BIN)/mimir checkpoint score-head mimir $(HEAD_ARGS)
 	$(BIN)/mimir checkpoint score-head diffusiondrive $(HEAD_ARGS)
