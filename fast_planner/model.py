@@ -532,8 +532,9 @@ class PlannerNet(nn.Module):
 
 
 def load_planner(path: str | Path, preset: str | None = None, vocab_id: str | None = None,
-                 device: str | torch.device = "cpu") -> PlannerNet:
-    """Load a planner checkpoint written by `mimir train planner`; ValueError / FileNotFoundError on mismatch."""
+                 device: str | torch.device = "cpu", score_head: bool = True) -> PlannerNet:
+    """Load a planner checkpoint written by `mimir train planner`; ValueError / FileNotFoundError on mismatch.
+    score_head=False leaves the head file beside it unread (a head about to be retrained may be stale)."""
     ckpt = read_checkpoint(path, PLANNER_KIND, preset=preset, vocab_id=vocab_id)
     cfg = PlannerConfig.from_dict(ckpt["config"])
     net = PlannerNet(cfg, ckpt["anchors"], ckpt["vocab_id"])
@@ -544,5 +545,5 @@ def load_planner(path: str | Path, preset: str | None = None, vocab_id: str | No
     net.perception.channels_last_()  # inference speed only: same weights
     head_path = score_head_path(path)
     net = net.to(device).eval()
-    net.attach_score_head(load_score_head(head_path, path, device) if head_path.is_file() else None)
+    net.attach_score_head(load_score_head(head_path, path, device) if score_head and head_path.is_file() else None)
     return net

@@ -161,3 +161,25 @@ def test_head_weight_variants(tmp_path: Path, fake_checkpoints: Path) -> None:
     assert "\n" not in str(e.value)
     with pytest.raises(ValueError, match="needs a score head"):
         load_planner_by_name("mimir@head=0@w_ep=2", ckpt)
+
+
+def test_a_stale_head_stops_only_the_rows_that_read_it(tmp_path: Path, fake_checkpoints: Path) -> None:
+    """A fine-tuned planner beside its old head: the row with the head refuses it in one line, while `@head=0`
+    and the score-head command that retrains it (score_head=False) load the planner without reading it."""
+    from fast_planner.score_head import SCORE_HEAD_KIND
+    from modelio.checkpoint import checkpoint_payload, write_checkpoint_file
+    from training.planners import load_planner_by_name
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(fake_checkpoints, ckpt)
+    planner = ckpt / "planner.safetensors"
+    head = _head(load_planner(planner))
+    write_checkpoint_file(score_head_path(planner), checkpoint_payload(
+        SCORE_HEAD_KIND, "tiny", head.cfg.to_dict(), head, vocab_id="", vocabulary=None, anchors=None,
+        manifest_hash=None, planner_digest="0" * 16))  # the digest of a planner that is no longer there
+    with pytest.raises(ValueError, match="trained on another planner") as e:
+        load_planner_by_name("mimir", ckpt)
+    assert "\n" not in str(e.value)
+    assert load_planner_by_name("mimir@head=0", ckpt).planner.score_head is None  # type: ignore[attr-defined]
+    assert load_planner_by_name("mimir", ckpt, score_head=False).planner.score_head is None  # type: ignore[attr-defined]
+    assert load_planner(planner, score_head=False).score_head is None

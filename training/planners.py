@@ -359,14 +359,17 @@ def get_planner(name: str, checkpoint_dir: str | Path | None, device: str = "cpu
     return _LOADED[key]
 
 
-def load_planner_by_name(name: str, checkpoint_dir: str | Path | None = None,
-                         device: str = "cpu") -> EvalPlanner:
+def load_planner_by_name(name: str, checkpoint_dir: str | Path | None = None, device: str = "cpu",
+                         score_head: bool = True) -> EvalPlanner:
     """Build the evaluation planner `name` (PLANNER_NAMES); learned ones load their checkpoints from
-    `checkpoint_dir` (default checkpoints/tiny/). One-line ValueError / FileNotFoundError on any problem."""
+    `checkpoint_dir` (default checkpoints/tiny/). One-line ValueError / FileNotFoundError on any problem.
+    A diffusion row's score head file is not read with `@head=0` or score_head=False, so a stale head does not
+    stop the row that does without it (or the command that retrains it)."""
     full = canonical_name(name)
     name, opts = split_variant(full)
     if opts:
-        pl = load_planner_by_name(name, opts.get("dir", checkpoint_dir), device)
+        with_head = score_head and opts.get("head") != "0"
+        pl = load_planner_by_name(name, opts.get("dir", checkpoint_dir), device, with_head)
         pl.name = full
         pl.apply_options(opts)  # type: ignore[attr-defined]
         return pl
@@ -381,21 +384,21 @@ def load_planner_by_name(name: str, checkpoint_dir: str | Path | None = None,
     from slow_guidance.model import load_guidance
 
     if name == "diffusiondrive":
-        net = load_planner(paths[0], device=device)
+        net = load_planner(paths[0], device=device, score_head=score_head)
         if net.cfg.guidance != "none":
             raise ValueError(f"{paths[0]} is a {net.cfg.guidance!r}-guidance planner, diffusiondrive needs 'none'")
         return DiffusionPlanner(name, net)
     if name == "goalflow":
-        net = load_planner(paths[0], device=device)
+        net = load_planner(paths[0], device=device, score_head=score_head)
         if net.cfg.guidance != "deterministic":
             raise ValueError(f"{paths[0]} is a {net.cfg.guidance!r}-guidance planner, goalflow needs 'deterministic'")
         return DiffusionPlanner(name, net, load_guidance(paths[1], device=device), goal_source="raw")
     if name == "mimir-gauss":
-        guid, net = load_guidance(paths[0], device=device), load_planner(paths[1], device=device)
+        guid, net = load_guidance(paths[0], device=device), load_planner(paths[1], device=device, score_head=score_head)
         if guid.cfg.distribution != "gaussian":
             raise ValueError(f"{paths[0]} is a {guid.cfg.distribution!r} guidance net, mimir-gauss needs 'gaussian'")
         return DiffusionPlanner(name, net, guid, goal_source="mu")
-    guid, net = load_guidance(paths[0], device=device), load_planner(paths[1], device=device)
+    guid, net = load_guidance(paths[0], device=device), load_planner(paths[1], device=device, score_head=score_head)
     if net.cfg.guidance != "uncertainty":
         raise ValueError(f"{paths[1]} is a {net.cfg.guidance!r}-guidance planner, mimir needs 'uncertainty'")
     return DiffusionPlanner(name, net, guid, goal_source="mu")

@@ -185,8 +185,8 @@ def closed_loop_states(name: str, checkpoint_dir: str | None, seeds: range, scen
     from world.dataset import plan_episodes
 
     plan = plan_episodes("train", len(seeds), seeds, scenarios)
-    jobs = [{"planner": name, "checkpoint_dir": checkpoint_dir, "index": i, "scenario": s, "seed": int(seed)}
-            for i, (s, seed) in enumerate(plan)]
+    jobs = [{"planner": f"{name}@head=0", "checkpoint_dir": checkpoint_dir, "index": i, "scenario": s,
+             "seed": int(seed)} for i, (s, seed) in enumerate(plan)]
     results = run_jobs(closed_states_job, jobs, workers, progress=show, desc=f"{name}: closed-loop states")
     parts = [r["arrays"] for r in results if r["arrays"]]
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
@@ -264,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--val-fraction must be in (0, 0.5)")
     torch.set_num_threads(max(1, int(args.threads)))
     show = not args.no_progress
-    planner = load_planner_by_name(name, args.checkpoint_dir, "cpu")
+    planner = load_planner_by_name(name, args.checkpoint_dir, "cpu", score_head=False)  # the head it replaces
     if not isinstance(planner, DiffusionPlanner):
         raise ValueError(f"{name!r} is not a diffusion planner; a score head needs candidates")
     planner.planner.attach_score_head(None)  # propose with the classifier alone
