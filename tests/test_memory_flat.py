@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import json
 import subprocess
 import sys
 import threading
@@ -299,3 +300,46 @@ def test_decoding_the_same_keys_again_leaves_the_interned_string_table_alone() -
     for i in range(2 * KEPT_KEYS_MAX):
         msgpack.unpackb(msgpack.packb({f"ever_new_{i}": i}), object_hook=keep_map_keys)
     assert len(codec._kept_keys) <= KEPT_KEYS_MAX
+
+
+_REPLAY_AGAIN = """
+import json, sys
+import torch
+torch.set_num_threads(1)
+from fast_planner.model import load_planner
+from mimir.replay import replay_planner
+from modelio.checkpoint import shipped_checkpoint
+from runtime.heap import release_free_heap
+
+def rss_kb():
+    release_free_heap()  # as every node does every 30 s: RSS then counts what the process holds
+    with open('/proc/self/status') as f:
+        return next(int(line.split()[1]) for line in f if line.startswith('VmRSS'))
+
+model = load_planner(shipped_checkpoint('planner', 'tiny'))
+path, warmup, passes = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+first = replay_planner(path, model).compared
+for _ in range(warmup - 1):
+    replay_planner(path, model)
+start = rss_kb()
+for _ in range(passes):
+    replay_planner(path, model)
+print(json.dumps({"plans_per_pass": first, "growth_kb": rss_kb() - start}))
+"""
+
+
+def test_the_same_frames_again_grow_no_native_memory() -> None:
+    """The soak's eager planner still steps up a few hundred kB now and then (docs/reliability.md). Replaying
+    that hour's recording through one in-process eager planner, the network call grew ~3 MB over the first
+    pass and 0 kB over a second pass of the same frames: a high-water mark of the C heap, not a leak. This
+    keeps it so: after 5 passes over the regression recording (12 plans each), 40 more may not grow the
+    process's RSS by more than 1 MiB. Measured here: 8-12 kB a pass for the first ~40 passes (per-pass goal
+    caches and stats settling), then 0-4; a planner that kept each frame's candidates (1.3 kB) would exceed
+    it."""
+    growth_bound_kb = 1024
+    out = subprocess.run([sys.executable, "-c", _REPLAY_AGAIN, str(Path(__file__).parent / "data" /
+                          "replay_session.mcap"), "5", "40"], capture_output=True, text=True, timeout=300,
+                         check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["plans_per_pass"] >= 10
+    assert result["growth_kb"] <= growth_bound_kb, result
