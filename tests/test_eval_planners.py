@@ -155,3 +155,18 @@ def test_oracle_dac_picks_only_candidates_known_to_be_on_the_road(ckpt_dir: Path
         load_planner_by_name("diffusiondrive@oracle_dac=1", ckpt_dir)
     with pytest.raises(ValueError, match="oracle_dac must be 0 or 1"):
         load_planner_by_name("mimir@oracle_dac=yes", ckpt_dir)
+
+
+def test_goal_free_variant_plans_as_without_a_goal(ckpt_dir: Path, sample) -> None:
+    """mimir@goal=0: the guided row is handed its goal and plans as if it had none (the diagnostic that tells
+    the goal's part in where the car drives); a bad value or a row without guidance is one line."""
+    goal = (np.array([12.0, 3.0]), np.array([1.0, 1.0]))
+    guided = load_planner_by_name("mimir@seed=0", ckpt_dir)
+    free = load_planner_by_name("mimir@goal=0@seed=0", ckpt_dir)
+    with_goal, without = guided.plan(sample, None, goal), guided.plan(sample, None, None)
+    assert not np.allclose(with_goal, without)  # the goal moves this planner's plan
+    np.testing.assert_array_equal(free.plan(sample, None, goal), without)
+    with pytest.raises(ValueError, match="goal must be 0 or 1"):
+        load_planner_by_name("mimir@goal=off", ckpt_dir)
+    with pytest.raises(ValueError, match="goal needs a guidance network"):
+        load_planner_by_name("diffusiondrive@goal=0", ckpt_dir)

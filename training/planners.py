@@ -79,10 +79,11 @@ def default_checkpoint_dir(preset: str = DEFAULT_PRESET) -> Path:
 # steps (DDIM steps), noise (iid, smooth, none), seed (an integer, or "frame": a new seed every call),
 # goal_weight (W > 0: pick the candidate maximising log score + W * log Laplace(end | mu, b), a goal term in mode
 # selection; GoalFlow picks the candidate nearest its goal), head (0: no score head), w_dac / w_nc / w_ep (the
-# score head's selection weights, fast_planner/score_head.py).
+# score head's selection weights, fast_planner/score_head.py), goal (0: the guidance runs and the goal cache
+# is fed, but the planner is given no goal: what a guided row drives like without its goal).
 HEAD_WEIGHT_KEYS = ("w_dac", "w_nc", "w_ep")
 VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed", "goal_weight", "goal_check", "map_select",
-                "map_threshold", "head", "oracle_dac", *HEAD_WEIGHT_KEYS)
+                "map_threshold", "head", "oracle_dac", "goal", *HEAD_WEIGHT_KEYS)
 
 
 def split_variant(name: str) -> tuple[str, dict[str, str]]:
@@ -229,6 +230,7 @@ class DiffusionPlanner(EvalPlanner):
         # the episode runner sets `dac_verdicts` (K,) bool for the current frame before each guidance call
         self.oracle_dac = False
         self.dac_verdicts: np.ndarray | None = None
+        self.goal_free = False  # goal=0: plan without the goal the cache hands over
         self.preset = _preset_of(planner.cfg.perception)
         if self.guidance is not None:
             gp = _preset_of(self.guidance.cfg.perception)
@@ -259,7 +261,7 @@ class DiffusionPlanner(EvalPlanner):
         if sample is None:
             raise ValueError(f"planner {self.name!r} needs the sensor sample")
         mu = b = None
-        if goal is not None and self.guidance is not None:
+        if goal is not None and self.guidance is not None and not self.goal_free:
             mu = np.asarray(goal[0], np.float32).reshape(2)
             b = None if self.goal_source == "raw" else np.asarray(goal[1], np.float32).reshape(2)
         self._calls += 1
@@ -283,6 +285,12 @@ class DiffusionPlanner(EvalPlanner):
                 self.seed = None if opts["seed"] == "frame" else int(opts["seed"])
             if "goal_weight" in opts:
                 cfg.goal_select_weight = float(opts["goal_weight"])
+            if "goal" in opts:
+                if opts["goal"] not in ("0", "1"):
+                    raise ValueError(f"goal must be 0 or 1, got {opts['goal']!r}")
+                if self.guidance is None:
+                    raise ValueError("goal needs a guidance network")
+                self.goal_free = opts["goal"] == "0"
             if "oracle_dac" in opts:
                 if opts["oracle_dac"] not in ("0", "1"):
                     raise ValueError(f"oracle_dac must be 0 or 1, got {opts['oracle_dac']!r}")
