@@ -100,6 +100,17 @@ def _head(net: PlannerNet) -> CandidateScoreHead:
     return CandidateScoreHead(cfg).eval()
 
 
+def _write_head_beside(planner: Path, digest: str | None = None) -> None:
+    """A score head file beside `planner`, tied to its bytes (or to `digest`, e.g. a planner no longer there)."""
+    from fast_planner.score_head import SCORE_HEAD_KIND, file_digest
+    from modelio.checkpoint import checkpoint_payload, write_checkpoint_file
+
+    head = _head(load_planner(planner, score_head=False))
+    write_checkpoint_file(score_head_path(planner), checkpoint_payload(
+        SCORE_HEAD_KIND, "tiny", head.cfg.to_dict(), head, vocab_id="", vocabulary=None, anchors=None,
+        manifest_hash=None, planner_digest=digest or file_digest(planner)))
+
+
 def test_score_head_picks_by_its_prediction(net: PlannerNet) -> None:
     head = _head(net)
     bev = torch.zeros(1, net.cfg.perception.bev_channels, 16, 16)
@@ -121,15 +132,9 @@ def test_attached_head_is_its_own_file(net: PlannerNet, tmp_path: Path, fake_che
         assert set(net.state_dict()) == keys  # the planner's weights and ONNX fingerprint do not change
     finally:
         net.attach_score_head(None)
-    from fast_planner.score_head import SCORE_HEAD_KIND, file_digest
-    from modelio.checkpoint import checkpoint_payload, write_checkpoint_file
-
     planner = tmp_path / "planner.safetensors"
     shutil.copy(fake_checkpoints / "planner.safetensors", planner)
-    head = _head(load_planner(planner))
-    write_checkpoint_file(score_head_path(planner), checkpoint_payload(
-        SCORE_HEAD_KIND, "tiny", head.cfg.to_dict(), head, vocab_id="", vocabulary=None, anchors=None,
-        manifest_hash=None, planner_digest=file_digest(planner)))
+    _write_head_beside(planner)
     assert score_head_path(planner).name == "planner_score_head.safetensors"
     assert load_planner(planner).score_head is not None
     other = tmp_path / "other.safetensors"
@@ -140,17 +145,11 @@ def test_attached_head_is_its_own_file(net: PlannerNet, tmp_path: Path, fake_che
 
 def test_head_weight_variants(tmp_path: Path, fake_checkpoints: Path) -> None:
     """`@w_dac=` / `@w_nc=` / `@w_ep=` set the head's selection weights on that row only; bad values are one line."""
-    from fast_planner.score_head import SCORE_HEAD_KIND, file_digest
-    from modelio.checkpoint import checkpoint_payload, write_checkpoint_file
     from training.planners import load_planner_by_name
 
     ckpt = tmp_path / "ckpt"
     shutil.copytree(fake_checkpoints, ckpt)
-    planner = ckpt / "planner.safetensors"
-    head = _head(load_planner(planner))
-    write_checkpoint_file(score_head_path(planner), checkpoint_payload(
-        SCORE_HEAD_KIND, "tiny", head.cfg.to_dict(), head, vocab_id="", vocabulary=None, anchors=None,
-        manifest_hash=None, planner_digest=file_digest(planner)))
+    _write_head_beside(ckpt / "planner.safetensors")
     tuned = load_planner_by_name("mimir@w_nc=3@w_dac=0.5", ckpt)
     cfg = tuned.planner.score_head.cfg  # type: ignore[attr-defined]
     assert (cfg.w_dac, cfg.w_nc, cfg.w_ep) == (0.5, 3.0, 1.0)
@@ -166,17 +165,12 @@ def test_head_weight_variants(tmp_path: Path, fake_checkpoints: Path) -> None:
 def test_a_stale_head_stops_only_the_rows_that_read_it(tmp_path: Path, fake_checkpoints: Path) -> None:
     """A fine-tuned planner beside its old head: the row with the head refuses it in one line, while `@head=0`
     and the score-head command that retrains it (score_head=False) load the planner without reading it."""
-    from fast_planner.score_head import SCORE_HEAD_KIND
-    from modelio.checkpoint import checkpoint_payload, write_checkpoint_file
     from training.planners import load_planner_by_name
 
     ckpt = tmp_path / "ckpt"
     shutil.copytree(fake_checkpoints, ckpt)
     planner = ckpt / "planner.safetensors"
-    head = _head(load_planner(planner))
-    write_checkpoint_file(score_head_path(planner), checkpoint_payload(
-        SCORE_HEAD_KIND, "tiny", head.cfg.to_dict(), head, vocab_id="", vocabulary=None, anchors=None,
-        manifest_hash=None, planner_digest="0" * 16))  # the digest of a planner that is no longer there
+    _write_head_beside(planner, digest="0" * 16)  # the digest of a planner that is no longer there
     with pytest.raises(ValueError, match="trained on another planner") as e:
         load_planner_by_name("mimir", ckpt)
     assert "\n" not in str(e.value)

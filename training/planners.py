@@ -86,6 +86,15 @@ VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed", "goal_weight", "goal
                 "map_threshold", "head", "oracle_dac", "goal", *HEAD_WEIGHT_KEYS)
 
 
+def _switch(opts: dict[str, str], key: str) -> bool | None:
+    """A 0/1 variant option: None when absent; ValueError (one line) for any other value."""
+    if key not in opts:
+        return None
+    if opts[key] not in ("0", "1"):
+        raise ValueError(f"{key} must be 0 or 1, got {opts[key]!r}")
+    return opts[key] == "1"
+
+
 def split_variant(name: str) -> tuple[str, dict[str, str]]:
     """'mimir@noise=iid' -> ('mimir', {'noise': 'iid'}); ValueError (one line) for a malformed option."""
     base, *opts = name.split("@")
@@ -285,30 +294,21 @@ class DiffusionPlanner(EvalPlanner):
                 self.seed = None if opts["seed"] == "frame" else int(opts["seed"])
             if "goal_weight" in opts:
                 cfg.goal_select_weight = float(opts["goal_weight"])
-            if "goal" in opts:
-                if opts["goal"] not in ("0", "1"):
-                    raise ValueError(f"goal must be 0 or 1, got {opts['goal']!r}")
-                if self.guidance is None:
-                    raise ValueError("goal needs a guidance network")
-                self.goal_free = opts["goal"] == "0"
-            if "oracle_dac" in opts:
-                if opts["oracle_dac"] not in ("0", "1"):
-                    raise ValueError(f"oracle_dac must be 0 or 1, got {opts['oracle_dac']!r}")
-                if self.guidance is None:
-                    raise ValueError("oracle_dac needs a guidance network")
-                self.oracle_dac = opts["oracle_dac"] == "1"
+            for key in ("goal", "oracle_dac"):  # switches of the guidance's part
+                if _switch(opts, key) is not None and self.guidance is None:
+                    raise ValueError(f"{key} needs a guidance network")
+            if (goal := _switch(opts, "goal")) is not None:
+                self.goal_free = not goal
+            if (oracle := _switch(opts, "oracle_dac")) is not None:
+                self.oracle_dac = oracle
             for key, field_name in (("goal_check", "map_goal_check"), ("map_select", "map_select")):
-                if key in opts:
-                    if opts[key] not in ("0", "1"):
-                        raise ValueError(f"{key} must be 0 or 1, got {opts[key]!r}")
-                    setattr(cfg, field_name, opts[key] == "1")
-            if "head" in opts:  # head=0: the classifier alone picks the candidate (the planner before its head)
-                if opts["head"] not in ("0", "1"):
-                    raise ValueError(f"head must be 0 or 1, got {opts['head']!r}")
-                if opts["head"] == "0":
-                    self.planner.attach_score_head(None)
-                elif self.planner.score_head is None:
-                    raise ValueError("head=1 but the planner has no score head file beside it")
+                if (on := _switch(opts, key)) is not None:
+                    setattr(cfg, field_name, on)
+            head_on = _switch(opts, "head")  # head=0: the classifier alone picks (the planner before its head)
+            if head_on is False:
+                self.planner.attach_score_head(None)
+            elif head_on and self.planner.score_head is None:
+                raise ValueError("head=1 but the planner has no score head file beside it")
             for key in HEAD_WEIGHT_KEYS:
                 if key in opts:
                     head = self.planner.score_head
