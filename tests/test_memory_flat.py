@@ -303,18 +303,18 @@ def test_decoding_the_same_keys_again_leaves_the_interned_string_table_alone() -
 
 
 _REPLAY_AGAIN = """
-import json, sys
+import json, os, sys
 import torch
 torch.set_num_threads(1)
 from fast_planner.model import load_planner
 from mimir.replay import replay_planner
+from mimir.soak import vm_rss_kb
 from modelio.checkpoint import shipped_checkpoint
 from runtime.heap import release_free_heap
 
 def rss_kb():
     release_free_heap()  # as every node does every 30 s: RSS then counts what the process holds
-    with open('/proc/self/status') as f:
-        return next(int(line.split()[1]) for line in f if line.startswith('VmRSS'))
+    return vm_rss_kb(os.getpid())
 
 model = load_planner(shipped_checkpoint('planner', 'tiny'))
 path, warmup, passes = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])

@@ -153,8 +153,7 @@ def closed_states_job(job: dict[str, Any]) -> dict[str, Any]:
     from training.planners import drive_closed_episode, get_planner
     from world.episode import ClosedLoopEpisode
 
-    planner = get_planner(job["planner"], job["checkpoint_dir"], "cpu")
-    planner.planner.attach_score_head(None)  # the classifier drives: the states the planner without a head visits
+    planner = get_planner(job["planner"], job["checkpoint_dir"], "cpu")  # NAME@head=0: the classifier drives
     spec = get_preset(planner.preset or "tiny").sensors
     ep = ClosedLoopEpisode(job["scenario"], job["seed"], spec, CLOSED_DURATION_S, 1.0, episode=job["index"])
     model = _RecordingModel(planner)
@@ -264,10 +263,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--val-fraction must be in (0, 0.5)")
     torch.set_num_threads(max(1, int(args.threads)))
     show = not args.no_progress
-    planner = load_planner_by_name(name, args.checkpoint_dir, "cpu", score_head=False)  # the head it replaces
+    # without the head it replaces (which may be stale): the classifier alone proposes
+    planner = load_planner_by_name(name, args.checkpoint_dir, "cpu", score_head=False)
     if not isinstance(planner, DiffusionPlanner):
         raise ValueError(f"{name!r} is not a diffusion planner; a score head needs candidates")
-    planner.planner.attach_score_head(None)  # propose with the classifier alone
     planner_file = next(p for p in checkpoint_paths(name, args.checkpoint_dir)
                         if checkpoint_info(p)["kind"] == "planner")
     reader = SampleReader(args.data)
