@@ -58,6 +58,18 @@ class PlannerConfig(PerceptionBackedConfig):
     # Inference: a goal term in mode selection. W > 0 picks the candidate maximising log score + W * log
     # Laplace(end | mu, b) instead of the top score (GoalFlow picks the candidate nearest its goal); 0 = top score.
     goal_select_weight: float = 0.0
+    # Inference: how much of the goal the decoder is handed, the has_goal factor of every goal term (1 as trained;
+    # 0 decodes goal-free, which guidance dropout trains; then with goal_select_weight > 0 the goal acts in the
+    # choice of the driven candidate only).
+    goal_strength: float = 1.0
+    # Inference: with a goal, also decode the goal-free candidates and choose among both sets (2 x n_anchors, the
+    # goal's first). The goal gate pulls every candidate toward mu, so a goal whose plans the score head judges
+    # unsafe left it nothing else to pick; with these the scene's own plans stay in the choice. On by default since
+    # it measurably keeps the guided rows on the road (docs/results.md, "The goal-free candidates join the choice").
+    goal_free_modes: bool = True
+    # Inference: decode this many noise draws (seeds seed, seed + 1, ...) and choose among all their candidates;
+    # 2 is the control that tells more candidates from goal-free ones.
+    noise_draws: int = 1
     # Inference: the planner's own predicted BEV map guards what it drives (fast_planner/map_guard.py). A goal off
     # the predicted drivable area is moved to the nearest on-map vocabulary point or dropped; with map_select the
     # best-scored candidate whose every pose is on the map is driven (else the usual choice).
@@ -84,6 +96,10 @@ class PlannerConfig(PerceptionBackedConfig):
             self.goal_b_median = tuple(self.goal_b_median)  # type: ignore[assignment]
         if not 0.0 < self.map_threshold < 1.0:
             raise ValueError(f"map_threshold must be in (0, 1), got {self.map_threshold!r}")
+        if not 1 <= self.noise_draws <= 8:
+            raise ValueError(f"noise_draws must be in 1..8, got {self.noise_draws!r}")
+        if not 0.0 <= self.goal_strength <= 1.0:
+            raise ValueError(f"goal_strength must be in [0, 1], got {self.goal_strength!r}")
         if not self.goal_select_weight >= 0:
             raise ValueError(f"goal_select_weight must be >= 0, got {self.goal_select_weight!r}")
         if self.noise not in NOISE_KINDS or self.output_ref not in OUTPUT_REFS:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -38,6 +38,7 @@ from perception.sampling import sample_bev
 
 PLANNER_KIND = "planner"
 B_EMBED_SCALE_M = 10.0  # b is metres of spread; embed it on a 10 m scale
+T = TypeVar("T")
 
 
 class DDIMSchedule(nn.Module):
@@ -120,6 +121,16 @@ def select_mode(scores: np.ndarray, candidates: np.ndarray, mu: np.ndarray | Non
         return int(np.argmax(scores))
     ll = goal_log_likelihood(candidates, mu, b)
     return int(np.argmax(np.log(np.maximum(scores, 1e-6)) + weight * ll))
+
+
+def candidate_sets(goal: T | None, seed: int, cfg: PlannerConfig) -> list[tuple[T | None, int]]:
+    """(goal terms, noise seed) of each set of n_anchors candidates one inference decodes, in order: noise_draws
+    draws with the goal (seed, seed + 1, ...), then with goal_free_modes and a goal the same draws goal-free.
+    Eager and ONNX Runtime both decode these, so their candidates line up."""
+    sets: list[tuple[T | None, int]] = [(goal, seed + i) for i in range(cfg.noise_draws)]
+    if goal is not None and cfg.goal_free_modes:
+        sets += [(None, seed + i) for i in range(cfg.noise_draws)]
+    return sets
 
 
 class DecoderLayer(nn.Module):
@@ -391,7 +402,6 @@ class PlannerNet(nn.Module):
                 b_t = torch.as_tensor(np.asarray(b, dtype=np.float32).reshape(1, 2), device=dev)
                 if not (torch.isfinite(b_t).all() and (b_t > 0).all()):
                     raise ValueError("b must be finite and > 0")
-        gen = torch.Generator().manual_seed(seed)
         t0 = time.perf_counter()
         per = self.encode(inputs, with_aux=False)
         t1 = time.perf_counter()
@@ -401,9 +411,12 @@ class PlannerNet(nn.Module):
             mu_t = b_t = None
         elif goal_check == "snapped":
             mu_t = torch.as_tensor(np.asarray(mu, dtype=np.float32).reshape(1, 2), device=dev)
-        guidance = self.guidance_terms(per, mu_t, b_t, None)
+        strength = None if mu_t is None else torch.full((1,), self.cfg.goal_strength, device=dev)
+        guidance = self.guidance_terms(per, mu_t, b_t, strength)
         t2 = time.perf_counter()
-        logits, traj = self._sample_with(per, guidance, gen)
+        decoded = [self._sample_with(per, goal_terms, torch.Generator().manual_seed(draw_seed))
+                   for goal_terms, draw_seed in candidate_sets(guidance, seed, self.cfg)]
+        logits, traj = torch.cat([lg for lg, _ in decoded], dim=1), torch.cat([tr for _, tr in decoded], dim=1)
         t3 = time.perf_counter()
         if was_training:
             self.train()

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fast_planner.model import PlannerNet, diffusion_noise
+from fast_planner.model import PlannerNet, candidate_sets, diffusion_noise
 from modelio.onnx_runtime import (
     PERCEPTION_INPUTS,
     OnnxGraph,
@@ -62,7 +62,8 @@ class _Decoder(nn.Module):
 
 
 # config fields applied after the graphs (numpy, in `infer`): changing them needs no new export
-POST_GRAPH_FIELDS = ("goal_select_weight", "map_goal_check", "map_select", "map_threshold")
+POST_GRAPH_FIELDS = ("goal_select_weight", "goal_strength", "goal_free_modes", "noise_draws", "map_goal_check",
+                     "map_select", "map_threshold")
 
 
 def planner_fingerprint(net: PlannerNet) -> str:
@@ -160,18 +161,13 @@ class OnnxPlanner:
             mu_a = np.zeros((1, 2), np.float32)
         elif goal_check == "snapped":
             mu_a = np.asarray(mu, dtype=np.float32).reshape(1, 2)
-        out = self.decoder.run(
-            {
-                **per,
-                "noise": self.noise(seed),
-                "mu": mu_a,
-                "b": b_a,
-                "has_goal": np.array([1.0 if has_goal else 0.0], np.float32),
-            }
-        )
+        strength = np.array([self.cfg.goal_strength], np.float32)
+        outs = [self.decoder.run({**per, "noise": self.noise(draw_seed), "mu": mu_a, "b": b_a,
+                                  "has_goal": strength if goal else np.zeros(1, np.float32)})
+                for goal, draw_seed in candidate_sets(True if has_goal else None, seed, self.cfg)]
+        scores = np.concatenate([o["scores"] for o in outs])
+        cands = np.concatenate([o["trajectories"] for o in outs])
         t2 = time.perf_counter()
-        scores = out["scores"]
-        cands = out["trajectories"]
         best = self.net.choose(scores, cands, mu, None if mu is None else b, prob, per["bev"], feed["ego_status"][0])
         return {
             "poses": cands[best].copy(),

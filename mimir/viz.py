@@ -1,8 +1,8 @@
 """`mimir viz FILE --out DIR`: BEV pictures in the paper's style from any recording.
 
 Ego-centred and heading-up (x forward drawn upwards, y left drawn leftwards): the drivable area, lane
-centrelines, other vehicles, the ego, the 20 diffusion candidates (faint), the chosen plan, and the injected
-goal as a cross with its Laplace uncertainty as an ellipse of semi-axes 2b (about 86% of the mass per axis).
+centrelines, other vehicles, the ego, the diffusion candidates (faint; 40 with a goal), the chosen plan, and the
+injected goal as a cross with its Laplace uncertainty as an ellipse of semi-axes 2b (about 86% of the mass per axis).
 The road is rebuilt from the episode's (scenario, seed), which is exact because the world is deterministic.
 """
 

@@ -57,8 +57,9 @@ def _compare_paths() -> None:
         logits, traj = p.sample(per, mu, b, generator=torch.Generator().manual_seed(2))
     np.testing.assert_allclose(fast_g["mu"], slow["mu"][0].detach().numpy(), atol=1e-4)
     np.testing.assert_allclose(fast_g["dac_scores"], torch.sigmoid(slow["dac_logits"][0]).detach().numpy(), atol=1e-4)
-    np.testing.assert_allclose(fast_p["candidates"], traj[0].detach().numpy(), atol=1e-4)
-    np.testing.assert_allclose(fast_p["candidate_scores"], torch.sigmoid(logits[0]).detach().numpy(), atol=1e-4)
+    a = p.cfg.n_anchors  # the goal's candidates (the goal-free set follows them)
+    np.testing.assert_allclose(fast_p["candidates"][:a], traj[0].detach().numpy(), atol=1e-4)
+    np.testing.assert_allclose(fast_p["candidate_scores"][:a], torch.sigmoid(logits[0]).detach().numpy(), atol=1e-4)
 
 
 def test_channels_last_keeps_state_dict_and_outputs() -> None:

@@ -170,3 +170,38 @@ def test_goal_free_variant_plans_as_without_a_goal(ckpt_dir: Path, sample) -> No
         load_planner_by_name("mimir@goal=off", ckpt_dir)
     with pytest.raises(ValueError, match="goal needs a guidance network"):
         load_planner_by_name("diffusiondrive@goal=0", ckpt_dir)
+
+
+def test_goal_strength_scales_the_goal_and_free_modes_join_the_choice(ckpt_dir: Path, sample) -> None:
+    """goal_strength=0 decodes as goal-free; 0.5 lies between; free_modes=1 hands the choice the goal's candidates
+    followed by the goal-free ones (the same noise), so the head may drive either; draws=2 two noise draws' worth
+    with the goal. Bad values are one line."""
+    mu, b = np.array([12.0, 3.0]), np.array([1.0, 1.0])
+    net = load_planner_by_name("mimir@seed=0@free_modes=0", ckpt_dir).planner
+    guided, free = net.infer(sample, mu, b), net.infer(sample, None, None)
+    net.cfg.goal_strength = 0.0
+    np.testing.assert_allclose(net.infer(sample, mu, b)["candidates"], free["candidates"], atol=1e-6)
+    net.cfg.goal_strength = 0.5
+    half = net.infer(sample, mu, b)["candidates"]
+    assert not np.allclose(half, guided["candidates"]) and not np.allclose(half, free["candidates"])
+    net.cfg.goal_strength, net.cfg.goal_free_modes = 1.0, True
+    both = net.infer(sample, mu, b)
+    a = len(guided["candidates"])
+    assert both["candidates"].shape == (2 * a, *guided["candidates"].shape[1:])
+    np.testing.assert_allclose(both["candidates"][:a], guided["candidates"], atol=1e-6)
+    np.testing.assert_allclose(both["candidates"][a:], free["candidates"], atol=1e-6)
+    np.testing.assert_array_equal(both["poses"], both["candidates"][both["best_index"]])
+    assert len(net.infer(sample, None, None)["candidates"]) == a  # goal-free planning has one set only
+    net.cfg.goal_free_modes, net.cfg.noise_draws = False, 2  # the control: as many candidates, all with the goal
+    two = net.infer(sample, mu, b, seed=4)["candidates"]
+    net.cfg.noise_draws = 1
+    np.testing.assert_allclose(two[:a], net.infer(sample, mu, b, seed=4)["candidates"], atol=1e-6)
+    np.testing.assert_allclose(two[a:], net.infer(sample, mu, b, seed=5)["candidates"], atol=1e-6)
+    row = load_planner_by_name("mimir@free_modes=1@goal_strength=0.25", ckpt_dir)
+    assert row.planner.cfg.goal_free_modes and row.planner.cfg.goal_strength == 0.25
+    with pytest.raises(ValueError, match=r"goal_strength must be in \[0, 1\]"):
+        load_planner_by_name("mimir@goal_strength=2", ckpt_dir)
+    with pytest.raises(ValueError, match=r"draws must be in 1..8"):
+        load_planner_by_name("diffusiondrive@draws=0", ckpt_dir)
+    with pytest.raises(ValueError, match="free_modes must be 0 or 1"):
+        load_planner_by_name("mimir@free_modes=yes", ckpt_dir)

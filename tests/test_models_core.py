@@ -125,8 +125,8 @@ def test_planner_forward_infer_and_loss_decreases(data, vocab) -> None:
     assert losses[-1] < 0.8 * losses[0]
     sample = {k: v[0] for k, v in data.items()}
     res = net.infer(sample, mu=np.array([40.0, 0.0]), b=np.array([1.0, 1.0]))
-    assert res["poses"].shape == (8, 3) and res["candidates"].shape == (20, 8, 3)
-    assert res["candidate_scores"].shape == (20,)
+    assert res["poses"].shape == (8, 3) and res["candidates"].shape == (40, 8, 3)  # the goal's 20, then goal-free
+    assert res["candidate_scores"].shape == (40,)
     assert set(res["timings"]) == {"perception", "injection", "diffusion"}
     free = net.infer(sample, mu=None)
     assert np.isfinite(free["poses"]).all()
@@ -141,7 +141,8 @@ def test_guidance_changes_plan_only_when_given(data, vocab) -> None:
     b = net.infer(sample, mu=None)["candidates"]
     c = net.infer(sample, mu=np.array([60.0, 10.0]), b=np.array([0.5, 0.5]))["candidates"]
     np.testing.assert_array_equal(a, b)  # deterministic for a seed
-    assert not np.allclose(a, c)
+    assert not np.allclose(a, c[: len(a)])  # the goal's candidates move
+    np.testing.assert_allclose(c[len(a):], a, atol=1e-6)  # and the goal-free ones join them unchanged
 
 
 def test_checkpoint_round_trip_and_mismatch(tmp_path, data, vocab) -> None:
@@ -199,7 +200,7 @@ def test_goal_gate_pulls_the_plan_end_onto_mu(data, vocab) -> None:
             layer.gate_head.bias.fill_(30.0)
     sample = {k: v[0] for k, v in data.items()}
     for mu in (np.array([30.0, 6.0]), np.array([45.0, -8.0])):
-        cands = net.infer(sample, mu=mu, b=np.array([0.5, 0.5]))["candidates"]
+        cands = net.infer(sample, mu=mu, b=np.array([0.5, 0.5]))["candidates"][:20]  # the goal's (then goal-free)
         np.testing.assert_allclose(cands[:, -1, :2], np.broadcast_to(mu, (20, 2)), atol=1e-3)
     free = net.infer(sample, mu=None)["candidates"]
     assert not np.allclose(free[:, -1, :2], 30.0)

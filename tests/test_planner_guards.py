@@ -177,3 +177,16 @@ def test_a_stale_head_stops_only_the_rows_that_read_it(tmp_path: Path, fake_chec
     assert load_planner_by_name("mimir@head=0", ckpt).planner.score_head is None  # type: ignore[attr-defined]
     assert load_planner_by_name("mimir", ckpt, score_head=False).planner.score_head is None  # type: ignore[attr-defined]
     assert load_planner(planner, score_head=False).score_head is None
+
+
+def test_closed_loop_head_states_keep_one_candidate_set_each(fake_checkpoints: Path) -> None:
+    """The head's closed-loop states (`mimir checkpoint score-head --closed-seeds`) drive the shipped choice (the
+    goal's and the goal-free candidates) and keep one n_anchors set per state, as the expert states do."""
+    from training.score_head import closed_states_job
+
+    out = closed_states_job({"planner": "mimir", "checkpoint_dir": str(fake_checkpoints), "scenario": "highway",
+                             "seed": 1000, "index": 0})
+    arrays = out["arrays"]
+    n, a = arrays["cands"].shape[:2]
+    assert n > 10 and a == PRESET.n_anchors
+    assert arrays["cls"].shape == (n, a) and arrays["targets"].shape == (n, a, 3)

@@ -138,6 +138,20 @@ def _scores(report: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in report.items() if k not in RUN_FIELDS}
 
 
+def test_cache_stamp_of_a_learned_planner_follows_its_inference_code(tmp_path: Path, fake_checkpoints: Path) -> None:
+    """A learned row's cache stamp hashes the code that runs it (a changed inference default is a new row); a
+    rule-based row's stamp does not, so its cached episodes survive a planner change."""
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "a.py").write_text("X = 1\n")
+    (tmp_path / "b.py").write_text("Y = 1\n")
+    before = jobs.source_hash(("pkg", "b.py"), root=tmp_path)
+    (tmp_path / "pkg" / "a.py").write_text("X = 2\n")
+    assert jobs.source_hash(("pkg", "b.py"), root=tmp_path) != before
+    learned = jobs.checkpoint_stamp("mimir", str(fake_checkpoints))
+    assert learned.endswith("|" + jobs.source_hash(jobs.INFERENCE_SOURCES))
+    assert jobs.checkpoint_stamp("expert", None) == "|" + jobs.code_stamp()
+
+
 def test_eval_json_is_identical_sequential_and_process(tmp_path: Path) -> None:
     """The shipped planner (torch) on three episodes, one per worker process or all in this process: the same
     bytes once the run fields (wall time, worker) are left out."""

@@ -203,20 +203,33 @@ def write_atomic(path: Path, text: str) -> None:
 
 
 def checkpoint_stamp(planner: str, checkpoint_dir: str | None) -> str:
-    """Names, sizes and mtimes of a planner's checkpoint files: a changed checkpoint invalidates the cache."""
+    """Names, sizes and mtimes of a planner's checkpoint files: a changed checkpoint invalidates the cache. A learned
+    planner's stamp also hashes the code that runs it (its inference defaults live there: a new default is a new
+    row, not the old row's cached episodes)."""
     parts = []
     for p in checkpoint_paths(planner, checkpoint_dir):
         st = p.stat()
         parts.append(f"{p.name}:{st.st_size}:{int(st.st_mtime)}")
-    return ",".join(parts) + "|" + code_stamp()
+    stamp = ",".join(parts) + "|" + code_stamp()
+    return f"{stamp}|{source_hash(INFERENCE_SOURCES)}" if parts else stamp
+
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SCORER_SOURCES = ("scoring", "world")
+INFERENCE_SOURCES = ("fast_planner", "slow_guidance", "perception", "training/planners.py", "training/baselines.py")
 
 
 def code_stamp() -> str:
     """Hash of the scorer's and the world's source files: a changed scorer or vehicle invalidates the cache."""
-    root = Path(__file__).resolve().parent.parent
+    return source_hash(SCORER_SOURCES)
+
+
+def source_hash(sources: tuple[str, ...], root: Path = REPO_ROOT) -> str:
+    """sha1 (12 hex) of the named folders' *.py files (sorted) and files, relative to `root`."""
     h = hashlib.sha1()
-    for folder in ("scoring", "world"):
-        for f in sorted((root / folder).glob("*.py")):
+    for name in sources:
+        path = root / name
+        for f in sorted(path.glob("*.py")) if path.is_dir() else [path]:
             h.update(f.name.encode())
             h.update(f.read_bytes())
     return h.hexdigest()[:12]

@@ -80,10 +80,13 @@ def default_checkpoint_dir(preset: str = DEFAULT_PRESET) -> Path:
 # goal_weight (W > 0: pick the candidate maximising log score + W * log Laplace(end | mu, b), a goal term in mode
 # selection; GoalFlow picks the candidate nearest its goal), head (0: no score head), w_dac / w_nc / w_ep (the
 # score head's selection weights, fast_planner/score_head.py), goal (0: the guidance runs and the goal cache
-# is fed, but the planner is given no goal: what a guided row drives like without its goal).
+# is fed, but the planner is given no goal: what a guided row drives like without its goal), goal_strength (the
+# has_goal factor of every goal term, in [0, 1]), free_modes (1: the goal-free candidates join the choice) and
+# draws (noise draws decoded, each n_anchors candidates, all in the choice).
 HEAD_WEIGHT_KEYS = ("w_dac", "w_nc", "w_ep")
 VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed", "goal_weight", "goal_check", "map_select",
-                "map_threshold", "head", "oracle_dac", "goal", *HEAD_WEIGHT_KEYS)
+                "map_threshold", "head", "oracle_dac", "goal", "goal_strength", "free_modes",
+                "draws", *HEAD_WEIGHT_KEYS)
 
 
 def _switch(opts: dict[str, str], key: str) -> bool | None:
@@ -294,6 +297,14 @@ class DiffusionPlanner(EvalPlanner):
                 self.seed = None if opts["seed"] == "frame" else int(opts["seed"])
             if "goal_weight" in opts:
                 cfg.goal_select_weight = float(opts["goal_weight"])
+            if "draws" in opts:
+                cfg.noise_draws = int(opts["draws"])
+                if not 1 <= cfg.noise_draws <= 8:
+                    raise ValueError(f"draws must be in 1..8, got {opts['draws']!r}")
+            if "goal_strength" in opts:
+                cfg.goal_strength = float(opts["goal_strength"])
+                if not 0.0 <= cfg.goal_strength <= 1.0:
+                    raise ValueError(f"goal_strength must be in [0, 1], got {opts['goal_strength']!r}")
             for key in ("goal", "oracle_dac"):  # switches of the guidance's part
                 if _switch(opts, key) is not None and self.guidance is None:
                     raise ValueError(f"{key} needs a guidance network")
@@ -301,7 +312,8 @@ class DiffusionPlanner(EvalPlanner):
                 self.goal_free = not goal
             if (oracle := _switch(opts, "oracle_dac")) is not None:
                 self.oracle_dac = oracle
-            for key, field_name in (("goal_check", "map_goal_check"), ("map_select", "map_select")):
+            for key, field_name in (("goal_check", "map_goal_check"), ("map_select", "map_select"),
+                                    ("free_modes", "goal_free_modes")):
                 if (on := _switch(opts, key)) is not None:
                     setattr(cfg, field_name, on)
             head_on = _switch(opts, "head")  # head=0: the classifier alone picks (the planner before its head)

@@ -139,7 +139,10 @@ class _RecordingModel:
         if mu is not None and self.planner.goal_source == "raw":
             b = None  # GoalFlow-like: the goal is taken as certain, as DiffusionPlanner.plan does
         out = self.planner.planner.infer(sample, mu, b, seed=0, features=True)
-        self.last = {"bev": out["bev"][0], "cands": out["candidates"], "cls": out["candidate_scores"],
+        # one set of n_anchors per state, as at the expert states: with goal_free_modes the goal's set (the
+        # goal-free set follows it; the expert states' sets are goal-free for a fifth of the samples)
+        a = self.planner.planner.cfg.n_anchors
+        self.last = {"bev": out["bev"][0], "cands": out["candidates"][:a], "cls": out["candidate_scores"][:a],
                      "ego_status": np.asarray(sample["ego_status"], np.float32).reshape(-1)}
         return out
 
