@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from foxglove import messages as fm
 
-from schemas.codec import decode
+from schemas.codec import M, decode, validate
 from schemas.messages import Episode, ModuleStats, Plan, SensorFrame, Truth
 from schemas.world_types import EGO_LENGTH_M, EGO_WIDTH_M
 
@@ -459,26 +459,31 @@ class VizBuilder:
     def __init__(self) -> None:
         self._truth: dict[tuple[int, int], Truth] = {}
 
-    def feed(self, topic: str, payload: bytes) -> list[VizMessage]:
-        """`topic` is the service-table name (`plan`, `truth`, `sensors/frame`, `stats/<node>`, `episode`)."""
+    def feed(self, topic: str, payload: bytes | dict[str, Any]) -> list[VizMessage]:
+        """`topic` is the service-table name (`plan`, `truth`, `sensors/frame`, `stats/<node>`, `episode`);
+        `payload` the message's bytes, or its map already unpacked (the recorder's, so it decodes once)."""
+
+        def message(kind: type[M]) -> M:
+            return validate(payload, kind) if isinstance(payload, dict) else decode(payload, kind)
+
         if topic == "truth":
-            t = decode(payload, Truth)
+            t = message(Truth)
             self._truth[(t.episode, t.frame_id)] = t
             if len(self._truth) > 64:
                 self._truth.pop(next(iter(self._truth)))
             return []
         if topic == "plan":
-            return self._plan(decode(payload, Plan))
+            return self._plan(message(Plan))
         if topic == "sensors/frame":
-            f = decode(payload, SensorFrame)
+            f = message(SensorFrame)
             return [
                 sdk_message(CAMERA_TOPIC, camera_image(f.camera, f.stamp_ns)),
                 sdk_message(LIDAR_TOPIC, lidar_image(f.lidar_bev, f.stamp_ns)),
             ]
         if topic.startswith("stats/"):
-            return [stats_message(decode(payload, ModuleStats))]
+            return [stats_message(message(ModuleStats))]
         if topic == "episode":
-            return [episode_message(decode(payload, Episode))]
+            return [episode_message(message(Episode))]
         return []
 
     def _plan(self, p: Plan) -> list[VizMessage]:

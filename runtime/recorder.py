@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import zenoh
 
 from runtime import foxglove, sdnotify
@@ -29,7 +28,7 @@ from runtime.node import Node
 from runtime.recording import DiskFullError, McapRecorder
 from runtime.service_base import add_common_arguments, network_from_args, serve, setup_process
 from schemas.arrays import MessageError
-from schemas.codec import keep_map_keys
+from schemas.codec import unpack
 from schemas.service_table import all_key, json_schema, prefix, topic_of_key
 
 log = logging.getLogger("mimir.recorder")
@@ -158,9 +157,10 @@ class Recorder:
             else:
                 self.mcap.channel(key_expr, topic.message.SCHEMA, json_schema(topic.message))
             self._channels.add(key_expr)
+        envelope: dict[str, Any] | None = None  # unpacked once: the publish time here, the viz channels below
         if topic is not None:
             try:
-                envelope = msgpack.unpackb(payload, raw=False, object_hook=keep_map_keys)
+                envelope = unpack(payload)
                 publish_ns = int(envelope["mono_ns"])
             except Exception:
                 self.node.reject("unparsable_envelope", key_expr)
@@ -168,9 +168,9 @@ class Recorder:
         self.written += 1
         self.node.stats.frame_processed()
         if self.viz and topic is not None:
-            self._viz(key_expr, payload)
+            self._viz(key_expr, envelope if envelope is not None else payload)
 
-    def _viz(self, key_expr: str, payload: bytes) -> None:
+    def _viz(self, key_expr: str, payload: bytes | dict[str, Any]) -> None:
         """Foxglove channels (runtime/foxglove.py) into the same file, and to the live view when it is on."""
         try:
             messages = self._builder.feed(key_expr[len(self._viz_prefix) :], payload)

@@ -56,6 +56,12 @@ def encode(msg: Message) -> bytes:
 
 def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
     """msgpack bytes -> validated message of type `expected`, or MessageError(reason)."""
+    return validate(unpack(payload), expected)
+
+
+def unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """msgpack bytes -> the message's map, not yet validated (the recorder reads its envelope from it, then
+    validates the same map for the Foxglove channels), or MessageError(reason)."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError("oversized", f"payload {len(payload)} bytes")
     try:
@@ -67,6 +73,11 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M]) -> M:
         raise MessageError("malformed", type(exc).__name__) from None
     if not isinstance(d, dict):
         raise MessageError("malformed", "not a map")
+    return d
+
+
+def validate(d: dict[str, Any], expected: type[M]) -> M:
+    """An unpacked map -> validated message of type `expected`, or MessageError(reason)."""
     schema = d.get("schema")
     if schema != expected.SCHEMA:
         name = str(schema)[:64]

@@ -229,3 +229,36 @@ def test_wal_keeps_text_and_binary_schemas(tmp_path: Path) -> None:
 def test_raw_channel_refuses_unknown_encodings(tmp_path: Path) -> None:
     with McapRecorder(tmp_path / "r.mcap", {}) as rec, pytest.raises(ValueError, match="encodings must be"):
         rec.raw_channel("x", "foxglove.SceneUpdate", "ros2msg", b"", "cdr")
+
+
+def test_the_recorder_unpacks_each_payload_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The envelope's publish time and the Foxglove channels come from one msgpack unpack of each payload (the
+    recorder's hour-long soak paid for two); the viz channels are the same as the builder's from the bytes."""
+    import msgpack
+
+    from runtime.node import Node
+    from runtime.recorder import Recorder
+    from runtime.recording_read import iter_messages
+    from runtime.transport import LocalNetwork
+    from schemas.service_table import prefix
+    from tests.procs import free_base_port
+
+    truth, plan = _truth_and_plan()
+    builder = fx.VizBuilder()
+    builder.feed("truth", encode(truth))
+    want = sorted(m.topic for m in builder.feed("plan", encode(plan)))
+    node = Node("recorder", network=LocalNetwork(base_port=free_base_port(), shared_memory=False), stats_period_s=0)
+    recorder = Recorder(node, tmp_path / "rec")
+    calls = []
+    unpackb = msgpack.unpackb
+    monkeypatch.setattr(msgpack, "unpackb", lambda *a, **k: calls.append(1) or unpackb(*a, **k))
+    try:
+        for name, msg in (("truth", truth), ("plan", plan)):
+            recorder._write(f"{prefix(node.namespace)}{name}", encode(msg), 1)
+    finally:
+        monkeypatch.undo()
+        recorder.close()
+        node.close()
+    assert len(calls) == 2  # one per payload
+    topics = sorted({topic for topic, *_ in iter_messages(tmp_path / "rec")})
+    assert [t for t in topics if "/viz/" in t] == [prefix(node.namespace) + t for t in want]
