@@ -83,7 +83,12 @@ def _diff(report: ReplayReport, frame: int, name: str, a: np.ndarray | None, b: 
         if (a is None) != (b is None):
             report.mismatches.append({"frame": frame, "field": name, "recorded": a is not None})
         return
-    d = float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)))) if np.size(a) else 0.0
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape:  # e.g. a recording made before the goal-free candidates joined the choice
+        report.mismatches.append({"frame": frame, "field": name, "recorded_shape": list(a.shape),
+                                  "replayed_shape": list(b.shape)})
+        return
+    d = float(np.max(np.abs(a - b))) if a.size else 0.0
     report.note(name, d)
     if not d <= tol:
         report.mismatches.append({"frame": frame, "field": name, "max_abs_diff": d, "tolerance": tol})

@@ -73,3 +73,13 @@ def test_causal_order_puts_each_input_before_its_output() -> None:
     ordered = list(causal_order(RECORDING))
     assert sorted(ordered) == sorted(arrival)  # nothing lost or added
     assert not first_plan_before_frame(ordered)
+
+
+def test_a_different_candidate_count_is_a_mismatch_not_a_crash() -> None:
+    """The recording's plans carry the goal's and the goal-free candidates; a planner without the free set
+    replays with half as many, which is reported per frame with both shapes."""
+    net = load_planner(shipped_checkpoint("planner"), preset="tiny")
+    net.cfg.goal_free_modes = False
+    report = replay_planner(RECORDING, net)
+    shapes = [m for m in report.mismatches if "recorded_shape" in m]
+    assert shapes and shapes[0]["recorded_shape"][0] == 2 * shapes[0]["replayed_shape"][0]
