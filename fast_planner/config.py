@@ -94,6 +94,13 @@ class PlannerConfig(PerceptionBackedConfig):
         self.goal_noise_b_range = tuple(self.goal_noise_b_range)  # type: ignore[assignment]
         if self.goal_b_median is not None:
             self.goal_b_median = tuple(self.goal_b_median)  # type: ignore[assignment]
+        self.check_inference_options()
+        if self.noise not in NOISE_KINDS or self.output_ref not in OUTPUT_REFS:
+            raise ValueError(f"noise must be one of {NOISE_KINDS} and output_ref one of {OUTPUT_REFS}")
+
+    def check_inference_options(self) -> None:
+        """ValueError (one line) for an inference option out of range: at construction, and again after an
+        evaluation variant (training/planners.py) set one on a loaded planner."""
         if not 0.0 < self.map_threshold < 1.0:
             raise ValueError(f"map_threshold must be in (0, 1), got {self.map_threshold!r}")
         if not 1 <= self.noise_draws <= 8:
@@ -102,8 +109,6 @@ class PlannerConfig(PerceptionBackedConfig):
             raise ValueError(f"goal_strength must be in [0, 1], got {self.goal_strength!r}")
         if not self.goal_select_weight >= 0:
             raise ValueError(f"goal_select_weight must be >= 0, got {self.goal_select_weight!r}")
-        if self.noise not in NOISE_KINDS or self.output_ref not in OUTPUT_REFS:
-            raise ValueError(f"noise must be one of {NOISE_KINDS} and output_ref one of {OUTPUT_REFS}")
 
     @classmethod
     def from_dict(cls, d: dict) -> PlannerConfig:

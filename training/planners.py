@@ -299,12 +299,8 @@ class DiffusionPlanner(EvalPlanner):
                 cfg.goal_select_weight = float(opts["goal_weight"])
             if "draws" in opts:
                 cfg.noise_draws = int(opts["draws"])
-                if not 1 <= cfg.noise_draws <= 8:
-                    raise ValueError(f"draws must be in 1..8, got {opts['draws']!r}")
             if "goal_strength" in opts:
                 cfg.goal_strength = float(opts["goal_strength"])
-                if not 0.0 <= cfg.goal_strength <= 1.0:
-                    raise ValueError(f"goal_strength must be in [0, 1], got {opts['goal_strength']!r}")
             for key in ("goal", "oracle_dac"):  # switches of the guidance's part
                 if _switch(opts, key) is not None and self.guidance is None:
                     raise ValueError(f"{key} needs a guidance network")
@@ -332,17 +328,15 @@ class DiffusionPlanner(EvalPlanner):
                     setattr(head.cfg, key, weight)
             if "map_threshold" in opts:
                 cfg.map_threshold = float(opts["map_threshold"])
-                if not 0.0 < cfg.map_threshold < 1.0:
-                    raise ValueError("map_threshold must be in (0, 1)")
+            cfg.check_inference_options()
         except ValueError as e:
             raise ValueError(f"planner {self.name!r}: {e}") from None
         if "noise" in opts:
             if opts["noise"] not in NOISE_KINDS:
                 raise ValueError(f"planner {self.name!r}: noise must be one of {', '.join(NOISE_KINDS)}")
             cfg.noise = opts["noise"]
-        if not 0 <= cfg.trunc_t < cfg.num_train_timesteps or cfg.infer_steps < 1 or not cfg.goal_select_weight >= 0:
-            raise ValueError(f"planner {self.name!r}: need 0 <= trunc_t < {cfg.num_train_timesteps}, steps >= 1 "
-                             "and goal_weight >= 0")
+        if not 0 <= cfg.trunc_t < cfg.num_train_timesteps or cfg.infer_steps < 1:
+            raise ValueError(f"planner {self.name!r}: need 0 <= trunc_t < {cfg.num_train_timesteps} and steps >= 1")
 
 
 def _scene_planner(name: str) -> ScenePlanner:
