@@ -67,6 +67,10 @@ class PlannerConfig(PerceptionBackedConfig):
     # unsafe left it nothing else to pick; with these the scene's own plans stay in the choice. On by default since
     # it measurably keeps the guided rows on the road (docs/results.md, "The goal-free candidates join the choice").
     goal_free_modes: bool = True
+    # Inference: with goal_free_modes, a goal-free candidate is driven only when its selection score beats the best
+    # goal candidate's by this many nats (0: the best of all 40). Fewer switches between the sets keep consecutive
+    # plans alike (EC) and the goal's pull, while a goal the head judges clearly unsafe is still refused.
+    goal_free_margin: float = 0.0
     # Inference: decode this many noise draws (seeds seed, seed + 1, ...) and choose among all their candidates;
     # 2 is the control that tells more candidates from goal-free ones.
     noise_draws: int = 1
@@ -105,6 +109,8 @@ class PlannerConfig(PerceptionBackedConfig):
             raise ValueError(f"map_threshold must be in (0, 1), got {self.map_threshold!r}")
         if not 1 <= self.noise_draws <= 8:
             raise ValueError(f"noise_draws must be in 1..8, got {self.noise_draws!r}")
+        if not self.goal_free_margin >= 0:
+            raise ValueError(f"goal_free_margin must be >= 0, got {self.goal_free_margin!r}")
         if not 0.0 <= self.goal_strength <= 1.0:
             raise ValueError(f"goal_strength must be in [0, 1], got {self.goal_strength!r}")
         if not self.goal_select_weight >= 0:

@@ -462,9 +462,14 @@ class PlannerNet(nn.Module):
                prob: np.ndarray | None, bev: torch.Tensor | np.ndarray | None = None,
                ego_status: np.ndarray | None = None) -> int:
         """The candidate to drive. With a score head (fast_planner/score_head.py) the one maximising its
-        selection score (plus the goal term of `select_mode`), else `select_mode`; with map_select only among
-        the candidates wholly on the predicted drivable area, when any is."""
+        selection score (plus the goal term of `select_mode`; the goal-free candidates, when a goal gave them
+        company, less goal_free_margin), else `select_mode`; with map_select only among the candidates wholly on
+        the predicted drivable area, when any is."""
         idx = np.arange(len(scores))
+        free_penalty = np.zeros(len(scores))  # nats off each candidate's selection score
+        n_goal = self.cfg.n_anchors * self.cfg.noise_draws  # the goal's candidates come first (candidate_sets)
+        if mu is not None:
+            free_penalty[n_goal:] = self.cfg.goal_free_margin
         if prob is not None and self.cfg.map_select:
             ok = np.flatnonzero(on_map_fraction(cands, prob, self._raster(), self.cfg.map_threshold) >= 1.0)
             if ok.size:
@@ -474,8 +479,9 @@ class PlannerNet(nn.Module):
             sel = head.selection_scores(scores[idx], head.predict(bev, cands[idx], ego_status))
             if self.cfg.goal_select_weight > 0 and mu is not None:
                 sel = sel + self.cfg.goal_select_weight * goal_log_likelihood(cands[idx], mu, b)
-            return int(idx[int(np.argmax(sel))])
-        return int(idx[select_mode(scores[idx], cands[idx], mu, b, self.cfg.goal_select_weight)])
+            return int(idx[int(np.argmax(sel - free_penalty[idx]))])
+        tilted = scores[idx] * np.exp(-free_penalty[idx])
+        return int(idx[select_mode(tilted, cands[idx], mu, b, self.cfg.goal_select_weight)])
 
     def _film_terms(self, t: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per layer (scale, shift) of the timestep FiLM at timestep t, (1, 1, w) each (cached: weights only)."""

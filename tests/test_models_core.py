@@ -206,6 +206,24 @@ def test_goal_gate_pulls_the_plan_end_onto_mu(data, vocab) -> None:
     assert not np.allclose(free[:, -1, :2], 30.0)
 
 
+def test_a_goal_free_candidate_must_win_by_the_margin(vocab) -> None:
+    """goal_free_margin: with a goal, the goal-free set (after the goal's 20) is driven only when it beats the goal's
+    best by more than the margin, in log score; without a goal no candidate is held back."""
+    net = PlannerNet(PlannerConfig.from_preset(PRESET), vocab.anchors, vocab.vocab_id).eval()
+    cands = np.zeros((40, 8, 3))
+    scores = np.full(40, 0.1)
+    scores[3], scores[30] = 0.5, 0.9  # the free set's best is log(0.9 / 0.5) = 0.59 nats ahead
+    mu = np.array([10.0, 0.0])
+    assert net.choose(scores, cands, mu, None, None) == 30
+    net.cfg.goal_free_margin = 0.5
+    assert net.choose(scores, cands, mu, None, None) == 30
+    net.cfg.goal_free_margin = 1.0
+    assert net.choose(scores, cands, mu, None, None) == 3
+    assert net.choose(scores, cands, None, None, None) == 30  # no goal: nothing is held back
+    with pytest.raises(ValueError, match="goal_free_margin"):
+        PlannerConfig.from_preset(PRESET, goal_free_margin=-1.0)
+
+
 def test_goal_term_in_mode_selection_follows_a_confident_goal_only() -> None:
     cands = np.zeros((3, 8, 3))
     cands[:, -1, :2] = [[40.0, 0.0], [40.0, 4.0], [40.0, -4.0]]
