@@ -91,8 +91,6 @@ class PlannerConfig(PerceptionBackedConfig):
     def __post_init__(self) -> None:
         if self.guidance not in GUIDANCE_KINDS:
             raise ValueError(f"guidance must be one of {GUIDANCE_KINDS}, got {self.guidance!r}")
-        if not 0 <= self.trunc_t < self.num_train_timesteps or self.infer_steps < 1:
-            raise ValueError("need 0 <= trunc_t < num_train_timesteps and infer_steps >= 1")
         self.traj_x_range = tuple(self.traj_x_range)  # type: ignore[assignment]
         self.traj_y_range = tuple(self.traj_y_range)  # type: ignore[assignment]
         self.goal_noise_b_range = tuple(self.goal_noise_b_range)  # type: ignore[assignment]
@@ -105,6 +103,9 @@ class PlannerConfig(PerceptionBackedConfig):
     def check_inference_options(self) -> None:
         """ValueError (one line) for an inference option out of range: at construction, and again after an
         evaluation variant (training/planners.py) set one on a loaded planner."""
+        if not 0 <= self.trunc_t < self.num_train_timesteps or self.infer_steps < 1:
+            raise ValueError(f"need 0 <= trunc_t < {self.num_train_timesteps} and infer_steps >= 1, got trunc_t "
+                             f"{self.trunc_t!r}, infer_steps {self.infer_steps!r}")
         if not 0.0 < self.map_threshold < 1.0:
             raise ValueError(f"map_threshold must be in (0, 1), got {self.map_threshold!r}")
         if not 1 <= self.noise_draws <= 8:

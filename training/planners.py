@@ -338,8 +338,6 @@ class DiffusionPlanner(EvalPlanner):
             if opts["noise"] not in NOISE_KINDS:
                 raise ValueError(f"planner {self.name!r}: noise must be one of {', '.join(NOISE_KINDS)}")
             cfg.noise = opts["noise"]
-        if not 0 <= cfg.trunc_t < cfg.num_train_timesteps or cfg.infer_steps < 1:
-            raise ValueError(f"planner {self.name!r}: need 0 <= trunc_t < {cfg.num_train_timesteps} and steps >= 1")
 
 
 def _scene_planner(name: str) -> ScenePlanner:

@@ -54,10 +54,11 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
             report["rows"][m]["open"] = op["rows"][p]
     if "two-stage" in protocols:
         for m, p, _d in COMPONENTS:
+            stamp = checkpoint_stamp(p, args.checkpoint_dir)  # once per row: it hashes the row's files and code
             jobs = [{"planner": p, "checkpoint_dir": args.checkpoint_dir, "device": args.device, "preset": "tiny",
                      "split": args.split, "duration_s": float(args.duration), "density": 1.0,
                      "max_samples": int(args.two_stage_groups), "two_stage_stride": 20, "every_k": 1,
-                     "extension": "dac", "stamp": checkpoint_stamp(p, args.checkpoint_dir),
+                     "extension": "dac", "stamp": stamp,
                      "cache_dir": args.cache_dir, **j}
                     for j in source_jobs(with_args(args, episodes=args.two_stage_episodes))]
             results = run(two_stage_cached_job, jobs, args, f"{p} two-stage")
