@@ -190,3 +190,53 @@ def test_closed_loop_head_states_keep_one_candidate_set_each(fake_checkpoints: P
     n, a = arrays["cands"].shape[:2]
     assert n > 10 and a == PRESET.n_anchors
     assert arrays["cls"].shape == (n, a) and arrays["targets"].shape == (n, a, 3)
+
+
+def test_closed_loop_head_states_with_both_sets_keep_the_goal_free_set_too(tmp_path: Path,
+                                                                           fake_checkpoints: Path) -> None:
+    """`--both-sets`: each visited state keeps the goal's and the goal-free candidates the shipped planner chooses
+    among (2 n_anchors), so the head learns to judge both sets; where a goal reached the planner they differ."""
+    from training.score_head import closed_states_job
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(fake_checkpoints, ckpt)
+    _write_head_beside(ckpt / "planner.safetensors")  # `--closed-driver head`: the head drives
+    out = closed_states_job({"planner": "mimir", "checkpoint_dir": str(ckpt), "scenario": "highway", "seed": 1000,
+                             "index": 0, "both_sets": True})
+    arrays, a = out["arrays"], PRESET.n_anchors
+    n = len(arrays["cands"])
+    assert n > 10 and arrays["cands"].shape[1] == 2 * a
+    assert arrays["cls"].shape == (n, 2 * a) and arrays["targets"].shape == (n, 2 * a, 3)
+    gap = np.abs(arrays["cands"][:, :a] - arrays["cands"][:, a:]).max(axis=(1, 2, 3))
+    assert (gap > 1e-4).mean() > 0.5  # the goal moved the goal set at most states (guidance every 2nd frame)
+
+
+def test_score_head_cli_second_round_drives_with_the_head_on_both_sets(tmp_path: Path, fake_checkpoints: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """`mimir checkpoint score-head mimir --closed-driver head --both-sets`: refuses in one line without a head to
+    drive, then trains a new head on 2 n_anchors candidates per state and writes it beside the planner."""
+    import json
+
+    from fast_planner.score_head import SCORE_HEAD_KIND
+    from mimir.cli import main as cli_main
+    from modelio.checkpoint import read_checkpoint
+    from world.dataset import write_dataset
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(fake_checkpoints, ckpt)
+    data = tmp_path / "ds"
+    write_dataset(data, "train", [("highway", 50)], duration_s=6.0, workers=1, progress=False)
+    args = ["checkpoint", "score-head", "mimir", "--data", str(data), "--checkpoint-dir", str(ckpt), "--samples",
+            "12", "--closed-seeds", "50000:50001", "--closed-scenarios", "highway", "--workers", "1",
+            "--closed-driver", "head", "--both-sets", "--epochs", "1", "--no-progress",
+            "--json", str(tmp_path / "r.json")]
+    assert cli_main(args) != 0
+    err = capsys.readouterr().err.strip()
+    assert "needs a head beside" in err and "\n" not in err
+    _write_head_beside(ckpt / "planner.safetensors")
+    assert cli_main(args) == 0
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["closed_loop"]["driver"] == "head" and report["closed_loop"]["states"] > 5
+    assert report["train_samples"] + report["val_samples"] == report["samples"] + report["closed_loop"]["states"]
+    head = read_checkpoint(score_head_path(ckpt / "planner.safetensors"), SCORE_HEAD_KIND)
+    assert head["both_sets"] is True

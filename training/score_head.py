@@ -44,6 +44,7 @@ TRAIN_SCENARIOS = ("highway", "merge", "exit", "roundabout", "intersection", "ra
 CLOSED_EVERY_K = 2
 CLOSED_DURATION_S = 15.0
 GOAL_FREE_SHARE = 0.2  # as guidance dropout: a fifth of the candidates sets is proposed without a goal
+CLOSED_DRIVERS = ("classifier", "head")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,6 +61,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "not only the expert's (one DAgger round, labelled by the scorer)")
     parser.add_argument("--closed-scenarios", default=",".join(TRAIN_SCENARIOS),
                         help="scenarios of the closed-loop rollouts, round-robin (default: the training scenarios)")
+    parser.add_argument("--closed-driver", choices=CLOSED_DRIVERS, default="classifier",
+                        help="who picks the driven candidate in the closed-loop rollouts: the planner's classifier "
+                        "(the first head's recipe) or its current head file, which must match the planner (a "
+                        "second round: the states the shipped choice drives into)")
+    parser.add_argument("--both-sets", action="store_true",
+                        help="a guided planner's candidates at every state are both sets the shipped planner "
+                        "chooses among (fast_planner/config.py goal_free_modes): the goal's n_anchors and the "
+                        "goal-free n_anchors on the same noise, instead of one set (goal-free for a fifth of the "
+                        "expert states)")
     add_worker_arguments(parser, 2, "processes for the closed-loop rollouts (process worker), CPUs of a local Ray")
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=64)
@@ -80,8 +90,9 @@ def _progress(total: int, desc: str, show: bool) -> Any:
 
 
 def propose_and_score(planner: DiffusionPlanner, reader: SampleReader, index: np.ndarray, seed: int,
-                      show: bool, batch: int = 32) -> dict[str, np.ndarray]:
-    """BEV features, candidates, ego status and scorer targets (DAC, NC, EP) of the samples `index`."""
+                      show: bool, batch: int = 32, both_sets: bool = False) -> dict[str, np.ndarray]:
+    """BEV features, candidates, ego status and scorer targets (DAC, NC, EP) of the samples `index`; with
+    `both_sets` a guided planner proposes its goal's and its goal-free candidates at each state (2 n_anchors)."""
     net = planner.planner
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -104,7 +115,14 @@ def propose_and_score(planner: DiffusionPlanner, reader: SampleReader, index: np
                 else:
                     mu, b = g["mu"].float(), g["b"].float()
                 has_goal = torch.from_numpy((rng.random(len(idx)) >= GOAL_FREE_SHARE).astype(np.float32))
-            logits, traj = net.sample(per, mu, b, has_goal, gen)
+            if both_sets and mu is not None:
+                noise = gen.get_state()  # the goal-free set on the same noise, as fast_planner.model.candidate_sets
+                logits, traj = net.sample(per, mu, b, torch.ones(len(idx)), gen)
+                gen.set_state(noise)
+                free_logits, free_traj = net.sample(per, mu, b, torch.zeros(len(idx)), gen)
+                logits, traj = torch.cat((logits, free_logits), dim=1), torch.cat((traj, free_traj), dim=1)
+            else:
+                logits, traj = net.sample(per, mu, b, has_goal, gen)
         cands = traj.float().numpy()
         for j, sample in enumerate(samples):
             ep = int(sample["episode"])
@@ -129,8 +147,9 @@ def propose_and_score(planner: DiffusionPlanner, reader: SampleReader, index: np
 class _RecordingModel:
     """The planner step's model around a DiffusionPlanner: plans as it does and keeps what the head trains on."""
 
-    def __init__(self, planner: DiffusionPlanner) -> None:
+    def __init__(self, planner: DiffusionPlanner, both_sets: bool = False) -> None:
         self.planner = planner
+        self.both_sets = both_sets
         self.vocab_id = planner.vocab_id
         self.vocabulary = planner.vocabulary if planner.vocabulary is not None else np.zeros((0, 2))
         self.last: dict[str, Any] | None = None
@@ -140,9 +159,19 @@ class _RecordingModel:
             b = None  # GoalFlow-like: the goal is taken as certain, as DiffusionPlanner.plan does
         out = self.planner.planner.infer(sample, mu, b, seed=0, features=True)
         # one set of n_anchors per state, as at the expert states: with goal_free_modes the goal's set (the
-        # goal-free set follows it; the expert states' sets are goal-free for a fifth of the samples)
+        # goal-free set follows it; the expert states' sets are goal-free for a fifth of the samples); with
+        # both_sets the two sets, or the goal-free set twice where no goal reached the planner (a state's
+        # candidate count is the same throughout)
         a = self.planner.planner.cfg.n_anchors
-        self.last = {"bev": out["bev"][0], "cands": out["candidates"][:a], "cls": out["candidate_scores"][:a],
+        if self.both_sets and self.planner.guidance is not None:
+            cands, cls = out["candidates"], out["candidate_scores"]
+            if len(cands) == a:
+                cands, cls = np.concatenate((cands, cands)), np.concatenate((cls, cls))
+            a = 2 * a
+        else:
+            cands, cls = out["candidates"][:a], out["candidate_scores"][:a]
+        cands, cls = cands[:a], cls[:a]
+        self.last = {"bev": out["bev"][0], "cands": cands, "cls": cls,
                      "ego_status": np.asarray(sample["ego_status"], np.float32).reshape(-1)}
         return out
 
@@ -159,7 +188,7 @@ def closed_states_job(job: dict[str, Any]) -> dict[str, Any]:
     planner = get_planner(job["planner"], job["checkpoint_dir"], "cpu")  # NAME@head=0: the classifier drives
     spec = get_preset(planner.preset or "tiny").sensors
     ep = ClosedLoopEpisode(job["scenario"], job["seed"], spec, CLOSED_DURATION_S, 1.0, episode=job["index"])
-    model = _RecordingModel(planner)
+    model = _RecordingModel(planner, bool(job.get("both_sets", False)))
     visited: list[tuple[int, dict[str, Any]]] = []
 
     def keep(step: int) -> None:
@@ -181,14 +210,19 @@ def closed_states_job(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def closed_loop_states(name: str, checkpoint_dir: str | None, seeds: range, scenarios: tuple[str, ...],
-                       workers: Any, show: bool) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """The head's training data from closed-loop rollouts of `name` on `seeds` (train split)."""
+                       workers: Any, show: bool, driver: str = "classifier",
+                       both_sets: bool = False) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The head's training data from closed-loop rollouts of `name` on `seeds` (train split), driven by its
+    classifier or (`driver="head"`) by its current head."""
     from training.jobs import run_jobs
     from world.dataset import plan_episodes
 
+    if driver not in CLOSED_DRIVERS:
+        raise ValueError(f"closed-loop driver must be one of {CLOSED_DRIVERS}, got {driver!r}")
     plan = plan_episodes("train", len(seeds), seeds, scenarios)
-    jobs = [{"planner": f"{name}@head=0", "checkpoint_dir": checkpoint_dir, "index": i, "scenario": s,
-             "seed": int(seed)} for i, (s, seed) in enumerate(plan)]
+    row = f"{name}@head=0" if driver == "classifier" else name
+    jobs = [{"planner": row, "checkpoint_dir": checkpoint_dir, "index": i, "scenario": s, "seed": int(seed),
+             "both_sets": both_sets} for i, (s, seed) in enumerate(plan)]
     results = run_jobs(closed_states_job, jobs, workers, progress=show, desc=f"{name}: closed-loop states")
     parts = [r["arrays"] for r in results if r["arrays"]]
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
@@ -272,11 +306,18 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{name!r} is not a diffusion planner; a score head needs candidates")
     planner_file = next(p for p in checkpoint_paths(name, args.checkpoint_dir)
                         if checkpoint_info(p)["kind"] == "planner")
+    if args.closed_driver == "head":  # checked before any work: a one-line error, not one in every rollout worker
+        if not args.closed_seeds:
+            raise ValueError("--closed-driver head needs --closed-seeds (the rollouts it drives)")
+        if not score_head_path(planner_file).is_file():
+            raise ValueError(f"--closed-driver head needs a head beside {planner_file} to drive; train one first "
+                             "(the default --closed-driver classifier needs none)")
+        load_planner_by_name(name, args.checkpoint_dir, "cpu")  # and that head must be this planner's
     reader = SampleReader(args.data)
     rng = np.random.default_rng(args.seed)
     index = np.sort(rng.choice(len(reader), size=min(args.samples, len(reader)), replace=False))
     t0 = time.perf_counter()
-    data = propose_and_score(planner, reader, index, args.seed, show)
+    data = propose_and_score(planner, reader, index, args.seed, show, both_sets=args.both_sets)
     closed_info: dict[str, Any] = {}
     if args.closed_seeds:
         from world.splits import parse_scenarios, parse_seeds, seed_range
@@ -287,7 +328,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--closed-seeds {args.closed_seeds} must lie in the train split "
                              f"{train.start}:{train.stop}")
         closed, closed_info = closed_loop_states(name, args.checkpoint_dir, seeds,
-                                                 parse_scenarios(args.closed_scenarios), options_from_args(args), show)
+                                                 parse_scenarios(args.closed_scenarios), options_from_args(args), show,
+                                                 args.closed_driver, args.both_sets)
+        closed_info["driver"] = args.closed_driver
         closed_info["states"] = int(len(closed.get("targets", [])))
         if closed:
             data = {k: np.concatenate([data[k], closed[k]]) for k in data}
@@ -304,7 +347,7 @@ def run(args: argparse.Namespace) -> int:
     payload = checkpoint_payload(SCORE_HEAD_KIND, planner.preset or "tiny", cfg.to_dict(), head,
                                  vocab_id=str(planner.planner.vocab_id or ""), vocabulary=None, anchors=None,
                                  manifest_hash=None, planner_digest=file_digest(planner_file), planner=name,
-                                 samples=int(len(index)))
+                                 samples=int(len(index)), both_sets=bool(args.both_sets))
     write_checkpoint_file(out, payload)
     report.update({"planner": name, "planner_file": str(planner_file), "head_file": str(out),
                    "samples": int(len(index)), "train_samples": int(len(train_idx)), "val_samples": int(len(val_idx)),
