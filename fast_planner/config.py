@@ -74,6 +74,11 @@ class PlannerConfig(PerceptionBackedConfig):
     # Inference: decode this many noise draws (seeds seed, seed + 1, ...) and choose among all their candidates;
     # 2 is the control that tells more candidates from goal-free ones.
     noise_draws: int = 1
+    # Inference: for each deceleration here (m/s^2), a braking copy of every decoded candidate joins the choice:
+    # the same path, driven no faster than braking from the ego's speed at that rate (the planner's candidates
+    # rarely slow down for crossing traffic; PDM-Closed proposes several speeds for the same reason). Empty:
+    # none. Each copy keeps its candidate's classifier score; the score head judges it.
+    brake_decels: tuple[float, ...] = ()
     # Inference: the planner's own predicted BEV map guards what it drives (fast_planner/map_guard.py). A goal off
     # the predicted drivable area is moved to the nearest on-map vocabulary point or dropped; with map_select the
     # best-scored candidate whose every pose is on the map is driven (else the usual choice).
@@ -96,6 +101,7 @@ class PlannerConfig(PerceptionBackedConfig):
         self.goal_noise_b_range = tuple(self.goal_noise_b_range)  # type: ignore[assignment]
         if self.goal_b_median is not None:
             self.goal_b_median = tuple(self.goal_b_median)  # type: ignore[assignment]
+        self.brake_decels = tuple(float(a) for a in self.brake_decels)  # type: ignore[assignment]
         self.check_inference_options()
         if self.noise not in NOISE_KINDS or self.output_ref not in OUTPUT_REFS:
             raise ValueError(f"noise must be one of {NOISE_KINDS} and output_ref one of {OUTPUT_REFS}")
@@ -116,6 +122,9 @@ class PlannerConfig(PerceptionBackedConfig):
             raise ValueError(f"goal_strength must be in [0, 1], got {self.goal_strength!r}")
         if not self.goal_select_weight >= 0:
             raise ValueError(f"goal_select_weight must be >= 0, got {self.goal_select_weight!r}")
+        if len(self.brake_decels) > 4 or not all(0.0 < a <= 10.0 for a in self.brake_decels):
+            raise ValueError(f"brake_decels must be at most 4 decelerations in (0, 10] m/s^2, got "
+                             f"{self.brake_decels!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> PlannerConfig:

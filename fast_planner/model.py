@@ -133,6 +133,41 @@ def candidate_sets(goal: T | None, seed: int, cfg: PlannerConfig) -> list[tuple[
     return sets
 
 
+def braking_copies(cands: np.ndarray, speed: float, decels: tuple[float, ...], pose_dt_s: float = 0.5) -> np.ndarray:
+    """(A, T, 3) candidates -> (len(decels) * A, T, 3): for each deceleration a copy of every candidate on its own
+    path (the polyline from the ego at the origin through its poses), at each pose no farther along it than
+    braking from `speed` at that rate reaches by then; a candidate already slower is copied unchanged."""
+    a_n, t_n = cands.shape[:2]
+    if not decels or a_n == 0:
+        return np.zeros((0, t_n, 3), cands.dtype)
+    pts = np.concatenate((np.zeros((a_n, 1, 3), cands.dtype), cands), axis=1)
+    pts[..., 2] = np.unwrap(pts[..., 2], axis=1)
+    seg = np.linalg.norm(np.diff(pts[..., :2], axis=1), axis=-1)
+    # arc length at each point, made strictly increasing (np.interp needs it; a standing candidate repeats points)
+    arc = np.concatenate((np.zeros((a_n, 1)), np.cumsum(seg, axis=1)), axis=1) + 1e-6 * np.arange(t_n + 1)
+    t = pose_dt_s * np.arange(1, t_n + 1)
+    v = max(float(speed), 0.0)
+    out = np.empty((len(decels), a_n, t_n, 3), cands.dtype)
+    for d, dec in enumerate(decels):
+        reach = np.where(t < v / dec, v * t - 0.5 * dec * t**2, v * v / (2 * dec))
+        target = np.minimum(arc[:, 1:], reach[None])
+        for i in range(a_n):
+            for k in range(3):
+                out[d, i, :, k] = np.interp(target[i], arc[i], pts[i, :, k])
+    return out.reshape(len(decels) * a_n, t_n, 3)
+
+
+def with_braking(scores: np.ndarray, cands: np.ndarray, ego_status: np.ndarray,
+                 cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The decoded candidates followed by their braking copies (cfg.brake_decels, from the ego's speed in
+    ego_status), each copy with its candidate's classifier score: eager and ONNX Runtime both choose among these."""
+    if not cfg.brake_decels:
+        return scores, cands
+    speed = float(np.asarray(ego_status, np.float64).reshape(-1)[4])  # vx (schemas.features.ego_status)
+    copies = braking_copies(cands, speed, cfg.brake_decels)
+    return np.concatenate([scores] * (1 + len(cfg.brake_decels))), np.concatenate((cands, copies))
+
+
 class DecoderLayer(nn.Module):
     """One cascade layer; returns refined query, class logits (B,A) and trajectories (B,A,T,3).
 
@@ -420,10 +455,10 @@ class PlannerNet(nn.Module):
         t3 = time.perf_counter()
         if was_training:
             self.train()
-        scores = torch.sigmoid(logits[0]).cpu().numpy()
-        cands = traj[0].float().cpu().numpy()
-        best = self.choose(scores, cands, mu, None if mu is None else b, prob, per.bev,
-                           inputs["ego_status"][0].float().cpu().numpy())
+        ego_status = inputs["ego_status"][0].float().cpu().numpy()
+        scores, cands = with_braking(torch.sigmoid(logits[0]).cpu().numpy(), traj[0].float().cpu().numpy(),
+                                     ego_status, self.cfg)
+        best = self.choose(scores, cands, mu, None if mu is None else b, prob, per.bev, ego_status)
         out = {"poses": cands[best].copy(), "candidate_scores": scores, "candidates": cands,
                "best_index": best, "goal": mu, "goal_check": goal_check,
                "timings": {"perception": (t1 - t0) * 1e3, "injection": (t2 - t1) * 1e3,
@@ -467,9 +502,10 @@ class PlannerNet(nn.Module):
         the predicted drivable area, when any is."""
         idx = np.arange(len(scores))
         free_penalty = np.zeros(len(scores))  # nats off each candidate's selection score
-        n_goal = self.cfg.n_anchors * self.cfg.noise_draws  # the goal's candidates come first (candidate_sets)
+        n_goal = self.cfg.n_anchors * self.cfg.noise_draws  # the goal's candidates come first (candidate_sets),
+        n_decoded = len(scores) // (1 + len(self.cfg.brake_decels))  # then the goal-free, then braking copies
         if mu is not None:
-            free_penalty[n_goal:] = self.cfg.goal_free_margin
+            free_penalty[(idx % n_decoded) >= n_goal] = self.cfg.goal_free_margin
         if prob is not None and self.cfg.map_select:
             ok = np.flatnonzero(on_map_fraction(cands, prob, self._raster(), self.cfg.map_threshold) >= 1.0)
             if ok.size:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from fast_planner.model import PlannerNet, candidate_sets, diffusion_noise
+from fast_planner.model import PlannerNet, candidate_sets, diffusion_noise, with_braking
 from modelio.onnx_runtime import (
     PERCEPTION_INPUTS,
     OnnxGraph,
@@ -63,6 +63,7 @@ class _Decoder(nn.Module):
 
 # config fields applied after the graphs (numpy, in `infer`): changing them needs no new export
 POST_GRAPH_FIELDS = ("goal_select_weight", "goal_strength", "goal_free_modes", "goal_free_margin", "noise_draws",
+                     "brake_decels",
                      "map_goal_check", "map_select", "map_threshold")
 
 
@@ -165,8 +166,8 @@ class OnnxPlanner:
         outs = [self.decoder.run({**per, "noise": self.noise(draw_seed), "mu": mu_a, "b": b_a,
                                   "has_goal": strength if goal else np.zeros(1, np.float32)})
                 for goal, draw_seed in candidate_sets(True if has_goal else None, seed, self.cfg)]
-        scores = np.concatenate([o["scores"] for o in outs])
-        cands = np.concatenate([o["trajectories"] for o in outs])
+        scores, cands = with_braking(np.concatenate([o["scores"] for o in outs]),
+                                     np.concatenate([o["trajectories"] for o in outs]), feed["ego_status"][0], self.cfg)
         t2 = time.perf_counter()
         best = self.net.choose(scores, cands, mu, None if mu is None else b, prob, per["bev"], feed["ego_status"][0])
         return {

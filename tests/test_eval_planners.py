@@ -205,3 +205,9 @@ def test_goal_strength_scales_the_goal_and_free_modes_join_the_choice(ckpt_dir: 
         load_planner_by_name("diffusiondrive@draws=0", ckpt_dir)
     with pytest.raises(ValueError, match="free_modes must be 0 or 1"):
         load_planner_by_name("mimir@free_modes=yes", ckpt_dir)
+    assert load_planner_by_name("mimir@brake=2:5", ckpt_dir).planner.cfg.brake_decels == (2.0, 5.0)
+    assert load_planner_by_name("diffusiondrive@brake=0", ckpt_dir).planner.cfg.brake_decels == ()
+    with pytest.raises(ValueError, match="brake_decels must be"):
+        load_planner_by_name("mimir@brake=-1", ckpt_dir)
+    with pytest.raises(ValueError, match="could not convert"):
+        load_planner_by_name("mimir@brake=fast", ckpt_dir)

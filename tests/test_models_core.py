@@ -8,7 +8,7 @@ import torch
 
 from fast_planner.config import LEGACY_DEFAULTS, PlannerConfig
 from fast_planner.loss import planner_loss
-from fast_planner.model import PlannerNet, diffusion_noise, load_planner, select_mode
+from fast_planner.model import PlannerNet, braking_copies, diffusion_noise, load_planner, select_mode
 from perception.encoder import prepare_inputs
 from perception.sampling import ego_xy_to_grid, sample_bev
 from schemas.presets import get_preset
@@ -222,6 +222,53 @@ def test_a_goal_free_candidate_must_win_by_the_margin(vocab) -> None:
     assert net.choose(scores, cands, None, None, None) == 30  # no goal: nothing is held back
     with pytest.raises(ValueError, match="goal_free_margin"):
         PlannerConfig.from_preset(PRESET, goal_free_margin=-1.0)
+
+
+def test_braking_copies_keep_the_path_and_brake_from_the_ego_speed() -> None:
+    """A braking copy runs along its candidate's own path, never ahead of it, and gets no farther than braking
+    from the ego's speed at that deceleration; a candidate slower than the braking profile is copied unchanged."""
+    t = 0.5 * np.arange(1, 9)
+    fast = np.stack((10.0 * t, 0.1 * t**2, 0.02 * t), axis=-1)  # 10 m/s, a gentle left curve
+    slow = np.stack((1.0 * t, np.zeros(8), np.zeros(8)), axis=-1)
+    out = braking_copies(np.stack((fast, slow)), 10.0, (2.0, 5.0))
+    assert out.shape == (4, 8, 3)
+    stop_at = [10.0 * 4.0 - 2.0 * 4.0**2 / 2, 10.0**2 / (2 * 5.0)]  # 24 m by the last pose (4 s); stopped at 10 m
+    for d, copy in enumerate((out[0], out[2])):
+        arc = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(np.vstack(([0, 0], copy[:, :2])), axis=0),
+                                                              axis=1))))
+        assert arc[-1] == pytest.approx(stop_at[d], abs=0.05) and np.all(np.diff(arc) >= -1e-9)
+        # on the path: the curve's y is the same function of x as the candidate's
+        np.testing.assert_allclose(copy[:, 1], 0.1 * (copy[:, 0] / 10.0) ** 2, atol=0.02)
+    np.testing.assert_allclose(out[1], slow, atol=1e-5)  # at 1 m/s braking from 10 m/s never binds
+    np.testing.assert_allclose(out[3], slow, atol=1e-5)
+    assert braking_copies(np.stack((fast,)), 0.0, (3.0,))[0, :, :2] == pytest.approx(np.zeros((8, 2)), abs=1e-5)
+    assert braking_copies(np.stack((fast,)), 10.0, ()).shape == (0, 8, 3)
+
+
+def test_braking_copies_join_the_choice_behind_the_decoded_sets(data, vocab) -> None:
+    """brake_decels: the decoded candidates, then one braking copy of each per deceleration with its classifier
+    score; goal_free_margin still holds back the goal-free candidates and their copies, not the goal's copies."""
+    torch.manual_seed(0)
+    net = PlannerNet(PlannerConfig.from_preset(PRESET, brake_decels=[3.0]), vocab.anchors, vocab.vocab_id).eval()
+    assert net.cfg.brake_decels == (3.0,)
+    sample = {k: v[0] for k, v in data.items()}
+    mu, b = np.array([20.0, 1.0]), np.array([1.0, 1.0])
+    out = net.infer(sample, mu=mu, b=b)
+    n = 2 * PRESET.n_anchors
+    assert out["candidates"].shape[0] == 2 * n
+    np.testing.assert_array_equal(out["candidate_scores"][n:], out["candidate_scores"][:n])
+    speed = float(sample["ego_status"][4])
+    np.testing.assert_allclose(out["candidates"][n:], braking_copies(out["candidates"][:n], speed, (3.0,)))
+    cands = np.zeros((80, 8, 3))
+    scores = np.full(80, 0.1)
+    scores[65] = 0.9  # the braking copy of goal-free candidate 25
+    scores[45] = 0.5  # the braking copy of goal candidate 5
+    net.cfg.goal_free_margin = 1.0
+    assert net.choose(scores, cands, mu, None, None) == 45
+    net.cfg.goal_free_margin = 0.0
+    assert net.choose(scores, cands, mu, None, None) == 65
+    with pytest.raises(ValueError, match="brake_decels"):
+        PlannerConfig.from_preset(PRESET, brake_decels=(0.0,))
 
 
 def test_goal_term_in_mode_selection_follows_a_confident_goal_only() -> None:

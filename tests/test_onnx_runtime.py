@@ -129,12 +129,12 @@ def test_onnx_networks_match_eager(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
             np.testing.assert_allclose(pg["candidate_scores"], pw["candidate_scores"], atol=1e-5)
     fp = planner_fingerprint(planner)
     planner.cfg.goal_strength, planner.cfg.goal_free_modes = 0.5, True  # fed around the graphs: the same export
-    planner.cfg.noise_draws = 2
+    planner.cfg.noise_draws, planner.cfg.brake_decels = 2, (3.0,)
     assert planner_fingerprint(planner) == fp
     for frame in frames:
         mu, b = guidance.infer(frame)["mu"], guidance.infer(frame)["b"]
         pw, pg = planner.infer(frame, mu, b), op.infer(frame, mu, b)
-        assert pg["best_index"] == pw["best_index"] and len(pg["candidates"]) == 4 * planner.cfg.n_anchors
+        assert pg["best_index"] == pw["best_index"] and len(pg["candidates"]) == 8 * planner.cfg.n_anchors
         np.testing.assert_allclose(pg["candidates"], pw["candidates"], atol=1e-3)
     with pytest.raises(ValueError, match="mu must be finite"):
         op.infer(frames[0], np.array([np.nan, 0.0]), np.ones(2))

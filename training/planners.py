@@ -82,12 +82,13 @@ def default_checkpoint_dir(preset: str = DEFAULT_PRESET) -> Path:
 # score head's selection weights, fast_planner/score_head.py), goal (0: the guidance runs and the goal cache
 # is fed, but the planner is given no goal: what a guided row drives like without its goal), goal_strength (the
 # has_goal factor of every goal term, in [0, 1]), free_modes (1: the goal-free candidates join the choice),
-# free_margin (nats a goal-free candidate must win by) and draws (noise draws decoded, each n_anchors
-# candidates, all in the choice).
+# free_margin (nats a goal-free candidate must win by), draws (noise draws decoded, each n_anchors
+# candidates, all in the choice) and brake (decelerations in m/s^2, ':'-separated, e.g. brake=2:4: a braking
+# copy of every candidate per deceleration joins the choice; brake=0: none).
 HEAD_WEIGHT_KEYS = ("w_dac", "w_nc", "w_ep")
 VARIANT_KEYS = ("dir", "trunc_t", "steps", "noise", "seed", "goal_weight", "goal_check", "map_select",
                 "map_threshold", "head", "oracle_dac", "goal", "goal_strength", "free_modes",
-                "free_margin", "draws", *HEAD_WEIGHT_KEYS)
+                "free_margin", "draws", "brake", *HEAD_WEIGHT_KEYS)
 
 
 def _switch(opts: dict[str, str], key: str) -> bool | None:
@@ -304,6 +305,8 @@ class DiffusionPlanner(EvalPlanner):
                 cfg.goal_strength = float(opts["goal_strength"])
             if "free_margin" in opts:
                 cfg.goal_free_margin = float(opts["free_margin"])
+            if "brake" in opts:
+                cfg.brake_decels = () if opts["brake"] == "0" else tuple(float(a) for a in opts["brake"].split(":"))
             for key in ("goal", "oracle_dac"):  # switches of the guidance's part
                 if _switch(opts, key) is not None and self.guidance is None:
                     raise ValueError(f"{key} needs a guidance network")
