@@ -209,6 +209,10 @@ def test_closed_loop_head_states_with_both_sets_keep_the_goal_free_set_too(tmp_p
     assert arrays["cls"].shape == (n, 2 * a) and arrays["targets"].shape == (n, 2 * a, 3)
     gap = np.abs(arrays["cands"][:, :a] - arrays["cands"][:, a:]).max(axis=(1, 2, 3))
     assert (gap > 1e-4).mean() > 0.5  # the goal moved the goal set at most states (guidance every 2nd frame)
+    braked = closed_states_job({"planner": "mimir@brake=3", "checkpoint_dir": str(ckpt), "scenario": "highway",
+                                "seed": 1000, "index": 0, "both_sets": True})["arrays"]
+    assert braked["cands"].shape[1] == 4 * a  # both sets, then a braking copy of each
+    np.testing.assert_array_equal(braked["cls"][:, 2 * a:], braked["cls"][:, :2 * a])
 
 
 def test_score_head_cli_second_round_drives_with_the_head_on_both_sets(tmp_path: Path, fake_checkpoints: Path,
@@ -239,4 +243,11 @@ def test_score_head_cli_second_round_drives_with_the_head_on_both_sets(tmp_path:
     assert report["closed_loop"]["driver"] == "head" and report["closed_loop"]["states"] > 5
     assert report["train_samples"] + report["val_samples"] == report["samples"] + report["closed_loop"]["states"]
     head = read_checkpoint(score_head_path(ckpt / "planner.safetensors"), SCORE_HEAD_KIND)
-    assert head["both_sets"] is True
+    assert head["both_sets"] is True and head["brake_decels"] == []
+    # --brake: the braking copies join every state's candidates and the rollouts drive with them
+    assert cli_main([*args, "--brake", "3"]) == 0
+    head = read_checkpoint(score_head_path(ckpt / "planner.safetensors"), SCORE_HEAD_KIND)
+    assert head["brake_decels"] == [3.0]
+    assert cli_main([*args, "--brake", "0.0"]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "brake_decels must be" in err and "\n" not in err

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from fast_planner.model import with_braking
 from fast_planner.score_head import (
     SCORE_HEAD_KIND,
     TARGETS,
@@ -65,6 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="who picks the driven candidate in the closed-loop rollouts: the planner's classifier "
                         "(the first head's recipe) or its current head file, which must match the planner (a "
                         "second round: the states the shipped choice drives into)")
+    parser.add_argument("--brake", default=None, metavar="A[:B]",
+                        help="decelerations (m/s^2) of the braking copies the planner is to choose among "
+                        "(fast_planner/config.py brake_decels; NAME@brake=A:B): every state's candidates get their "
+                        "copies, scored like the rest, and the rollouts drive with them")
     parser.add_argument("--both-sets", action="store_true",
                         help="a guided planner's candidates at every state are both sets the shipped planner "
                         "chooses among (fast_planner/config.py goal_free_modes): the goal's n_anchors and the "
@@ -92,7 +97,8 @@ def _progress(total: int, desc: str, show: bool) -> Any:
 def propose_and_score(planner: DiffusionPlanner, reader: SampleReader, index: np.ndarray, seed: int,
                       show: bool, batch: int = 32, both_sets: bool = False) -> dict[str, np.ndarray]:
     """BEV features, candidates, ego status and scorer targets (DAC, NC, EP) of the samples `index`; with
-    `both_sets` a guided planner proposes its goal's and its goal-free candidates at each state (2 n_anchors)."""
+    `both_sets` a guided planner proposes its goal's and its goal-free candidates at each state (2 n_anchors),
+    and with the planner's brake_decels each candidate's braking copies follow."""
     net = planner.planner
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -123,7 +129,10 @@ def propose_and_score(planner: DiffusionPlanner, reader: SampleReader, index: np
                 logits, traj = torch.cat((logits, free_logits), dim=1), torch.cat((traj, free_traj), dim=1)
             else:
                 logits, traj = net.sample(per, mu, b, has_goal, gen)
-        cands = traj.float().numpy()
+        cands, cls = traj.float().numpy(), torch.sigmoid(logits).float().numpy()
+        if net.cfg.brake_decels:
+            braked = [with_braking(c, t, e, net.cfg) for c, t, e in zip(cls, cands, arrays["ego_status"], strict=True)]
+            cls, cands = np.stack([c for c, _ in braked]), np.stack([t for _, t in braked])
         for j, sample in enumerate(samples):
             ep = int(sample["episode"])
             if ep not in logs:
@@ -134,7 +143,7 @@ def propose_and_score(planner: DiffusionPlanner, reader: SampleReader, index: np
             out["episode"].append(np.int32(ep))
         out["bev"].append(per.bev.float().numpy())
         out["cands"].append(cands)
-        out["cls"].append(torch.sigmoid(logits).float().numpy())
+        out["cls"].append(cls)
         out["ego_status"].append(arrays["ego_status"].astype(np.float32))
         if bar is not None:
             bar.update(len(idx))
@@ -161,18 +170,20 @@ class _RecordingModel:
         # one set of n_anchors per state, as at the expert states: with goal_free_modes the goal's set (the
         # goal-free set follows it; the expert states' sets are goal-free for a fifth of the samples); with
         # both_sets the two sets, or the goal-free set twice where no goal reached the planner (a state's
-        # candidate count is the same throughout)
-        a = self.planner.planner.cfg.n_anchors
+        # candidate count is the same throughout); then the braking copies of those, as at the expert states
+        cfg = self.planner.planner.cfg
+        a = cfg.n_anchors
+        decoded = len(out["candidates"]) // (1 + len(cfg.brake_decels))
         if self.both_sets and self.planner.guidance is not None:
-            cands, cls = out["candidates"], out["candidate_scores"]
+            cands, cls = out["candidates"][:decoded], out["candidate_scores"][:decoded]
             if len(cands) == a:
                 cands, cls = np.concatenate((cands, cands)), np.concatenate((cls, cls))
             a = 2 * a
         else:
             cands, cls = out["candidates"][:a], out["candidate_scores"][:a]
-        cands, cls = cands[:a], cls[:a]
-        self.last = {"bev": out["bev"][0], "cands": cands, "cls": cls,
-                     "ego_status": np.asarray(sample["ego_status"], np.float32).reshape(-1)}
+        ego_status = np.asarray(sample["ego_status"], np.float32).reshape(-1)
+        cls, cands = with_braking(cls[:a], cands[:a], ego_status, cfg)
+        self.last = {"bev": out["bev"][0], "cands": cands, "cls": cls, "ego_status": ego_status}
         return out
 
 
@@ -210,8 +221,8 @@ def closed_states_job(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def closed_loop_states(name: str, checkpoint_dir: str | None, seeds: range, scenarios: tuple[str, ...],
-                       workers: Any, show: bool, driver: str = "classifier",
-                       both_sets: bool = False) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+                       workers: Any, show: bool, driver: str = "classifier", both_sets: bool = False,
+                       variant: str = "") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The head's training data from closed-loop rollouts of `name` on `seeds` (train split), driven by its
     classifier or (`driver="head"`) by its current head."""
     from training.jobs import run_jobs
@@ -220,7 +231,7 @@ def closed_loop_states(name: str, checkpoint_dir: str | None, seeds: range, scen
     if driver not in CLOSED_DRIVERS:
         raise ValueError(f"closed-loop driver must be one of {CLOSED_DRIVERS}, got {driver!r}")
     plan = plan_episodes("train", len(seeds), seeds, scenarios)
-    row = f"{name}@head=0" if driver == "classifier" else name
+    row = (f"{name}@head=0" if driver == "classifier" else name) + variant  # variant: e.g. "@brake=3"
     jobs = [{"planner": row, "checkpoint_dir": checkpoint_dir, "index": i, "scenario": s, "seed": int(seed),
              "both_sets": both_sets} for i, (s, seed) in enumerate(plan)]
     results = run_jobs(closed_states_job, jobs, workers, progress=show, desc=f"{name}: closed-loop states")
@@ -304,6 +315,10 @@ def run(args: argparse.Namespace) -> int:
     planner = load_planner_by_name(name, args.checkpoint_dir, "cpu", score_head=False)
     if not isinstance(planner, DiffusionPlanner):
         raise ValueError(f"{name!r} is not a diffusion planner; a score head needs candidates")
+    variant = ""
+    if args.brake:
+        planner.apply_options({"brake": args.brake})  # a one-line error for a bad value, before any work
+        variant = f"@brake={args.brake}"
     planner_file = next(p for p in checkpoint_paths(name, args.checkpoint_dir)
                         if checkpoint_info(p)["kind"] == "planner")
     if args.closed_driver == "head":  # checked before any work: a one-line error, not one in every rollout worker
@@ -329,7 +344,7 @@ def run(args: argparse.Namespace) -> int:
                              f"{train.start}:{train.stop}")
         closed, closed_info = closed_loop_states(name, args.checkpoint_dir, seeds,
                                                  parse_scenarios(args.closed_scenarios), options_from_args(args), show,
-                                                 args.closed_driver, args.both_sets)
+                                                 args.closed_driver, args.both_sets, variant)
         closed_info["driver"] = args.closed_driver
         closed_info["states"] = int(len(closed.get("targets", [])))
         if closed:
@@ -347,7 +362,8 @@ def run(args: argparse.Namespace) -> int:
     payload = checkpoint_payload(SCORE_HEAD_KIND, planner.preset or "tiny", cfg.to_dict(), head,
                                  vocab_id=str(planner.planner.vocab_id or ""), vocabulary=None, anchors=None,
                                  manifest_hash=None, planner_digest=file_digest(planner_file), planner=name,
-                                 samples=int(len(index)), both_sets=bool(args.both_sets))
+                                 samples=int(len(index)), both_sets=bool(args.both_sets),
+                                 brake_decels=list(planner.planner.cfg.brake_decels))
     write_checkpoint_file(out, payload)
     report.update({"planner": name, "planner_file": str(planner_file), "head_file": str(out),
                    "samples": int(len(index)), "train_samples": int(len(train_idx)), "val_samples": int(len(val_idx)),
