@@ -35,6 +35,7 @@ from perception.blocks import (
 )
 from perception.encoder import PerceptionEncoder, PerceptionOutput, check_input_shapes, prepare_inputs
 from perception.sampling import sample_bev
+from schemas.features import EGO_VX
 
 PLANNER_KIND = "planner"
 B_EMBED_SCALE_M = 10.0  # b is metres of spread; embed it on a 10 m scale
@@ -163,7 +164,7 @@ def with_braking(scores: np.ndarray, cands: np.ndarray, ego_status: np.ndarray,
     ego_status), each copy with its candidate's classifier score: eager and ONNX Runtime both choose among these."""
     if not cfg.brake_decels:
         return scores, cands
-    speed = float(np.asarray(ego_status, np.float64).reshape(-1)[4])  # vx (schemas.features.ego_status)
+    speed = float(np.asarray(ego_status, np.float64).reshape(-1)[EGO_VX])
     copies = braking_copies(cands, speed, cfg.brake_decels)
     return np.concatenate([scores] * (1 + len(cfg.brake_decels))), np.concatenate((cands, copies))
 

@@ -63,8 +63,7 @@ class _Decoder(nn.Module):
 
 # config fields applied after the graphs (numpy, in `infer`): changing them needs no new export
 POST_GRAPH_FIELDS = ("goal_select_weight", "goal_strength", "goal_free_modes", "goal_free_margin", "noise_draws",
-                     "brake_decels",
-                     "map_goal_check", "map_select", "map_threshold")
+                     "brake_decels", "map_goal_check", "map_select", "map_threshold")
 
 
 def planner_fingerprint(net: PlannerNet) -> str:

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.features import EGO_VX
 from schemas.messages import SensorFrame
 from schemas.presets import get_preset
 
@@ -35,7 +36,7 @@ class StandinGuidance:
         self._dac = (np.abs(VOCABULARY[:, 1]) <= CORRIDOR_HALF_WIDTH_M).astype(np.float32)
 
     def infer(self, sample: dict[str, np.ndarray]) -> dict[str, Any]:
-        speed = float(max(sample["ego_status"][4], 1.0))
+        speed = float(max(sample["ego_status"][EGO_VX], 1.0))
         goal = np.array([4.0 * speed, 0.5], dtype=np.float32)
         return {
             "raw_goal": goal,
@@ -55,7 +56,7 @@ class StandinPlanner:
         self.vocabulary = VOCABULARY
 
     def infer(self, sample: dict[str, np.ndarray], mu: np.ndarray | None, b: np.ndarray | None) -> dict[str, Any]:
-        speed = float(max(sample["ego_status"][4], 1.0))
+        speed = float(max(sample["ego_status"][EGO_VX], 1.0))
         t = np.arange(1, 9, dtype=np.float32) * 0.5
         end = np.array([4.0 * speed, 0.0]) if mu is None else np.asarray(mu, dtype=np.float64)
         poses = np.zeros((8, 3), dtype=np.float32)

@@ -11,6 +11,7 @@ import numpy as np
 from schemas.world_types import COMMANDS, EGO_FIELDS, EGO_STATUS_DIM
 
 _SPEED, _ACCEL, _YAW_RATE = (EGO_FIELDS.index(n) for n in ("speed", "accel", "yaw_rate"))
+EGO_VX = 4  # ego_status index of the ego-frame longitudinal speed (the velocity follows the command one-hot)
 
 
 def ego_motion(ego_row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -28,7 +29,7 @@ def ego_status(command: int, velocity: np.ndarray, acceleration: np.ndarray) -> 
         raise ValueError(f"command must index COMMANDS {COMMANDS}, got {command!r}")
     out = np.zeros(EGO_STATUS_DIM, dtype=np.float32)
     out[int(command)] = 1.0
-    out[4:6] = velocity
+    out[EGO_VX:EGO_VX + 2] = velocity
     out[6:8] = acceleration
     return out
 

@@ -11,6 +11,7 @@ from fast_planner.loss import planner_loss
 from fast_planner.model import PlannerNet, braking_copies, diffusion_noise, load_planner, select_mode
 from perception.encoder import prepare_inputs
 from perception.sampling import ego_xy_to_grid, sample_bev
+from schemas.features import EGO_VX
 from schemas.presets import get_preset
 from slow_guidance.config import GuidanceConfig
 from slow_guidance.loss import dac_targets, gaussian_nll, guidance_loss, laplace_nll
@@ -257,7 +258,7 @@ def test_braking_copies_join_the_choice_behind_the_decoded_sets(data, vocab) -> 
     n = 2 * PRESET.n_anchors
     assert out["candidates"].shape[0] == 2 * n
     np.testing.assert_array_equal(out["candidate_scores"][n:], out["candidate_scores"][:n])
-    speed = float(sample["ego_status"][4])
+    speed = float(sample["ego_status"][EGO_VX])
     np.testing.assert_allclose(out["candidates"][n:], braking_copies(out["candidates"][:n], speed, (3.0,)))
     cands = np.zeros((80, 8, 3))
     scores = np.full(80, 0.1)

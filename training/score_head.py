@@ -29,6 +29,7 @@ from fast_planner.score_head import (
     CandidateScoreHead,
     ScoreHeadConfig,
     file_digest,
+    load_score_head,
     score_head_path,
 )
 from modelio.checkpoint import checkpoint_info, checkpoint_payload, write_checkpoint_file
@@ -173,16 +174,14 @@ class _RecordingModel:
         # candidate count is the same throughout); then the braking copies of those, as at the expert states
         cfg = self.planner.planner.cfg
         a = cfg.n_anchors
-        decoded = len(out["candidates"]) // (1 + len(cfg.brake_decels))
-        if self.both_sets and self.planner.guidance is not None:
-            cands, cls = out["candidates"][:decoded], out["candidate_scores"][:decoded]
-            if len(cands) == a:
-                cands, cls = np.concatenate((cands, cands)), np.concatenate((cls, cls))
-            a = 2 * a
-        else:
-            cands, cls = out["candidates"][:a], out["candidate_scores"][:a]
+        decoded = len(out["candidates"]) // (1 + len(cfg.brake_decels))  # the decoded sets, before their copies
+        cands, cls = out["candidates"][:decoded], out["candidate_scores"][:decoded]
+        if not (self.both_sets and self.planner.guidance is not None):
+            cands, cls = cands[:a], cls[:a]
+        elif decoded == a:  # no goal reached the planner: its one goal-free set stands for both
+            cands, cls = np.concatenate((cands, cands)), np.concatenate((cls, cls))
         ego_status = np.asarray(sample["ego_status"], np.float32).reshape(-1)
-        cls, cands = with_braking(cls[:a], cands[:a], ego_status, cfg)
+        cls, cands = with_braking(cls, cands, ego_status, cfg)
         self.last = {"bev": out["bev"][0], "cands": cands, "cls": cls, "ego_status": ego_status}
         return out
 
@@ -327,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
         if not score_head_path(planner_file).is_file():
             raise ValueError(f"--closed-driver head needs a head beside {planner_file} to drive; train one first "
                              "(the default --closed-driver classifier needs none)")
-        load_planner_by_name(name, args.checkpoint_dir, "cpu")  # and that head must be this planner's
+        load_score_head(score_head_path(planner_file), planner_file)  # and that head must be this planner's
     reader = SampleReader(args.data)
     rng = np.random.default_rng(args.seed)
     index = np.sort(rng.choice(len(reader), size=min(args.samples, len(reader)), replace=False))
